@@ -1,0 +1,1 @@
+"""doi_torchrl.envs"""
