@@ -1,0 +1,228 @@
+"""Network factories for the DOI pipeline (value, actor, discriminators, projections).
+
+Everything here is an ordinary ``TensorDictModule``: a user pipeline may replace any of them with
+its own networks as long as the keys and shapes of DESIGN §2 are kept. Observation
+standardisation lives *inside* each network (a :class:`Standardize` layer with registered
+buffers), so the statistics travel with every saved or exported policy.
+
+Observation projection Π (paper §4): the discriminators read only some features.
+:class:`FeatureProjection` slices named keys into one feature vector (e.g. (v_x, v_y, ω_z) from
+``base_linvel`` / ``base_angvel`` for the expert classifier c(s)) and standardises it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
+
+__all__ = [
+    "DeployablePolicy",
+    "FeatureProjection",
+    "SkillConditionedPolicy",
+    "Standardize",
+    "make_actor",
+    "make_skill_discriminator",
+    "make_state_discriminator",
+    "make_value_network",
+    "mlp",
+]
+
+
+class Standardize(nn.Module):
+    """``(x - mean) / std`` with the statistics stored as buffers (saved in ``state_dict``)."""
+
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor, min_std: float = 1e-6) -> None:
+        super().__init__()
+        mean = torch.as_tensor(mean, dtype=torch.float32).reshape(-1)
+        std = torch.as_tensor(std, dtype=torch.float32).reshape(-1)
+        if mean.shape != std.shape:
+            raise ValueError(f"Standardize: mean {tuple(mean.shape)} vs std {tuple(std.shape)}")
+        self.register_buffer("mean", mean)
+        self.register_buffer("std", std.clamp_min(min_std))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+
+def mlp(in_features: int, out_features: int, hidden: Sequence[int] = (256, 256)) -> MLP:
+    """A ReLU MLP (TorchRL's ``MLP``) with the given hidden widths."""
+    return MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(hidden),
+        activation_class=nn.ReLU,
+    )
+
+
+def _stats(stats: tuple[torch.Tensor, torch.Tensor] | None, dim: int) -> Standardize:
+    if stats is None:
+        return Standardize(torch.zeros(dim), torch.ones(dim))
+    mean, std = stats
+    if torch.as_tensor(mean).numel() != dim:
+        raise ValueError(
+            f"normalisation statistics have {torch.as_tensor(mean).numel()} entries, "
+            f"the network input has {dim}"
+        )
+    return Standardize(mean, std)
+
+
+def make_value_network(
+    obs_dim: int,
+    num_skills: int = 1,
+    *,
+    stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+    obs_key: NestedKey = "observation",
+    hidden: Sequence[int] = (256, 256),
+) -> TensorDictModule:
+    """V(s): reads ``obs_key`` and writes ``"state_value"`` ``[B, num_skills]`` in one pass."""
+    net = nn.Sequential(_stats(stats, obs_dim), mlp(obs_dim, num_skills, hidden))
+    return TensorDictModule(net, in_keys=[obs_key], out_keys=["state_value"])
+
+
+class _SkillActorNet(nn.Module):
+    """``[standardise(obs), skill] -> (loc, scale)`` for a Gaussian head."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        num_skills: int,
+        stats: tuple[torch.Tensor, torch.Tensor] | None,
+        hidden: Sequence[int],
+    ) -> None:
+        super().__init__()
+        self.standardize = _stats(stats, obs_dim)
+        self.body = mlp(obs_dim + num_skills, 2 * action_dim, hidden)
+        self.params = NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-3)
+
+    def forward(self, obs: torch.Tensor, skill: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([self.standardize(obs), skill.to(obs.dtype)], dim=-1)
+        return self.params(self.body(x))
+
+
+def make_actor(
+    obs_dim: int,
+    action_dim: int,
+    num_skills: int,
+    *,
+    stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+    obs_key: NestedKey = "observation",
+    hidden: Sequence[int] = (256, 256),
+) -> ProbabilisticActor:
+    """π(a | s, z): a Tanh-Gaussian ``ProbabilisticActor`` on ``[-1, 1]`` reading ``obs_key`` and
+    ``"skill"`` (one-hot ``[B, Z]``). Its deterministic action is ``tanh(loc)``."""
+    net = _SkillActorNet(obs_dim, action_dim, num_skills, stats, hidden)
+    module = TensorDictModule(net, in_keys=[obs_key, "skill"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        out_keys=["action"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=False,
+    )
+
+
+def make_skill_discriminator(
+    in_dim: int,
+    num_skills: int,
+    *,
+    in_key: NestedKey = "skill_features",
+    hidden: Sequence[int] = (128, 128),
+) -> TensorDictModule:
+    """q(z | Π(s)): reads ``in_key`` and writes ``"logits"`` ``[B, Z]``."""
+    return TensorDictModule(mlp(in_dim, num_skills, hidden), in_keys=[in_key], out_keys=["logits"])
+
+
+def make_state_discriminator(
+    in_dim: int,
+    *,
+    in_key: NestedKey = "expert_features",
+    hidden: Sequence[int] = (128, 128),
+) -> TensorDictModule:
+    """c(Π(s)): reads ``in_key`` and writes the expert-vs-offline ``"logit"`` ``[B, 1]``."""
+    return TensorDictModule(mlp(in_dim, 1, hidden), in_keys=[in_key], out_keys=["logit"])
+
+
+class FeatureProjection(TensorDictModuleBase):
+    """The observation projection Π (paper §4): slices of named keys, concatenated, standardised.
+
+    Args:
+        spec: ``[(key, indices or None), ...]``; ``None`` takes the whole last dimension.
+        out_key: where the ``[*, F]`` feature vector is written.
+        stats: optional ``(mean, std)`` of the *projected* features (e.g. from the expert data).
+    """
+
+    def __init__(
+        self,
+        spec: Sequence[tuple[NestedKey, Sequence[int] | None]],
+        out_key: NestedKey,
+        stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> None:
+        super().__init__()
+        self.spec = [(key, None if idx is None else list(idx)) for key, idx in spec]
+        self.in_keys = [key for key, _ in self.spec]
+        self.out_keys = [out_key]
+        self.standardize = None if stats is None else Standardize(*stats)
+
+    def project(self, td: TensorDictBase) -> torch.Tensor:
+        parts = []
+        for key, idx in self.spec:
+            if key not in td.keys(include_nested=True):
+                raise KeyError(f"FeatureProjection: key {key!r} missing from the tensordict")
+            x = td.get(key)
+            parts.append(x if idx is None else x[..., idx])
+        return torch.cat(parts, dim=-1).float()
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        x = self.project(td)
+        if self.standardize is not None:
+            x = self.standardize(x)
+        td.set(self.out_keys[0], x)
+        return td
+
+
+class SkillConditionedPolicy(TensorDictModuleBase):
+    """Writes a fixed skill (one-hot ``"skill"``) per batch element, then runs the actor.
+
+    ``skills`` is an int tensor with one skill index per env (shape = the env's batch size), so
+    one batched env can evaluate every skill at once.
+    """
+
+    def __init__(self, actor: TensorDictModuleBase, skills: torch.Tensor, num_skills: int) -> None:
+        super().__init__()
+        self.actor = actor
+        self.num_skills = int(num_skills)
+        self.register_buffer("skills", torch.as_tensor(skills, dtype=torch.long))
+        self.in_keys = [k for k in actor.in_keys if k != "skill"]
+        self.out_keys = list(actor.out_keys)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        one_hot = nn.functional.one_hot(self.skills, self.num_skills).to(torch.float32)
+        td.set("skill", one_hot.expand(*td.batch_size, self.num_skills).to(td.device))
+        return self.actor(td)
+
+
+class DeployablePolicy(nn.Module):
+    """A plain ``observation -> action`` module for export (``torch.export``): the actor's
+    deterministic action ``tanh(loc)`` for one fixed skill, normalisation included."""
+
+    def __init__(self, actor: ProbabilisticActor, skill: int, num_skills: int) -> None:
+        super().__init__()
+        net = actor.module[0].module
+        if not isinstance(net, _SkillActorNet):
+            raise TypeError("DeployablePolicy expects an actor built by make_actor")
+        self.net = net
+        onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
+        self.register_buffer("skill", onehot)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        skill = self.skill.expand(*observation.shape[:-1], self.skill.shape[-1])
+        loc, _ = self.net(observation, skill)
+        return torch.tanh(loc)
