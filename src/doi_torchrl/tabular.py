@@ -1,0 +1,557 @@
+"""Exact tabular reference for the DICE-family duals (the anchor the neural losses are tested on).
+
+A deterministic tabular MDP is small enough to solve the SMODICE / DOI dual *exactly* (a convex
+program over one value per state), so a loss trained by gradient descent on the full batch of
+transitions (:func:`transitions_tensordict`) can be compared with the true optimum.
+
+Notation (paper §2-3). The normalised discounted occupancy of a policy π is
+``d(s, a) = (1-γ) Σ_t γ^t Pr[s_t = s, a_t = a]``. It satisfies the Bellman flow constraints
+
+    Σ_a d(s, a) = (1-γ) μ0(s) + γ Σ_{s', a'} 1[next(s', a') = s] (1 - terminal(s', a')) d(s', a')
+
+A terminal pair (s', a') sends its mass to an absorbing state outside the MDP (no flow back).
+
+The dual of ``max_d E_d[R] - D_f(d || d_O)`` subject to the flow constraints (eq. 11 for KL) is
+
+    min_V (1-γ) E_{μ0}[V(s0)] + log E_{d_O}[exp(e)]          (KL)
+    min_V (1-γ) E_{μ0}[V(s0)] + E_{d_O}[f*(e)]               (χ², f*(y) = ½ relu(y+1)² - ½)
+
+with ``e(s, a) = R(s, a) + γ (1 - terminal(s, a)) V(next(s, a)) - V(s)``; the primal ratios
+(eq. 12) are ``η = exp(e) / E_{d_O}[exp(e)]`` (KL) or ``η = relu(e + 1)`` (χ²) and the optimal
+occupancy is ``d = η · d_O``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy import optimize
+from scipy.special import logsumexp
+from tensordict import TensorDict
+
+__all__ = [
+    "DEFAULT_LOG_RATIO_FLOOR",
+    "ExactSolution",
+    "TabularMDP",
+    "aggregate_occupancy",
+    "bellman_flow_violation",
+    "chain_mdp",
+    "deterministic_policy",
+    "empirical_distribution",
+    "exact_dual",
+    "grid_mdp",
+    "initial_state_counts",
+    "multimodal_branch_policies",
+    "multimodal_expert",
+    "multimodal_expert_policy",
+    "multimodal_mdp",
+    "policy_occupancy",
+    "smodice_reward",
+    "state_marginal",
+    "total_variation",
+    "transitions_tensordict",
+]
+
+#: Reward given by :func:`smodice_reward` where the expert never goes (``log 0`` made finite),
+#: and the lower clip of every other log ratio. ``exp(-20) ≈ 2e-9``.
+DEFAULT_LOG_RATIO_FLOOR = -20.0
+
+
+@dataclass
+class TabularMDP:
+    """A finite MDP with deterministic transitions.
+
+    Attributes:
+        next_state: ``[S, A]`` int, the state reached by taking action ``a`` in state ``s``.
+        initial_distribution: ``[S]`` μ0, non-negative, sums to 1.
+        gamma: discount γ in (0, 1).
+        terminal: ``[S, A]`` bool or ``None`` (no terminal pair). A terminal pair ends the
+            episode: its mass flows to an absorbing state outside the MDP (value 0).
+        mode: ``[S]`` int or ``None``; for :func:`multimodal_mdp` the branch of each state
+            (``-1`` for the shared start state). Only metadata.
+    """
+
+    next_state: np.ndarray
+    initial_distribution: np.ndarray
+    gamma: float
+    terminal: np.ndarray | None = None
+    mode: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.next_state = np.asarray(self.next_state, dtype=np.int64)
+        self.initial_distribution = np.asarray(self.initial_distribution, dtype=np.float64)
+        if self.next_state.ndim != 2:
+            raise ValueError(f"TabularMDP.next_state must be [S, A], got {self.next_state.shape}")
+        s, _ = self.next_state.shape
+        if self.next_state.min() < 0 or self.next_state.max() >= s:
+            raise ValueError("TabularMDP.next_state holds a state index outside [0, S)")
+        if self.initial_distribution.shape != (s,):
+            raise ValueError(
+                f"TabularMDP.initial_distribution must be [{s}], "
+                f"got {self.initial_distribution.shape}"
+            )
+        if (self.initial_distribution < 0).any() or not math.isclose(
+            self.initial_distribution.sum(), 1.0, rel_tol=0, abs_tol=1e-9
+        ):
+            raise ValueError("TabularMDP.initial_distribution must be non-negative and sum to 1")
+        if not 0.0 < self.gamma < 1.0:
+            raise ValueError(f"TabularMDP.gamma must lie in (0, 1), got {self.gamma}")
+        if self.terminal is not None:
+            self.terminal = np.asarray(self.terminal, dtype=bool)
+            if self.terminal.shape != self.next_state.shape:
+                raise ValueError(
+                    f"TabularMDP.terminal must be {self.next_state.shape}, "
+                    f"got {self.terminal.shape}"
+                )
+
+    @property
+    def num_states(self) -> int:
+        return int(self.next_state.shape[0])
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.next_state.shape[1])
+
+    @property
+    def terminal_mask(self) -> np.ndarray:
+        """``[S, A]`` bool, all ``False`` when :attr:`terminal` is ``None``."""
+        if self.terminal is None:
+            return np.zeros(self.next_state.shape, dtype=bool)
+        return self.terminal
+
+    def flow_matrix(self) -> np.ndarray:
+        """``B [S·A, S]`` with ``e = R + B V`` (row-major (s, a) order).
+
+        ``B[(s,a), s'] = γ (1 - terminal(s,a)) 1[next(s,a) = s'] - 1[s = s']``. The flow
+        constraints read ``(1-γ) μ0 + Bᵀ d = 0``.
+        """
+        s, a = self.next_state.shape
+        b = np.zeros((s * a, s))
+        rows = np.arange(s * a)
+        not_term = 1.0 - self.terminal_mask.reshape(-1).astype(np.float64)
+        np.add.at(b, (rows, self.next_state.reshape(-1)), self.gamma * not_term)
+        np.add.at(b, (rows, np.repeat(np.arange(s), a)), -1.0)
+        return b
+
+
+@dataclass
+class ExactSolution:
+    """Output of :func:`exact_dual`.
+
+    Attributes:
+        value: ``[S]`` the optimal V. For KL it is pinned so that ``log E_{d_O} exp(e) = 0``
+            (the KL dual without terminal pairs is invariant to ``V → V + c``), so
+            ``eta == exp(e)``; for χ² the optimum is unique on visited states.
+        eta: ``[S, A]`` primal ratios η (0 outside the support of d_O).
+        occupancy: ``[S, A]`` optimal occupancy ``η · d_O``.
+        objective: the dual objective at the optimum (= ``max_d E_d[R] - D_f(d||d_O)``).
+    """
+
+    value: np.ndarray
+    eta: np.ndarray
+    occupancy: np.ndarray
+    objective: float
+
+
+def chain_mdp(
+    num_states: int = 5, gamma: float = 0.9, *, terminal_at_end: bool = False
+) -> TabularMDP:
+    """A chain ``0 - 1 - ... - S-1``: action 0 moves left, 1 right, 2 stays; starts in 0.
+
+    Moves past an end bounce (stay). With ``terminal_at_end`` the pair (S-1, right) is terminal.
+    """
+    if num_states < 2:
+        raise ValueError(f"chain_mdp needs num_states >= 2, got {num_states}")
+    s = np.arange(num_states)
+    next_state = np.stack([np.maximum(s - 1, 0), np.minimum(s + 1, num_states - 1), s], axis=1)
+    mu0 = np.zeros(num_states)
+    mu0[0] = 1.0
+    terminal = None
+    if terminal_at_end:
+        terminal = np.zeros((num_states, 3), dtype=bool)
+        terminal[-1, 1] = True
+    return TabularMDP(next_state, mu0, gamma, terminal)
+
+
+#: Action order of :func:`grid_mdp`.
+GRID_ACTIONS = ("stay", "up", "down", "left", "right")
+
+
+def grid_mdp(width: int = 3, height: int = 3, gamma: float = 0.9) -> TabularMDP:
+    """A ``width × height`` grid; state ``x + width·y``; actions :data:`GRID_ACTIONS`.
+
+    Moves into a wall stay in place; "up" increases y. Starts in the corner (0, 0).
+    """
+    if width < 1 or height < 1 or width * height < 2:
+        raise ValueError(f"grid_mdp needs at least 2 cells, got {width}x{height}")
+    n = width * height
+    x, y = np.arange(n) % width, np.arange(n) // width
+    moves = [(0, 0), (0, 1), (0, -1), (-1, 0), (1, 0)]
+    next_state = np.stack(
+        [
+            np.clip(x + dx, 0, width - 1) + width * np.clip(y + dy, 0, height - 1)
+            for dx, dy in moves
+        ],
+        axis=1,
+    )
+    mu0 = np.zeros(n)
+    mu0[0] = 1.0
+    return TabularMDP(next_state, mu0, gamma)
+
+
+def multimodal_mdp(num_modes: int = 3, length: int = 3, gamma: float = 0.9) -> TabularMDP:
+    """A start state branching into ``num_modes`` equivalent, disjoint loops.
+
+    State 0 is the start (μ0 = δ_0); branch ``k`` holds states ``1 + k·length … (k+1)·length``,
+    a loop. Actions: ``A = max(num_modes, 2)``. In the start state action ``k`` enters branch
+    ``k`` (``k mod num_modes``); in a branch state action 0 advances along the loop (the last
+    state returns to the branch's first) and every other action stays. Branches never meet, so
+    an expert mixing them uniformly has ``num_modes`` equivalent modes
+    (:func:`multimodal_expert`). ``mode`` labels each state's branch (-1 for the start).
+    """
+    if num_modes < 1 or length < 1:
+        raise ValueError(f"multimodal_mdp needs num_modes, length >= 1, got {num_modes}, {length}")
+    n_actions = max(num_modes, 2)
+    n = 1 + num_modes * length
+    next_state = np.zeros((n, n_actions), dtype=np.int64)
+    mode = np.full(n, -1, dtype=np.int64)
+    next_state[0] = 1 + length * (np.arange(n_actions) % num_modes)
+    for k in range(num_modes):
+        for i in range(length):
+            s = 1 + k * length + i
+            mode[s] = k
+            next_state[s, :] = s
+            next_state[s, 0] = 1 + k * length + (i + 1) % length
+    mu0 = np.zeros(n)
+    mu0[0] = 1.0
+    return TabularMDP(next_state, mu0, gamma, mode=mode)
+
+
+def _num_modes(mdp: TabularMDP) -> int:
+    if mdp.mode is None:
+        raise ValueError("expected an MDP built by multimodal_mdp (its `mode` labels are None)")
+    return int(mdp.mode.max()) + 1
+
+
+def multimodal_branch_policies(mdp: TabularMDP) -> np.ndarray:
+    """``[K, S, A]``: policy k enters branch k from the start and then advances along the loop."""
+    k = _num_modes(mdp)
+    pol = np.zeros((k, mdp.num_states, mdp.num_actions))
+    pol[:, 1:, 0] = 1.0
+    pol[np.arange(k), 0, np.arange(k)] = 1.0
+    return pol
+
+
+def multimodal_expert_policy(mdp: TabularMDP) -> np.ndarray:
+    """``[S, A]``: the uniform mixture of the branch policies (uniform branch choice at the start).
+
+    Only the start state is shared, and it is visited once, so the expert's occupancy is exactly
+    the uniform mixture of the branch occupancies.
+    """
+    return multimodal_branch_policies(mdp).mean(0)
+
+
+def multimodal_expert(mdp: TabularMDP) -> np.ndarray:
+    """The expert state occupancy ``d_E [S]`` of :func:`multimodal_expert_policy`."""
+    return state_marginal(policy_occupancy(mdp, multimodal_expert_policy(mdp)))
+
+
+def deterministic_policy(mdp: TabularMDP, actions: np.ndarray) -> np.ndarray:
+    """``[S, A]`` one-hot policy from ``actions [S]`` (one action index per state)."""
+    actions = np.asarray(actions, dtype=np.int64)
+    if actions.shape != (mdp.num_states,):
+        raise ValueError(f"actions must be [{mdp.num_states}], got {actions.shape}")
+    pol = np.zeros((mdp.num_states, mdp.num_actions))
+    pol[np.arange(mdp.num_states), actions] = 1.0
+    return pol
+
+
+def state_marginal(d: np.ndarray) -> np.ndarray:
+    """``Σ_a d(s, a)``: ``[S, A] → [S]``."""
+    return np.asarray(d).sum(axis=-1)
+
+
+def total_variation(p: np.ndarray, q: np.ndarray) -> float:
+    """``½ Σ |p - q|`` over all entries."""
+    return 0.5 * float(np.abs(np.asarray(p) - np.asarray(q)).sum())
+
+
+def policy_occupancy(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
+    """Exact normalised occupancy ``d^π [S, A]`` by one linear solve.
+
+    ``ρ = (1-γ) μ0 + γ P_πᵀ ρ`` with ``P_π[s, s'] = Σ_a π(a|s)(1 - terminal(s,a)) 1[next = s']``,
+    then ``d(s, a) = ρ(s) π(a|s)``. With terminal pairs the total mass is below 1.
+    """
+    policy = np.asarray(policy, dtype=np.float64)
+    s, a = mdp.num_states, mdp.num_actions
+    if policy.shape != (s, a):
+        raise ValueError(f"policy must be [{s}, {a}], got {policy.shape}")
+    if (policy < 0).any() or not np.allclose(policy.sum(1), 1.0, atol=1e-9):
+        raise ValueError("policy rows must be non-negative and sum to 1")
+    p = np.zeros((s, s))
+    w = policy * (1.0 - mdp.terminal_mask)
+    np.add.at(p, (np.repeat(np.arange(s), a), mdp.next_state.reshape(-1)), w.reshape(-1))
+    rho = np.linalg.solve(np.eye(s) - mdp.gamma * p.T, (1.0 - mdp.gamma) * mdp.initial_distribution)
+    return rho[:, None] * policy
+
+
+def bellman_flow_violation(mdp: TabularMDP, d: np.ndarray) -> float:
+    """Max over states of ``|Σ_a d(s,a) - (1-γ) μ0(s) - γ Σ 1[next(s',a')=s](1-term) d(s',a')|``.
+
+    Terminal pairs carry no flow (their mass leaves to the absorbing state).
+    """
+    d = np.asarray(d, dtype=np.float64)
+    if d.shape != mdp.next_state.shape:
+        raise ValueError(f"occupancy must be {mdp.next_state.shape}, got {d.shape}")
+    residual = (1.0 - mdp.gamma) * mdp.initial_distribution + mdp.flow_matrix().T @ d.reshape(-1)
+    return float(np.abs(residual).max())
+
+
+def empirical_distribution(counts: np.ndarray) -> np.ndarray:
+    """``counts / Σ counts`` as float64 (the d_O of :func:`transitions_tensordict`)."""
+    counts = np.asarray(counts, dtype=np.float64)
+    total = counts.sum()
+    if (counts < 0).any() or total <= 0:
+        raise ValueError("counts must be non-negative with a positive total")
+    return counts / total
+
+
+def smodice_reward(
+    d_e_states: np.ndarray, d_o: np.ndarray, floor: float = DEFAULT_LOG_RATIO_FLOOR
+) -> np.ndarray:
+    """SMODICE's reward ``R(s, a) = log d_E(s) / d_O(s)`` broadcast to ``[S, A]``.
+
+    ``d_O(s) = Σ_a d_O(s, a)``. Where ``d_E(s) = 0`` (or d_O(s) = 0, a state absent from the
+    data) the reward is ``floor`` (default :data:`DEFAULT_LOG_RATIO_FLOOR` = −20, a finite
+    stand-in for ``log 0``); every other ratio is clipped below at ``floor`` too. An expert state
+    missing from d_O breaks expert coverage (Assumption 2.1) and raises ``ValueError``.
+    """
+    d_e = np.asarray(d_e_states, dtype=np.float64)
+    d_o = np.asarray(d_o, dtype=np.float64)
+    if d_o.ndim != 2 or d_e.shape != (d_o.shape[0],):
+        raise ValueError(f"expected d_E [S] and d_O [S, A], got {d_e.shape} and {d_o.shape}")
+    d_o_s = d_o.sum(1)
+    if ((d_e > 0) & (d_o_s <= 0)).any():
+        raise ValueError("expert coverage violated: d_E(s) > 0 where d_O(s) = 0 (Assumption 2.1)")
+    ok = (d_e > 0) & (d_o_s > 0)
+    r = np.full(d_e.shape, float(floor))
+    r[ok] = np.maximum(np.log(d_e[ok]) - np.log(d_o_s[ok]), floor)
+    return np.repeat(r[:, None], d_o.shape[1], axis=1)
+
+
+def _newton_polish(fun, x: np.ndarray, hess, iters: int = 50) -> np.ndarray:
+    """Damped (semi-smooth) Newton steps with a least-squares solve and backtracking."""
+    f, g = fun(x)
+    for _ in range(iters):
+        if np.abs(g).max() < 1e-13:
+            break
+        step = -np.linalg.lstsq(hess(x), g, rcond=1e-12)[0]
+        t = 1.0
+        while t > 1e-8:
+            f_new, g_new = fun(x + t * step)
+            if f_new <= f + 1e-4 * t * float(g @ step) or f_new <= f:
+                break
+            t *= 0.5
+        else:
+            break
+        x, f, g = x + t * step, f_new, g_new
+    return x
+
+
+def exact_dual(
+    mdp: TabularMDP,
+    reward: np.ndarray,
+    offline_distribution: np.ndarray,
+    divergence: str = "kl",
+) -> ExactSolution:
+    """Solve the SMODICE dual exactly (module docstring; paper eq. 11-12 for KL).
+
+    L-BFGS-B with the analytic gradient, then Newton polishing (the Hessian is
+    ``Bᵀ diag(·) B``), to a gradient norm ~1e-12. Only pairs in the support of
+    ``offline_distribution`` enter the expectation (η = 0 elsewhere).
+
+    For KL the log-form dual has no minimiser when a terminal pair has d_O mass (shifting V up
+    always lowers it while the terminal mass tends to 0); that case raises ``ValueError``.
+    """
+    if divergence not in ("kl", "chi2"):
+        raise ValueError(f"divergence must be 'kl' or 'chi2', got {divergence!r}")
+    shape = mdp.next_state.shape
+    reward = np.asarray(reward, dtype=np.float64)
+    d_o = np.asarray(offline_distribution, dtype=np.float64)
+    if reward.shape != shape or d_o.shape != shape:
+        raise ValueError(f"reward and offline_distribution must be {shape}")
+    if not np.isfinite(reward).all():
+        raise ValueError("reward must be finite (use a floor, see smodice_reward)")
+    if (d_o < 0).any() or d_o.sum() <= 0:
+        raise ValueError("offline_distribution must be non-negative with positive mass")
+    d_o = d_o / d_o.sum()
+    supp = d_o.reshape(-1) > 0
+    if divergence == "kl" and (mdp.terminal_mask.reshape(-1) & supp).any():
+        raise ValueError(
+            "exact_dual: the KL dual has no minimiser with terminal pairs in d_O's support"
+        )
+    b = mdp.flow_matrix()[supp]
+    r = reward.reshape(-1)[supp]
+    w = d_o.reshape(-1)[supp]
+    log_w = np.log(w)
+    c0 = (1.0 - mdp.gamma) * mdp.initial_distribution
+    gamma = mdp.gamma
+
+    if divergence == "kl":
+
+        def fun(v):
+            e = r + b @ v
+            lz = logsumexp(e + log_w)
+            p = np.exp(e + log_w - lz)
+            return c0 @ v + lz, c0 + b.T @ p
+
+        def hess(v):
+            e = r + b @ v
+            p = np.exp(e + log_w - logsumexp(e + log_w))
+            bp = b.T @ p
+            return (b.T * p) @ b - np.outer(bp, bp)
+
+    else:
+
+        def fun(v):
+            e = r + b @ v
+            eta = np.maximum(e + 1.0, 0.0)
+            return c0 @ v + w @ (0.5 * eta**2 - 0.5), c0 + b.T @ (w * eta)
+
+        def hess(v):
+            act = (r + b @ v) > -1.0
+            return (b.T * (w * act)) @ b
+
+    v0 = np.zeros(mdp.num_states)
+    res = optimize.minimize(
+        fun,
+        v0,
+        jac=True,
+        method="L-BFGS-B",
+        options={"maxiter": 20000, "ftol": 1e-15, "gtol": 1e-12, "maxcor": 50},
+    )
+    v = _newton_polish(fun, res.x, hess)
+    e = r + b @ v
+    if divergence == "kl":
+        lz = logsumexp(e + log_w)
+        # Pin V: a shift by c changes log E exp(e) by -(1-γ)c (no terminal pairs here).
+        v = v + lz / (1.0 - gamma)
+        e = r + b @ v
+        eta_s = np.exp(e)
+    else:
+        eta_s = np.maximum(e + 1.0, 0.0)
+    objective = float(fun(v)[0])
+    eta = np.zeros(shape[0] * shape[1])
+    eta[supp] = eta_s
+    eta = eta.reshape(shape)
+    return ExactSolution(value=v, eta=eta, occupancy=eta * d_o, objective=objective)
+
+
+def initial_state_counts(mdp: TabularMDP, n: int) -> np.ndarray:
+    """``[S]`` integer counts summing to ``n`` proportional to μ0 (largest-remainder rounding).
+
+    Exact whenever ``n · μ0`` is integral (e.g. μ0 = δ_s); otherwise each count is off by < 1.
+    """
+    raw = mdp.initial_distribution * n
+    counts = np.floor(raw + 1e-9).astype(np.int64)
+    short = n - int(counts.sum())
+    if short > 0:
+        order = np.argsort(-(raw - counts), kind="stable")
+        counts[order[:short]] += 1
+    return counts
+
+
+def transitions_tensordict(
+    mdp: TabularMDP,
+    counts: np.ndarray | None = None,
+    *,
+    reward: np.ndarray | None = None,
+    device: torch.device | str | None = None,
+) -> TensorDict:
+    """All transitions of ``mdp`` as one TorchRL-layout batch ``[N]`` (full-batch training).
+
+    One row per pair (s, a), repeated ``counts[s, a]`` times (default: each pair once, i.e. a
+    uniform d_O; :func:`empirical_distribution` gives d_O from ``counts``). Keys:
+    ``"observation"`` one-hot float ``[N, S]``, ``"action"`` one-hot float ``[N, A]``,
+    ``"state"``/``"action_index"`` int64 ``[N]``, ``("next", "observation" | "state")``,
+    ``("next", "terminated" | "done" | "truncated")`` bool ``[N, 1]`` (done = terminated;
+    truncated all False), ``("next", "reward")`` float ``[N, 1]`` when ``reward [S, A]`` is given,
+    and ``"initial"`` (batch ``[N]``) with ``"observation"``/``"state"`` of initial states in
+    proportion to μ0 (:func:`initial_state_counts`: exact when ``N μ0`` is integral).
+    """
+    s_n, a_n = mdp.num_states, mdp.num_actions
+    if counts is None:
+        counts = np.ones((s_n, a_n), dtype=np.int64)
+    counts = np.asarray(counts)
+    if counts.shape != (s_n, a_n):
+        raise ValueError(f"counts must be [{s_n}, {a_n}], got {counts.shape}")
+    if (counts < 0).any() or not np.all(counts == np.round(counts)) or counts.sum() <= 0:
+        raise ValueError("counts must be non-negative integers with a positive total")
+    counts = counts.astype(np.int64)
+    flat = np.repeat(np.arange(s_n * a_n), counts.reshape(-1))
+    n = flat.shape[0]
+    state = torch.as_tensor(flat // a_n, dtype=torch.int64)
+    action = torch.as_tensor(flat % a_n, dtype=torch.int64)
+    nxt = torch.as_tensor(mdp.next_state, dtype=torch.int64)[state, action]
+    term = torch.as_tensor(mdp.terminal_mask)[state, action].unsqueeze(-1)
+    init_state = torch.as_tensor(
+        np.repeat(np.arange(s_n), initial_state_counts(mdp, n)), dtype=torch.int64
+    )
+
+    def one_hot(i: torch.Tensor, k: int) -> torch.Tensor:
+        return torch.nn.functional.one_hot(i, k).to(torch.get_default_dtype())
+
+    next_td = {
+        "observation": one_hot(nxt, s_n),
+        "state": nxt,
+        "terminated": term,
+        "done": term.clone(),
+        "truncated": torch.zeros_like(term),
+    }
+    if reward is not None:
+        reward = np.asarray(reward, dtype=np.float64)
+        if reward.shape != (s_n, a_n):
+            raise ValueError(f"reward must be [{s_n}, {a_n}], got {reward.shape}")
+        r = torch.as_tensor(reward, dtype=torch.get_default_dtype())
+        next_td["reward"] = r[state, action].unsqueeze(-1)
+    td = TensorDict(
+        {
+            "observation": one_hot(state, s_n),
+            "action": one_hot(action, a_n),
+            "state": state,
+            "action_index": action,
+            "next": TensorDict(next_td, batch_size=[n]),
+            "initial": TensorDict(
+                {"observation": one_hot(init_state, s_n), "state": init_state}, batch_size=[n]
+            ),
+        },
+        batch_size=[n],
+    )
+    return td.to(device) if device is not None else td
+
+
+def aggregate_occupancy(
+    mdp: TabularMDP,
+    td: TensorDict,
+    weights: torch.Tensor | np.ndarray,
+    *,
+    normalize: bool = False,
+) -> np.ndarray:
+    """Occupancy ``[S, A]`` implied by per-row weights η on a :func:`transitions_tensordict` batch.
+
+    ``d(s, a) = Σ_{rows of (s, a)} η / N`` (= η · d_O for weights constant per pair). With
+    self-normalised weights (mean 1) it sums to 1; ``normalize=True`` divides by the total.
+    """
+    w = torch.as_tensor(weights).detach().reshape(-1).double().cpu()
+    if w.shape[0] != td.shape[0]:
+        raise ValueError(f"weights have {w.shape[0]} rows, the batch {td.shape[0]}")
+    idx = (td["state"] * mdp.num_actions + td["action_index"]).cpu()
+    d = torch.zeros(mdp.num_states * mdp.num_actions, dtype=torch.float64)
+    d.index_add_(0, idx, w)
+    d = d.numpy().reshape(mdp.num_states, mdp.num_actions) / w.shape[0]
+    if normalize:
+        d = d / d.sum()
+    return d
