@@ -1,0 +1,442 @@
+"""Diverse Offline Imitation (DOI) loss: all phases of Algorithm 1 in one ``LossModule``.
+
+Per skill z (uniform prior over |Z| skills), with λ_z = σ(μ_z) and α = ``diversity_scale``:
+
+* reward (eq. 14, with α and DISDAIN's bonus)::
+
+      R_z(s, a) = (1 − λ_z) · α · [log(|Z| q̄(z|s)) + c_IG · IG(s)] / |Z| + λ_z · log η_Ẽ(s, a)
+
+  q̄ is the ensemble-mean skill discriminator, IG its information gain (``info_gain_coef`` c_IG),
+  log η_Ẽ the SMODICE expert ratio (whole-dataset normalised, key ``"expert_log_weight"``).
+  **Bounds** (DESIGN §1 pitfalls): ``log q̄`` is floored at ``log_q_floor`` (default
+  ``log 1e-3``) so the diversity reward cannot reach −∞ where q̄ → 0 (which makes the dual
+  ill-conditioned and φ_z jumpy once the skills separate), and ``log η_Ẽ`` is floored at
+  ``expert_log_weight_floor`` (default −20; it also enters φ_z clipped).
+* value (Phase 1, eq. 11): one network ``V(s) -> [B, Z]`` and the KL dual per skill column,
+  ``loss_value = Σ_z (1−γ) E_{μ0}[V_z(s0)] + log E_{D_O} exp(e_z)`` with
+  ``e_z = R_z + γ (1 − terminated) V_z(s') − V_z(s)``.
+* ratios (eq. 12): ``η_z = exp(e_z) / mean_B exp(e_z)`` (self-normalised over the batch).
+* skill discriminator (Phase 2, Lemma 3.3): :class:`SkillDiscriminatorLoss` with weights η_z.
+* KL estimate and multipliers (Phase 3, Lemma 3.4): ``φ_z = mean_B[η_z (log η_z − log η_Ẽ)]``
+  and :class:`KLConstraintLoss` ``Σ_z σ(μ_z)(ε − φ_z)``.
+* policy (Lemma 3.2): ``max E_{p(z)} E_{D_O}[η_z log π(a|s, z)]``.
+
+**Gradient isolation.** Each ``loss_*`` reaches only its own module: ``loss_value`` only V (q̄,
+IG, λ and log η_Ẽ are computed without gradient), ``loss_discriminator`` only q, ``loss_actor``
+only π and ``loss_multiplier`` only μ (η_z and φ_z are detached). Summing all ``loss_*`` for one
+optimiser step (simultaneous updates) and stepping phase by phase are therefore both valid.
+
+**Symmetric collapse.** With the paper's α = 1 the diversity reward is at most log|Z|/|Z| per
+unit of occupancy, small against the KL(d_z‖d_O) regulariser: on tabular MDPs whose expert has
+several equivalent modes the alternating scheme stays at the symmetric point (all η_z equal) for
+every ε (``tests/test_doi_tabular.py`` checks this). α ≈ 10 separates the skills.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+
+from doi_torchrl.metrics.weights import eta_l1_distance
+from doi_torchrl.objectives.functional import bellman_residual, dual_loss, log_mean_exp
+from doi_torchrl.objectives.kl_constraint import KLConstraintLoss
+from doi_torchrl.objectives.skill_discriminator import SkillDiscriminatorLoss
+
+__all__ = ["TERMS", "DOILoss"]
+
+_FILE = "doi_torchrl/objectives/doi.py"
+_ACTOR_SKILL_MODES = ("sample", "all")
+#: The loss terms, in the order of Algorithm 1's phases (the actor only reads η_z).
+TERMS = ("value", "discriminator", "multiplier", "actor")
+
+
+def _prefixed(prefix: str, key: NestedKey) -> tuple[str, ...]:
+    return (prefix, key) if isinstance(key, str) else (prefix, *key)
+
+
+class DOILoss(LossModule):
+    """DOI's value, skill-discriminator, multiplier and (optional) policy losses.
+
+    Args:
+        value_network: ``TensorDictModule`` writing ``"state_value"`` ``[B, Z]`` (one value per
+            skill, one forward pass for s, s' and s0 together).
+        actor_network: ``None`` (ratios only) or a ``ProbabilisticActor`` reading its observation
+            keys plus ``"skill"`` (one-hot float ``[B, Z]``, written by this loss).
+        skill_discriminator: ``TensorDictModule`` (or a list of ``ensemble_size`` modules)
+            writing ``"logits"`` ``[B, Z]`` from its own ``in_keys`` (the projection Π).
+        num_skills: |Z|.
+        epsilon: the KL budget ε (float or ``[Z]``).
+        gamma: discount γ of the dual.
+        diversity_scale: α in the reward (1.0 = the paper; ≈10 breaks the symmetric collapse).
+        ensemble_size: members of the skill-discriminator ensemble (DISDAIN), each freshly
+            initialised.
+        info_gain_coef: weight c_IG of DISDAIN's information gain in the diversity reward.
+        fixed_multiplier: λ itself (float or ``[Z]`` in [0, 1], Supplement D; 1.0 = SMODICE†).
+        log_q_floor: floor on ``log q̄(z|s)`` in the reward (default ``log 1e-3``).
+        expert_log_weight_floor: floor on ``log η_Ẽ`` in the reward and in φ_z (default −20).
+        actor_skills: ``"sample"`` (default) draws one skill per transition, cost independent of
+            |Z|; ``"all"`` evaluates π for every skill (exact, cost linear in |Z|). The sampled
+            estimator: with ``w̄ = mean_z η_z(s, a)`` and ``z̃ ~ p(z|s, a) = η_z / Σ_z' η_z'``,
+            ``E_z̃[w̄ · log π(a|s, z̃)] = (1/|Z|) Σ_z η_z log π(a|s, z)``, so
+            ``loss_actor = −mean_B w̄ · log π(a|s, z̃)`` is unbiased for Lemma 3.2's objective.
+            Draws use ``generator`` (a ``torch.Generator`` on the batch's device) or the global
+            RNG when ``None``.
+
+    Batch (1-D, size B): the value network's in_keys at the root, under ``"next"`` and under
+    ``"initial"`` (s0 ~ μ0); ``("next", "terminated")`` ``[B, 1]``; ``"expert_log_weight"``
+    ``[B, 1]``; the discriminator's in_keys; with an actor its observation keys and ``"action"``
+    (Tanh-bounded policies need actions clamped to ``|a| ≤ 1 − 1e-6``).
+
+    Out: ``loss_value``, ``loss_discriminator``, ``loss_multiplier``, ``loss_actor`` (with an
+    actor); metadata ``kl_estimate`` ``[Z]`` (φ_z from the current V, before any step),
+    ``multiplier`` ``[Z]`` (λ), the same per skill as scalars ``"kl_estimate/<z>"`` and
+    ``"multiplier/<z>"`` (TorchRL's logging drops ndim > 0 tensors), ``eta_l1`` (mean pairwise
+    ``E|η_zi − η_zj|`` on the batch), ``diversity_reward``, ``value_initial``,
+    ``discriminator_entropy`` and ``discriminator_accuracy``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys.
+
+        Attributes:
+            value: the value network's output, ``[B, Z]``. Defaults to ``"state_value"``.
+            logits: the skill discriminator's output, ``[B, Z]``. Defaults to ``"logits"``.
+            skill: the one-hot skill written for the actor. Defaults to ``"skill"``.
+            action: the dataset action. Defaults to ``"action"``.
+            terminated: under ``"next"``, ``[B, 1]``. Defaults to ``"terminated"``.
+            expert_log_weight: log η_Ẽ, ``[B, 1]``. Defaults to ``"expert_log_weight"``.
+            initial: the sub-tensordict of initial states. Defaults to ``"initial"``.
+        """
+
+        value: NestedKey = "state_value"
+        logits: NestedKey = "logits"
+        skill: NestedKey = "skill"
+        action: NestedKey = "action"
+        terminated: NestedKey = "terminated"
+        expert_log_weight: NestedKey = "expert_log_weight"
+        initial: NestedKey = "initial"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+    actor_network: TensorDictModule | None
+    actor_network_params: TensorDictParams | None
+    target_actor_network_params: TensorDictParams | None
+
+    def __init__(
+        self,
+        value_network: TensorDictModule,
+        actor_network: TensorDictModule | None,
+        skill_discriminator: TensorDictModule | list[TensorDictModule],
+        *,
+        num_skills: int,
+        epsilon: float | Sequence[float] | torch.Tensor,
+        gamma: float = 0.99,
+        diversity_scale: float = 1.0,
+        ensemble_size: int = 1,
+        info_gain_coef: float = 0.0,
+        fixed_multiplier: float | Sequence[float] | torch.Tensor | None = None,
+        log_q_floor: float = math.log(1e-3),
+        expert_log_weight_floor: float = -20.0,
+        actor_skills: str = "sample",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"DOILoss: gamma must lie in [0, 1), got {gamma}")
+        if actor_skills not in _ACTOR_SKILL_MODES:
+            raise ValueError(
+                f"DOILoss: actor_skills must be one of {_ACTOR_SKILL_MODES}, got {actor_skills!r}"
+            )
+        if info_gain_coef and ensemble_size == 1:
+            warnings.warn(
+                "DOILoss: info_gain_coef > 0 with ensemble_size=1 has no effect (the information "
+                "gain of a single discriminator is 0)",
+                stacklevel=2,
+            )
+        self.num_skills = int(num_skills)
+        self.gamma = float(gamma)
+        self.diversity_scale = float(diversity_scale)
+        self.info_gain_coef = float(info_gain_coef)
+        self.log_q_floor = float(log_q_floor)
+        self.expert_log_weight_floor = float(expert_log_weight_floor)
+        self.actor_skills = actor_skills
+        self.generator = generator
+
+        self.convert_to_functional(value_network, "value_network")
+        if actor_network is not None:
+            self.convert_to_functional(actor_network, "actor_network")
+        else:
+            self.__dict__["actor_network"] = None
+            self.actor_network_params = None
+        self.discriminator_loss = SkillDiscriminatorLoss(
+            skill_discriminator, num_skills=num_skills, ensemble_size=ensemble_size
+        )
+        self.constraint_loss = KLConstraintLoss(
+            num_skills, epsilon, fixed_multiplier=fixed_multiplier
+        )
+
+    # ------------------------------------------------------------------ keys
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if "logits" in kwargs:
+            self.discriminator_loss.set_keys(logits=kwargs["logits"])
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        v_keys = list(self.value_network.in_keys)
+        keys: list[NestedKey] = [
+            *v_keys,
+            *[_prefixed("next", k) for k in v_keys],
+            *[_prefixed(self.tensor_keys.initial, k) for k in v_keys],
+            _prefixed("next", self.tensor_keys.terminated),
+            self.tensor_keys.expert_log_weight,
+            *self.discriminator_loss.discriminator.in_keys,
+        ]
+        if self.actor_network is not None:
+            keys += [*self._actor_obs_keys(), self.tensor_keys.action]
+        out: list[NestedKey] = []
+        for k in keys:
+            if k not in out:
+                out.append(k)
+        return out
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:  # pragma: no cover - LossModule API symmetry
+        pass
+
+    @property
+    def out_keys(self) -> list[str]:
+        keys = ["loss_value", "loss_discriminator", "loss_multiplier"]
+        if self.actor_network is not None:
+            keys.append("loss_actor")
+        return keys + ["kl_estimate", "multiplier"]
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:  # pragma: no cover - LossModule API symmetry
+        pass
+
+    def _actor_obs_keys(self) -> list[NestedKey]:
+        return [k for k in self.actor_network.in_keys if k != self.tensor_keys.skill]
+
+    # ------------------------------------------------------------ properties
+    @property
+    def multiplier(self) -> torch.Tensor:
+        """λ = σ(μ) ``[Z]`` (detached)."""
+        return self.constraint_loss.multiplier.detach()
+
+    @property
+    def epsilon(self) -> torch.Tensor:
+        """The KL budget ε ``[Z]``."""
+        return self.constraint_loss.epsilon
+
+    def module_parameters(self) -> dict[str, list[nn.Parameter]]:
+        """Parameters per module (``value``, ``actor``, ``discriminator``, ``multiplier``).
+
+        Each ``loss_*`` term only has gradient for its own group, so one optimiser per group (or
+        one for all) is valid. Empty groups (no actor, fixed multiplier) are empty lists.
+        """
+        groups = {
+            "value": list(self.value_network_params.values(True, True)),
+            "actor": []
+            if self.actor_network is None
+            else list(self.actor_network_params.values(True, True)),
+            "discriminator": list(self.discriminator_loss.discriminator_params.values(True, True)),
+            "multiplier": [] if self.constraint_loss.mu is None else [self.constraint_loss.mu],
+        }
+        return {k: [p for p in v if isinstance(p, nn.Parameter)] for k, v in groups.items()}
+
+    # ---------------------------------------------------------------- pieces
+    def _require(self, td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"DOILoss: batch is missing key {key!r} ({what}) ({_FILE}); "
+                f"present: {sorted(map(str, td.keys(True, True)))}"
+            )
+        return value
+
+    def _check_column(self, value: torch.Tensor, key: NestedKey, batch: int) -> torch.Tensor:
+        if value.shape != (batch, 1):
+            raise ValueError(
+                f"DOILoss: key {key!r} has shape {tuple(value.shape)}, expected [{batch}, 1] "
+                f"({_FILE})"
+            )
+        return value
+
+    def _values(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """V(s), V(s'), V(s0), each ``[B, Z]``, from ONE forward pass of the value network."""
+        keys = list(self.value_network.in_keys)
+        initial_key = self.tensor_keys.initial
+        nxt = self._require(td, "next", "the next-state sub-tensordict")
+        init = self._require(td, initial_key, "the initial-state sub-tensordict s0 ~ μ0")
+        parts = []
+        for name, sub in (("root", td), ("next", nxt), (initial_key, init)):
+            missing = [k for k in keys if sub.get(k, None) is None]
+            if missing:
+                raise KeyError(
+                    f"DOILoss: the value network's in_keys {missing} are missing under {name!r} "
+                    f"({_FILE})"
+                )
+            parts.append(sub.select(*keys))
+        batch = td.batch_size[0]
+        stacked = torch.cat(parts, 0)
+        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
+            out = self.value_network(stacked)
+        value = out.get(self.tensor_keys.value)
+        if value.shape != (3 * batch, self.num_skills):
+            raise ValueError(
+                f"DOILoss: the value network's {self.tensor_keys.value!r} has shape "
+                f"{tuple(value.shape[1:])} per row, expected [{self.num_skills}] (one value per "
+                f"skill) ({_FILE})"
+            )
+        return value[:batch], value[batch : 2 * batch], value[2 * batch :]
+
+    def _expert_log_weight(self, td: TensorDictBase) -> torch.Tensor:
+        key = self.tensor_keys.expert_log_weight
+        value = self._require(td, key, "log η_Ẽ, whole-dataset normalised SMODICE ratios")
+        value = self._check_column(value, key, td.batch_size[0])
+        return value.detach().clamp_min(self.expert_log_weight_floor)
+
+    def _diversity_reward(self, member_log_probs: torch.Tensor) -> torch.Tensor:
+        """``α [log(|Z| q̄) + c_IG IG] / |Z|`` ``[B, Z]`` with log q̄ floored (no gradient)."""
+        lp = member_log_probs.detach()
+        log_q = SkillDiscriminatorLoss.mean_log_prob(lp).clamp_min(self.log_q_floor)
+        div = math.log(self.num_skills) + log_q
+        if self.info_gain_coef:
+            div = div + self.info_gain_coef * SkillDiscriminatorLoss.information_gain(lp)
+        return self.diversity_scale * div / self.num_skills
+
+    def _residual(self, td: TensorDictBase, member_log_probs: torch.Tensor | None = None):
+        """Bellman residuals e_z ``[B, Z]`` (grad to V only), V(s0), log η_Ẽ and the reward."""
+        if td.ndim != 1:
+            raise ValueError(
+                f"DOILoss expects a 1-D batch, got batch_size {tuple(td.batch_size)} ({_FILE})"
+            )
+        batch = td.batch_size[0]
+        v, v_next, v0 = self._values(td)
+        if member_log_probs is None:
+            with torch.no_grad():
+                member_log_probs = self.discriminator_loss.member_log_probs(td)
+        log_eta_e = self._expert_log_weight(td)
+        lam = self.constraint_loss.multiplier.detach()
+        reward = (1.0 - lam) * self._diversity_reward(member_log_probs) + lam * log_eta_e
+        term_key = _prefixed("next", self.tensor_keys.terminated)
+        terminated = self._check_column(
+            self._require(td, term_key, "termination flags"), term_key, batch
+        )
+        e = bellman_residual(reward, v, v_next, terminated, self.gamma)
+        return e, v0, log_eta_e, reward
+
+    def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Unnormalised log η_z = e_z ``[B, Z]`` (no gradient); normalise over the dataset."""
+        with torch.no_grad():
+            return self._residual(tensordict)[0]
+
+    def skill_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """η_z ``[B, Z]``, each column self-normalised over ``tensordict`` (mean 1)."""
+        e = self.log_weights(tensordict)
+        return torch.exp(e - log_mean_exp(e, dim=0, keepdim=True))
+
+    def kl_estimates(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """φ_z = mean[η_z (log η_z − log η_Ẽ)] ``[Z]`` over ``tensordict`` (Lemma 3.4)."""
+        with torch.no_grad():
+            e, _, log_eta_e, _ = self._residual(tensordict)
+            return self._kl_from_residual(e, log_eta_e)[2]
+
+    @staticmethod
+    def _kl_from_residual(e: torch.Tensor, log_eta_e: torch.Tensor):
+        e = e.detach()
+        log_eta = e - log_mean_exp(e, dim=0, keepdim=True)
+        eta = log_eta.exp()
+        phi = (eta * (log_eta - log_eta_e)).mean(0)
+        return log_eta, eta, phi
+
+    def _actor_log_prob(self, actor_td: TensorDictBase) -> torch.Tensor:
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            dist = self.actor_network.get_dist(actor_td)
+        log_prob = dist.log_prob(actor_td.get(self.tensor_keys.action))
+        while log_prob.ndim > actor_td.ndim:
+            log_prob = log_prob.sum(-1)
+        return log_prob
+
+    def actor_loss(self, tensordict: TensorDictBase, eta: torch.Tensor) -> torch.Tensor:
+        """``−E_{p(z)} E_B[η_z log π(a|s, z)]`` (Lemma 3.2); see ``actor_skills``."""
+        keys = [*self._actor_obs_keys(), self.tensor_keys.action]
+        missing = [k for k in keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"DOILoss: batch is missing the actor's keys {missing} ({_FILE})")
+        actor_td = tensordict.select(*keys)
+        eta = eta.detach()
+        z_count = self.num_skills
+        dtype = eta.dtype
+        if self.actor_skills == "sample":
+            total = eta.sum(-1, keepdim=True)
+            probs = torch.where(
+                total > 0, eta / total.clamp_min(1e-30), torch.full_like(eta, 1.0 / z_count)
+            )
+            skill = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
+            actor_td.set(self.tensor_keys.skill, nn.functional.one_hot(skill, z_count).to(dtype))
+            log_prob = self._actor_log_prob(actor_td)
+            return -((total.squeeze(-1) / z_count) * log_prob).mean()
+        batch = tensordict.batch_size[0]
+        expanded = actor_td.unsqueeze(0).expand(z_count, batch).clone(False)
+        eye = torch.eye(z_count, device=eta.device, dtype=dtype)
+        expanded.set(self.tensor_keys.skill, eye[:, None, :].expand(z_count, batch, z_count))
+        log_prob = self._actor_log_prob(expanded)
+        return -(eta.transpose(0, 1) * log_prob).mean()
+
+    # --------------------------------------------------------------- forward
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.compute(tensordict)
+
+    def compute(self, tensordict: TensorDictBase, terms: Sequence[str] = TERMS) -> TensorDictBase:
+        """Like ``forward`` but only the ``loss_<term>`` entries named in ``terms``.
+
+        ``terms`` ⊂ ``("value", "discriminator", "multiplier", "actor")``; the metadata is always
+        computed (it needs V and q, which every term needs). A phase-by-phase trainer uses this
+        to skip e.g. the actor's forward pass in the value phase.
+        """
+        unknown = set(terms) - set(TERMS)
+        if unknown:
+            raise ValueError(f"DOILoss.compute: unknown terms {sorted(unknown)}; use {TERMS}")
+        with torch.set_grad_enabled(torch.is_grad_enabled() and "discriminator" in terms):
+            member_lp = self.discriminator_loss.member_log_probs(tensordict)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and "value" in terms):
+            e, v0, log_eta_e, _ = self._residual(tensordict, member_lp)
+        log_eta, eta, phi = self._kl_from_residual(e, log_eta_e)
+        out = {}
+        if "value" in terms:
+            out["loss_value"] = dual_loss(e, v0, self.gamma, "kl").sum()
+        if "discriminator" in terms:
+            out["loss_discriminator"] = self.discriminator_loss.weighted_loss(member_lp, eta)
+        if "multiplier" in terms:
+            out["loss_multiplier"] = self.constraint_loss.multiplier_loss(phi)
+        if self.actor_network is not None and "actor" in terms:
+            out["loss_actor"] = self.actor_loss(tensordict, eta)
+        lam = self.multiplier
+        with torch.no_grad():
+            out.update(
+                kl_estimate=phi,
+                multiplier=lam,
+                eta_l1=eta_l1_distance(eta),
+                diversity_reward=self._diversity_reward(member_lp).mean(),
+                value_initial=v0.detach().mean(),
+                **SkillDiscriminatorLoss.diagnostics(member_lp, eta),
+            )
+            for z in range(self.num_skills):
+                out[f"kl_estimate/{z}"] = phi[z]
+                out[f"multiplier/{z}"] = lam[z]
+        return TensorDict(out, [])

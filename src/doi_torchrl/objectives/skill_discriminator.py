@@ -1,0 +1,251 @@
+"""Skill discriminator q(z|s) of DOI (paper Lemma 3.3, Phase 2 of Algorithm 1).
+
+The discriminator is trained off-policy by η_z-weighted cross-entropy on the offline data:
+
+    max_q  Σ_z E_{D_O}[η_z(s, a) log q(z|s)]                         (Lemma 3.3)
+
+where ``η_z = d_z / d_O`` are the skill ratios of eq. 12 (read from the key ``"skill_weights"``,
+shape ``[B, Z]``, treated as constants). Optionally an *ensemble* of ``K`` independently
+initialised discriminators is trained on the same objective (one vmapped call); the ensemble
+gives DISDAIN's information-gain bonus (Strouse et al. 2022; paper §6)
+
+    IG(s) = H(mean_i q_i(·|s)) − mean_i H(q_i(·|s))  ≥ 0,
+
+the disagreement of the members, which is 0 for a single member or for identical copies.
+Probabilities (not logits) are averaged over members: ``log q̄ = logsumexp_i log q_i − log K``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import _vmap_func
+
+__all__ = ["SkillDiscriminatorLoss", "fresh_copies"]
+
+_FILE = "doi_torchrl/objectives/skill_discriminator.py"
+
+
+def fresh_copies(module: nn.Module, num: int) -> list[nn.Module]:
+    """``num`` independently initialised copies of ``module`` (the first is ``module`` itself).
+
+    Every copy after the first is a deep copy whose sub-modules are re-initialised with their own
+    ``reset_parameters()`` (a *fresh* init, not a perturbation of the first member's weights).
+    Raises if a parameter belongs to a sub-module without ``reset_parameters`` (pass a list of
+    modules instead), or if the module still has uninitialised (lazy) parameters.
+    """
+    if num < 1:
+        raise ValueError(f"fresh_copies: num must be >= 1, got {num}")
+    for name, p in module.named_parameters():
+        if isinstance(p, nn.parameter.UninitializedParameter):
+            raise ValueError(
+                f"fresh_copies: parameter {name!r} is lazy/uninitialised; run one forward pass "
+                "first or pass a list of initialised modules"
+            )
+    members = [module]
+    for _ in range(num - 1):
+        member = copy.deepcopy(module)
+        uncovered = []
+        for mod_name, sub in member.named_modules():
+            own = list(sub.parameters(recurse=False))
+            if not own:
+                continue
+            reset = getattr(sub, "reset_parameters", None)
+            if callable(reset):
+                reset()
+            else:
+                uncovered.append(mod_name or type(sub).__name__)
+        if uncovered:
+            raise ValueError(
+                f"fresh_copies: sub-modules {uncovered} own parameters but have no "
+                "reset_parameters(); pass a list of independently initialised modules instead"
+            )
+        members.append(member)
+    return members
+
+
+class SkillDiscriminatorLoss(LossModule):
+    """η_z-weighted cross-entropy for the skill discriminator q(z|s) (Lemma 3.3).
+
+    Loss (per member i, then averaged over the ``K = ensemble_size`` members)::
+
+        loss_discriminator = − mean_i mean_B Σ_z w_z(s, a) · log q_i(z|s)
+
+    with ``w = td["skill_weights"]`` ``[B, Z]`` (the self-normalised η_z, detached here). The
+    uniform skill prior p(z) = 1/|Z| of Lemma 3.3 only rescales this objective and is left out.
+
+    Args:
+        discriminator: a ``TensorDictModule`` writing ``"logits"`` ``[B, Z]`` from its own
+            ``in_keys`` (the projection Π of §4), or a list of ``ensemble_size`` such modules
+            (each keeps its own init).
+        num_skills: |Z|.
+        ensemble_size: number of members K. With a single module and ``K > 1`` the other
+            members are fresh re-initialisations (:func:`fresh_copies`), never copies of one init
+            (identical members would make the DISDAIN bonus 0). All members run in one vmapped
+            call with stacked parameters; with a list the parameters are new tensors (the
+            listed modules are not updated in place), with a single member they are the
+            module's own parameters.
+
+    Keys (``set_keys``): ``logits`` (the discriminator's output), ``skill_weights`` (``[B, Z]``).
+    Out: ``loss_discriminator``; metadata ``discriminator_entropy`` (mean entropy of q̄) and
+    ``discriminator_accuracy`` (weighted share of rows whose argmax q̄ is the weighted skill).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys.
+
+        Attributes:
+            logits: the discriminator's output key, ``[B, Z]``. Defaults to ``"logits"``.
+            skill_weights: the per-skill weights η_z, ``[B, Z]``. Defaults to
+                ``"skill_weights"``.
+        """
+
+        logits: NestedKey = "logits"
+        skill_weights: NestedKey = "skill_weights"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_discriminator", "discriminator_entropy", "discriminator_accuracy"]
+
+    discriminator: TensorDictModule
+    discriminator_params: TensorDictParams
+    target_discriminator_params: TensorDictParams
+
+    def __init__(
+        self,
+        discriminator: TensorDictModule | list[TensorDictModule],
+        *,
+        num_skills: int,
+        ensemble_size: int = 1,
+    ) -> None:
+        super().__init__()
+        if num_skills < 1:
+            raise ValueError(f"SkillDiscriminatorLoss: num_skills must be >= 1, got {num_skills}")
+        if ensemble_size < 1:
+            raise ValueError(
+                f"SkillDiscriminatorLoss: ensemble_size must be >= 1, got {ensemble_size}"
+            )
+        self.num_skills = int(num_skills)
+        self.ensemble_size = int(ensemble_size)
+        if isinstance(discriminator, (list, tuple)):
+            if len(discriminator) != ensemble_size:
+                raise ValueError(
+                    f"SkillDiscriminatorLoss: got {len(discriminator)} modules for "
+                    f"ensemble_size={ensemble_size}"
+                )
+            members = list(discriminator)
+        else:
+            members = fresh_copies(discriminator, ensemble_size)
+        if ensemble_size == 1:
+            self.convert_to_functional(members[0], "discriminator")
+        else:
+            self.convert_to_functional(members, "discriminator", expand_dim=ensemble_size)
+        self._make_vmap()
+
+    def _make_vmap(self) -> None:
+        vmapped = _vmap_func(self.discriminator, (None, 0), randomness=self.vmap_randomness)
+        if self.ensemble_size == 1:
+
+            def call(td: TensorDictBase, params: TensorDictParams) -> TensorDictBase:
+                return vmapped(td, params.unsqueeze(0))
+
+            self._vmap_discriminator = call
+        else:
+            self._vmap_discriminator = vmapped
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return [*self.discriminator.in_keys, self.tensor_keys.skill_weights]
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:  # pragma: no cover - LossModule API symmetry
+        pass
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def member_log_probs(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``log q_i(z|s)`` for every member, ``[K, B, Z]`` (one vmapped call, with gradient)."""
+        td_in = tensordict.select(*self.discriminator.in_keys, strict=False)
+        missing = [k for k in self.discriminator.in_keys if k not in td_in.keys(True)]
+        if missing:
+            raise KeyError(
+                f"SkillDiscriminatorLoss: batch is missing the discriminator's in_keys {missing} "
+                f"({_FILE}); present: {list(tensordict.keys(True, True))}"
+            )
+        out = self._vmap_discriminator(td_in, self.discriminator_params)
+        logits = out.get(self.tensor_keys.logits)
+        expected = (self.ensemble_size, *tensordict.batch_size, self.num_skills)
+        if tuple(logits.shape) != expected:
+            raise ValueError(
+                f"SkillDiscriminatorLoss: the discriminator's {self.tensor_keys.logits!r} has "
+                f"shape {tuple(logits.shape[1:])}, expected {expected[1:]} (batch, num_skills) "
+                f"({_FILE})"
+            )
+        return torch.log_softmax(logits, dim=-1)
+
+    @staticmethod
+    def mean_log_prob(member_log_probs: torch.Tensor) -> torch.Tensor:
+        """log of the ensemble-mean probability: ``logsumexp_i log q_i − log K``."""
+        return torch.logsumexp(member_log_probs, dim=0) - math.log(member_log_probs.shape[0])
+
+    @staticmethod
+    def information_gain(member_log_probs: torch.Tensor) -> torch.Tensor:
+        """DISDAIN bonus ``H(mean_i q_i) − mean_i H(q_i)``, ``[B, 1]`` (≥ 0 up to rounding)."""
+        log_mean = SkillDiscriminatorLoss.mean_log_prob(member_log_probs)
+        entropy_of_mean = -(log_mean.exp() * log_mean).sum(-1, keepdim=True)
+        member_entropy = -(member_log_probs.exp() * member_log_probs).sum(-1, keepdim=True)
+        return (entropy_of_mean - member_entropy.mean(0)).clamp_min(0.0)
+
+    def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``log q̄(z|s)`` ``[B, Z]``: log of the ensemble-mean probability (no gradient)."""
+        with torch.no_grad():
+            return self.mean_log_prob(self.member_log_probs(tensordict))
+
+    def info_gain(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """DISDAIN information gain ``[B, 1]`` (no gradient); 0 for a single member."""
+        with torch.no_grad():
+            return self.information_gain(self.member_log_probs(tensordict))
+
+    def weighted_loss(self, member_log_probs: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """``− mean_i mean_B Σ_z w_z log q_i(z|s)`` from precomputed member log-probs."""
+        if weights.shape != member_log_probs.shape[1:]:
+            raise ValueError(
+                f"SkillDiscriminatorLoss: {self.tensor_keys.skill_weights!r} has shape "
+                f"{tuple(weights.shape)}, expected {tuple(member_log_probs.shape[1:])} "
+                f"(batch, num_skills) ({_FILE})"
+            )
+        weights = weights.detach()
+        return -(weights.unsqueeze(0) * member_log_probs).sum(-1).mean()
+
+    @staticmethod
+    def diagnostics(member_log_probs: torch.Tensor, weights: torch.Tensor) -> dict:
+        """Detached entropy of q̄ and η-weighted accuracy (argmax q̄ == weighted skill)."""
+        with torch.no_grad():
+            log_mean = SkillDiscriminatorLoss.mean_log_prob(member_log_probs.detach())
+            entropy = -(log_mean.exp() * log_mean).sum(-1).mean()
+            pred = log_mean.argmax(-1)
+            w = weights.detach()
+            hit = torch.nn.functional.one_hot(pred, w.shape[-1]).to(w.dtype)
+            accuracy = (w * hit).sum() / w.sum().clamp_min(1e-12)
+        return {"discriminator_entropy": entropy, "discriminator_accuracy": accuracy}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        weights = tensordict.get(self.tensor_keys.skill_weights, None)
+        if weights is None:
+            raise KeyError(
+                f"SkillDiscriminatorLoss: batch is missing key {self.tensor_keys.skill_weights!r} "
+                f"([B, {self.num_skills}] skill weights η_z) ({_FILE})"
+            )
+        lp = self.member_log_probs(tensordict)
+        loss = self.weighted_loss(lp, weights)
+        return TensorDict({"loss_discriminator": loss, **self.diagnostics(lp, weights)}, [])
