@@ -1,0 +1,105 @@
+"""Headless rendering helpers: MP4 (or GIF) videos of SOLO12 rollouts.
+
+MuJoCo renders offscreen through EGL here (Mesa software rendering works without a GPU);
+:func:`ensure_gl` sets ``MUJOCO_GL=egl`` unless the user chose a backend, and must run before
+MuJoCo's rendering module is first imported (``doi_torchrl.envs`` calls it on import).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ensure_gl", "render_rollout", "write_video"]
+
+
+def ensure_gl() -> None:
+    """Select a headless OpenGL backend (EGL) unless ``MUJOCO_GL`` is already set."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def write_video(
+    frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLike, fps: float = 50.0
+) -> pathlib.Path:
+    """Write RGB frames ``[T, H, W, 3]`` uint8 to ``path`` and return the path written.
+
+    ``.mp4`` uses imageio's ffmpeg plugin (H.264); if ffmpeg is unavailable the frames are
+    written as a GIF next to it (same stem, ``.gif``) instead. A ``.gif`` path writes a GIF.
+    The file is written to a temporary name first and renamed into place (atomic).
+    """
+    import imageio.v2 as imageio
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
+        raise ValueError(
+            f"write_video: frames must be a non-empty uint8 array [T, H, W, 3], got "
+            f"{frames.dtype} {tuple(frames.shape)} (for {os.fspath(path)!r})"
+        )
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def _atomic(target: pathlib.Path, **kwargs: Any) -> pathlib.Path:
+        fd, tmp = tempfile.mkstemp(suffix=target.suffix, dir=target.parent)
+        os.close(fd)
+        try:
+            imageio.mimwrite(tmp, list(frames), **kwargs)
+            os.replace(tmp, target)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+        return target
+
+    if path.suffix.lower() == ".gif":
+        return _atomic(path, duration=1.0 / fps, loop=0)
+    try:
+        return _atomic(path, fps=fps, codec="libx264", macro_block_size=8, format="FFMPEG")
+    except Exception:  # noqa: BLE001 - ffmpeg missing or failing: GIF fallback
+        return _atomic(path.with_suffix(".gif"), duration=1.0 / fps, loop=0)
+
+
+def render_rollout(
+    env: Any,
+    policy: Any,
+    path: str | os.PathLike | None = None,
+    *,
+    max_steps: int | None = None,
+    index: int = 0,
+    camera: str = "track",
+    width: int = 320,
+    height: int = 240,
+    fps: float | None = None,
+    every: int = 1,
+) -> np.ndarray:
+    """Roll ``policy`` out in ``env`` (a :class:`~doi_torchrl.envs.Solo12Env`), render env
+    ``index`` every ``every`` steps and return the frames ``[T, H, W, 3]`` uint8; with ``path``,
+    also write them as a video (:func:`write_video`, at the real-time frame rate by default).
+
+    The episode of env ``index`` runs from a reset until it ends or ``max_steps`` (default: the
+    episode length) steps have run.
+    """
+    import torch
+    from torchrl.envs.utils import step_mdp
+
+    cfg = env.config
+    max_steps = cfg.episode_length if max_steps is None else max_steps
+    frames = []
+    with torch.no_grad():
+        td = env.reset()
+        frames.append(env.render(index=index, camera=camera, width=width, height=height))
+        for t in range(max_steps):
+            td = policy(td)
+            td = env.step(td)
+            if (t + 1) % every == 0:
+                frames.append(env.render(index=index, camera=camera, width=width, height=height))
+            if bool(td["next", "done"][index]):
+                break
+            td = step_mdp(td)
+    frames = np.stack(frames)
+    if path is not None:
+        write_video(frames, path, fps=fps if fps is not None else 1.0 / (cfg.control_dt * every))
+    return frames
