@@ -257,6 +257,7 @@ def validate_tensordict(
                 found=_shape(nxt),
                 path=path,
             )
+    _check_finite(td, path, chunk_size)
     features = obs_keys[1:]
     if features:
         obs = td.get(OBSERVATION)
@@ -276,7 +277,7 @@ def validate_tensordict(
             if not torch.equal(cat.to(obs.dtype), head.get((*prefix, OBSERVATION))):
                 raise DatasetError(
                     "observation differs from the concatenation of observation_keys",
-                    key=(*prefix, OBSERVATION),
+                    key=(*prefix, OBSERVATION) if prefix else OBSERVATION,
                     expected=f"cat({features})",
                     found="different values",
                     path=path,
@@ -454,7 +455,6 @@ def validate_tensordict(
                     found=found,
                     path=path,
                 )
-    _check_finite(td, path, chunk_size)
 
 
 def validate_pair(
