@@ -497,6 +497,16 @@ def test_observation_normalizer_buffers_and_other_dataset_stats():
     torch.testing.assert_close(td["pos"], ref)
     transformed = inplace.to_transform()(offline.td[:4].clone())
     torch.testing.assert_close(transformed["pos"], ref)
+    # nested keys fall back to the stats of their last component
+    nested = ObservationNormalizer(expert.normalization, [("next", "pos")])
+    assert set(nested.state_dict()) == {"next__pos_loc", "next__pos_scale"}
+    out = nested(offline.td[:4].clone())
+    ref_next = (offline.td["next", "pos"][:4] - expert.normalization["pos"][0]) / (
+        expert.normalization["pos"][1]
+    )
+    torch.testing.assert_close(out["next", "pos"], ref_next)
+    with pytest.raises(KeyError, match="action"):
+        ObservationNormalizer(expert.normalization, ["action"])
 
 
 def test_chunks_cover_dataset():

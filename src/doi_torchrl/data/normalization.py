@@ -89,6 +89,8 @@ class ObservationNormalizer(TensorDictModuleBase):
     Args:
         stats: ``{key: (mean, std)}``, e.g. ``dataset.normalization`` or
             :func:`compute_normalization` of another dataset. ``std`` is floored at ``min_std``.
+            A nested in_key missing from ``stats`` uses the stats of its last component, so
+            ``("next", "pos")`` and ``("initial", "pos")`` are standardised like ``"pos"``.
         in_keys: the keys to standardise (default: all keys of ``stats``).
         out_keys: where to write them (default: ``in_keys``, i.e. in place). In place is what
             TorchRL's ``ObservationNorm`` does; it means calling the module twice on the same
@@ -111,14 +113,19 @@ class ObservationNormalizer(TensorDictModuleBase):
         out_keys = list(in_keys) if out_keys is None else list(out_keys)
         if len(in_keys) != len(out_keys):
             raise ValueError(f"{len(in_keys)} in_keys but {len(out_keys)} out_keys")
-        missing = [k for k in in_keys if k not in stats]
-        if missing:
-            raise KeyError(f"no normalisation statistics for keys {missing}")
+        lookup = {}
+        for key in in_keys:
+            if key in stats:
+                lookup[key] = stats[key]
+            elif isinstance(key, tuple) and key[-1] in stats:
+                lookup[key] = stats[key[-1]]  # ("next", "pos") uses the stats of "pos"
+            else:
+                raise KeyError(f"no normalisation statistics for key {key!r}")
         self.in_keys = in_keys
         self.out_keys = out_keys
         self._names = [_buffer_name(k) for k in in_keys]
         for key, name in zip(in_keys, self._names, strict=True):
-            mean, std = stats[key]
+            mean, std = lookup[key]
             mean = torch.as_tensor(mean, dtype=torch.float32)
             std = torch.as_tensor(std, dtype=torch.float32)
             if mean.shape != std.shape:

@@ -74,7 +74,10 @@ class TransitionSampler:
 
     Each batch also holds ``"index"`` (the sampled row numbers, TorchRL's replay-buffer
     convention), useful to look rows up in the dataset. ``sample()`` returns one batch;
-    iterating yields batches forever (use ``itertools.islice``).
+    iterating yields batches forever (use ``itertools.islice``). The sampler fixes the set of
+    keys when it is built: create it after adding entries such as ``expert_log_weight``.
+    Rows are read from the memory map on demand (the first touches of a cold file cost page
+    faults; once the pages are cached, sampling runs as fast as from an in-memory TensorDict).
     """
 
     def __init__(
