@@ -1,0 +1,235 @@
+"""The expert-vs-offline state discriminator c(s) (Algorithm 1, "pre-compute").
+
+A binary classifier trained with ``E_{D_E}[-log σ(l)] + E_{D_O}[-log(1 - σ(l))]`` has the Bayes
+optimum ``σ(l) = d_E / (d_E + d_O)``, i.e. the logit ``l(s) = log d_E(s) / d_O(s)``: the SMODICE
+reward R_E(s). The WGAN-GP gradient penalty ``(‖∇_x l(x̂)‖ − 1)²`` on random interpolates
+``x̂ = u·x_E + (1 − u)·x_O`` (coefficient 10 in SMODICE) regularises the classifier and flattens
+its logit, so the logit is the exact log ratio only without the penalty.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+
+__all__ = ["StateDiscriminatorLoss", "interpolated_gradient_penalty"]
+
+
+@torch.compiler.disable
+def interpolated_gradient_penalty(
+    discriminator: TensorDictModule,
+    expert: TensorDictBase,
+    offline: TensorDictBase,
+    mix: torch.Tensor,
+    logit_key: NestedKey = "logit",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """WGAN-GP penalty ``mean_b (‖∇_x l(x̂_b)‖₂ − 1)²`` and the per-row norms ``[B]``.
+
+    ``x̂ = mix·expert + (1 − mix)·offline`` for every in_key of ``discriminator`` (``mix`` is
+    ``[B, 1]``, broadcast over each key's trailing dimensions); the gradient norm is taken over all
+    in_keys concatenated. The graph is kept (``create_graph=True``) so the penalty trains the
+    discriminator. Outside ``torch.compile`` (double backward is unsupported by aot_autograd).
+    """
+    keys = list(discriminator.in_keys)
+    b = mix.shape[0]
+    inputs = {}
+    for key in keys:
+        xe, xo = expert.get(key), offline.get(key)
+        m = mix.reshape(b, *([1] * (xe.ndim - 1))).to(xe.dtype)
+        inputs[key] = (m * xe + (1.0 - m) * xo).detach().requires_grad_(True)
+    td = TensorDict(inputs, batch_size=[b], device=mix.device)
+    logit = discriminator(td).get(logit_key)
+    grads = torch.autograd.grad(
+        logit.sum(), [inputs[k] for k in keys], create_graph=True, retain_graph=True
+    )
+    flat = torch.cat([g.reshape(b, -1) for g in grads], dim=-1)
+    norm = flat.norm(dim=-1)
+    return (norm - 1.0).pow(2).mean(), norm
+
+
+class StateDiscriminatorLoss(LossModule):
+    """BCE expert(1)-vs-offline(0) classifier loss with the WGAN-GP gradient penalty.
+
+    Args:
+        discriminator: a ``TensorDictModule`` writing ``"logit"`` ``[B, 1]`` from its in_keys
+            (typically projected features Π(s), DESIGN §1.3).
+
+    Keyword Args:
+        gradient_penalty: coefficient of ``(‖∇ logit‖ − 1)²`` (10 as in SMODICE; 0 disables it).
+        generator: optional ``torch.Generator`` for the interpolation weights u ~ U(0, 1) (one
+            per row), for reproducible penalties.
+
+    Batch: sub-tensordicts ``"expert"`` and ``"offline"`` (same B), each holding the
+    discriminator's in_keys. Output: ``loss_discriminator`` (BCE on both halves, each a mean,
+    plus ``gradient_penalty ·`` penalty) and detached metadata ``gradient_penalty`` (the
+    unscaled penalty, 0 when disabled), ``accuracy`` (over the 2B rows, threshold logit 0),
+    ``logit_expert`` / ``logit_offline`` (mean logits).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys.
+
+        Attributes:
+            expert: sub-tensordict of expert states, default ``"expert"``.
+            offline: sub-tensordict of offline states, default ``"offline"``.
+            logit: where the discriminator writes its logit, default ``"logit"``.
+        """
+
+        expert: NestedKey = "expert"
+        offline: NestedKey = "offline"
+        logit: NestedKey = "logit"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    discriminator: TensorDictModule
+    discriminator_params: TensorDictParams
+    target_discriminator_params: TensorDictParams
+
+    def __init__(
+        self,
+        discriminator: TensorDictModule,
+        *,
+        gradient_penalty: float = 10.0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if gradient_penalty < 0:
+            raise ValueError(f"gradient_penalty must be >= 0, got {gradient_penalty}")
+        self._in_keys = None
+        super().__init__()
+        self.convert_to_functional(discriminator, "discriminator", create_target_params=False)
+        self.gradient_penalty = float(gradient_penalty)
+        self.generator = generator
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._in_keys = None
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            keys = []
+            for sub in (self.tensor_keys.expert, self.tensor_keys.offline):
+                sub = (sub,) if isinstance(sub, str) else tuple(sub)
+                for k in self.discriminator.in_keys:
+                    keys.append((*sub, *((k,) if isinstance(k, str) else k)))
+            self._in_keys = keys
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    def out_keys(self):
+        return [
+            "loss_discriminator",
+            "gradient_penalty",
+            "accuracy",
+            "logit_expert",
+            "logit_offline",
+        ]
+
+    @out_keys.setter
+    def out_keys(self, values):
+        pass
+
+    def _split(self, td: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        who = type(self).__name__
+        subs = []
+        for name in (self.tensor_keys.expert, self.tensor_keys.offline):
+            if name not in td.keys(include_nested=True):
+                raise KeyError(f"{who}: sub-tensordict {name!r} missing from the batch")
+            sub = td.get(name)
+            missing = [k for k in self.discriminator.in_keys if k not in sub.keys(True)]
+            if missing:
+                raise KeyError(f"{who}: discriminator key(s) {missing} missing under {name!r}")
+            if sub.batch_dims != 1:
+                raise ValueError(f"{who}: {name!r} must have a flat batch [B], got {sub.shape}")
+            subs.append(sub.select(*self.discriminator.in_keys))
+        expert, offline = subs
+        if expert.shape != offline.shape:
+            raise ValueError(
+                f"{who}: 'expert' and 'offline' batches differ: {list(expert.shape)} vs "
+                f"{list(offline.shape)}"
+            )
+        for k in self.discriminator.in_keys:
+            if expert.get(k).shape != offline.get(k).shape:
+                raise ValueError(
+                    f"{who}: key {k!r} is {list(expert.get(k).shape)} in expert data and "
+                    f"{list(offline.get(k).shape)} in offline data"
+                )
+        return expert, offline
+
+    def penalty(
+        self, tensordict: TensorDictBase, mix: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The gradient penalty (unscaled) and per-row gradient norms on ``tensordict``.
+
+        ``mix`` ``[B, 1]`` fixes the interpolation weights; by default u ~ U(0, 1) per row drawn
+        with :attr:`generator`.
+        """
+        expert, offline = self._split(tensordict)
+        b = expert.shape[0]
+        if mix is None:
+            device = expert.get(self.discriminator.in_keys[0]).device
+            gen_device = self.generator.device if self.generator is not None else device
+            mix = torch.rand(b, 1, generator=self.generator, device=gen_device).to(device)
+        elif mix.shape != (b, 1):
+            raise ValueError(f"mix must be [B, 1] = [{b}, 1], got {list(mix.shape)}")
+        with self.discriminator_params.to_module(self.discriminator):
+            return interpolated_gradient_penalty(
+                self.discriminator, expert, offline, mix, self.tensor_keys.logit
+            )
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        expert, offline = self._split(tensordict)
+        b = expert.shape[0]
+        with self.discriminator_params.to_module(self.discriminator):
+            logits = self.discriminator(torch.cat([expert, offline], 0)).get(self.tensor_keys.logit)
+        if logits.shape != (2 * b, 1):
+            raise ValueError(
+                f"{type(self).__name__}: the discriminator must write "
+                f"{self.tensor_keys.logit!r} [B, 1], got {list(logits.shape[1:])} per row"
+            )
+        le, lo = logits[:b], logits[b:]
+        # softplus(-l) = -log σ(l) and softplus(l) = -log(1 - σ(l)), both stable.
+        loss = F.softplus(-le).mean() + F.softplus(lo).mean()
+        if self.gradient_penalty > 0:
+            gp, _ = self.penalty(tensordict)
+            loss = loss + self.gradient_penalty * gp
+            gp = gp.detach()
+        else:
+            gp = torch.zeros((), device=logits.device)
+        with torch.no_grad():
+            accuracy = torch.cat([(le > 0), (lo <= 0)]).float().mean()
+        out = TensorDict(
+            {
+                "loss_discriminator": loss,
+                "gradient_penalty": gp,
+                "accuracy": accuracy,
+                "logit_expert": le.detach().mean(),
+                "logit_offline": lo.detach().mean(),
+            },
+            batch_size=[],
+        )
+        self._clear_weakrefs(tensordict, out, "discriminator_params")
+        return out
+
+    def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The logit ``[B, 1]`` ≈ ``log d_E(s) / d_O(s)`` (exact only without the penalty),
+        read from the discriminator's in_keys at the root; a constant (no gradient)."""
+        who = type(self).__name__
+        missing = [k for k in self.discriminator.in_keys if k not in tensordict.keys(True)]
+        if missing:
+            raise KeyError(f"{who}: discriminator key(s) {missing} missing from the tensordict")
+        with torch.no_grad(), self.discriminator_params.to_module(self.discriminator):
+            out = self.discriminator(tensordict.select(*self.discriminator.in_keys))
+        return out.get(self.tensor_keys.logit)

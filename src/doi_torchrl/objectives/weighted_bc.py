@@ -1,0 +1,147 @@
+"""Weighted behaviour cloning: policy extraction from importance weights (Lemma 3.2).
+
+Given ratios η(s, a) = d_π(s, a) / d_O(s, a) on the offline data, the policy of the occupancy
+``η · d_O`` maximises ``E_{D_O}[η(s, a) log π(a|s)]``; the loss is its negation
+``−mean(w · log π(a|s))`` with w read from the batch (e.g. SMODICE's or DOI's η_z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+
+__all__ = ["WeightedBCLoss", "clamp_to_support"]
+
+#: Relative margin kept from the bounds of a bounded distribution: with [-1, 1] actions are
+#: clamped to ``|a| ≤ 1 - 1e-6`` (DESIGN §3), where a Tanh-Gaussian's log-density is finite.
+BOUND_MARGIN = 1e-6
+
+
+def clamp_to_support(dist: torch.distributions.Distribution, action: torch.Tensor) -> torch.Tensor:
+    """Clamp ``action`` inside ``[low, high]`` shrunk by ``BOUND_MARGIN·(high − low)/2``.
+
+    Applies to distributions exposing finite ``low``/``high`` (TorchRL's ``TanhNormal``,
+    ``TruncatedNormal``); others are returned unchanged. Offline data with actions exactly at the
+    bounds (clipped random actions) would otherwise give ``log π = −inf`` under a Tanh-Gaussian.
+    """
+    low, high = getattr(dist, "low", None), getattr(dist, "high", None)
+    if not (isinstance(low, torch.Tensor) and isinstance(high, torch.Tensor)):
+        return action
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        return action
+    low, high = low.to(action), high.to(action)
+    margin = BOUND_MARGIN * (high - low) / 2
+    return torch.maximum(torch.minimum(action, high - margin), low + margin)
+
+
+class WeightedBCLoss(LossModule):
+    """``loss_actor = −mean(w · log π(a|s))`` over the batch.
+
+    Args:
+        actor_network: a ``ProbabilisticActor`` (or any ``ProbabilisticTensorDictSequential``);
+            ``get_dist(td)`` gives π(·|s). Actions are clamped inside a bounded support
+            (:func:`clamp_to_support`, ``|a| ≤ 1 − 1e-6`` on [-1, 1]). A per-dimension
+            log-probability (``[B, A]``) is summed over the last dimension.
+
+    Batch: the actor's in_keys, ``action`` ``[B, A]`` and ``weight`` ``[B, 1]`` (remap with
+    ``set_keys(weight=...)``). The weights are constants here (detached): the loss trains only
+    the actor. Output: ``loss_actor`` and detached metadata ``log_prob`` (unweighted mean
+    log-likelihood) and ``weighted_log_prob`` (``mean(w log π) / mean(w)``, 0 if all w = 0).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys.
+
+        Attributes:
+            action: the offline action, default ``"action"``.
+            weight: the per-transition weight, default ``"weight"``.
+        """
+
+        action: NestedKey = "action"
+        weight: NestedKey = "weight"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    actor_network: ProbabilisticTensorDictSequential
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    def __init__(self, actor_network: ProbabilisticTensorDictSequential) -> None:
+        if not hasattr(actor_network, "get_dist"):
+            raise TypeError("WeightedBCLoss needs a probabilistic actor with get_dist(td)")
+        self._in_keys = None
+        super().__init__()
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=False)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._in_keys = None
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            keys = set(self.actor_network.in_keys)
+            keys.update([self.tensor_keys.action, self.tensor_keys.weight])
+            self._in_keys = sorted(keys, key=str)
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    def out_keys(self):
+        return ["loss_actor", "log_prob", "weighted_log_prob"]
+
+    @out_keys.setter
+    def out_keys(self, values):
+        pass
+
+    def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``log π(a|s)`` ``[B, 1]`` of the batch's (clamped) actions, with gradient."""
+        who = type(self).__name__
+        for key in (self.tensor_keys.action, *self.actor_network.in_keys):
+            if key not in tensordict.keys(include_nested=True):
+                raise KeyError(f"{who}: key {key!r} missing from the input tensordict")
+        action = tensordict.get(self.tensor_keys.action)
+        td = tensordict.select(*self.actor_network.in_keys)
+        with self.actor_network_params.to_module(self.actor_network):
+            dist = self.actor_network.get_dist(td)
+        lp = dist.log_prob(clamp_to_support(dist, action))
+        if lp.shape == action.shape:  # per-dimension (non-Independent) distribution
+            lp = lp.sum(-1)
+        if lp.shape != action.shape[:-1]:
+            raise ValueError(
+                f"{who}: log_prob has shape {list(lp.shape)} for actions {list(action.shape)}"
+            )
+        return lp.unsqueeze(-1)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        who = type(self).__name__
+        if self.tensor_keys.weight not in tensordict.keys(include_nested=True):
+            raise KeyError(f"{who}: key {self.tensor_keys.weight!r} missing from the batch")
+        weight = tensordict.get(self.tensor_keys.weight).detach()
+        lp = self.log_prob(tensordict)
+        if weight.shape != lp.shape:
+            raise ValueError(
+                f"{who}: {self.tensor_keys.weight!r} must be [B, 1] = {list(lp.shape)}, "
+                f"got {list(weight.shape)}"
+            )
+        weight = weight.to(lp.dtype)
+        loss = -(weight * lp).mean()
+        with torch.no_grad():
+            w_mean = weight.mean()
+            wlp = torch.where(w_mean > 0, (weight * lp).mean() / w_mean.clamp_min(1e-30), 0.0)
+        out = TensorDict(
+            {"loss_actor": loss, "log_prob": lp.detach().mean(), "weighted_log_prob": wlp},
+            batch_size=[],
+        )
+        self._clear_weakrefs(tensordict, out, "actor_network_params")
+        return out
