@@ -64,24 +64,57 @@ def rotation_matrices(quat: np.ndarray) -> np.ndarray:
     return r
 
 
-def features(qpos: np.ndarray, qvel: np.ndarray, out: dict | None = None) -> dict[str, np.ndarray]:
-    """Physical features of N states: the named observations (but ``last_action``, ``phase``)
-    and ``base_pos`` [N, 3] (world frame), each [N, d] float64."""
-    rot = rotation_matrices(qpos[:, 3:7])
-    out = {} if out is None else out
-    out["base_height"] = qpos[:, 2:3]
-    out["gravity"] = -rot[:, 2, :]  # R^T (0, 0, -1): minus the world z row
-    out["base_linvel"] = np.einsum("nji,nj->ni", rot, qvel[:, 0:3])
-    out["base_angvel"] = qvel[:, 3:6]
-    out["joint_pos"] = qpos[:, 7:19]
-    out["joint_vel"] = qvel[:, 6:18]
-    heading = rot[:, 0:2, 0]
-    norm = np.linalg.norm(heading, axis=1, keepdims=True)
-    out["heading"] = np.divide(
-        heading, norm, out=np.tile([[1.0, 0.0]], (len(qpos), 1)), where=norm > 1e-9
-    )
-    out["base_pos"] = qpos[:, 0:3]
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
     return out
+
+
+def write_features(
+    qpos: np.ndarray, qvel: np.ndarray, out: np.ndarray, slices: dict[str, slice]
+) -> None:
+    """Write the physical features of N states into the columns ``slices[key]`` of
+    ``out [N, D]``: the named observations but ``last_action`` / ``phase``, and ``base_pos``
+    (world frame). Only the keys present in ``slices`` are written."""
+    w = qpos[:, 3]
+    x, y, z = qpos[:, 4], qpos[:, 5], qpos[:, 6]
+    out[:, slices["base_height"]] = qpos[:, 2:3]
+    g = out[:, slices["gravity"]]  # -R^T e_z = minus the world-z row of R
+    g[:, 0] = 2.0 * (w * y - x * z)
+    g[:, 1] = -2.0 * (y * z + w * x)
+    g[:, 2] = 2.0 * (x * x + y * y) - 1.0
+    # world -> base: v' = v - w t + u x t with t = 2 u x v (rotation by the inverse quaternion)
+    u = qpos[:, 4:7]
+    v = qvel[:, 0:3]
+    t = 2.0 * _cross(u, v)
+    out[:, slices["base_linvel"]] = v - w[:, None] * t + _cross(u, t)
+    out[:, slices["base_angvel"]] = qvel[:, 3:6]
+    out[:, slices["joint_pos"]] = qpos[:, 7:19]
+    out[:, slices["joint_vel"]] = qvel[:, 6:18]
+    hx = 1.0 - 2.0 * (y * y + z * z)  # R[0, 0], R[1, 0]: the body x axis in the world
+    hy = 2.0 * (x * y + w * z)
+    norm = np.sqrt(hx * hx + hy * hy)
+    ok = norm > 1e-9
+    h = out[:, slices["heading"]]
+    h[:, 0] = np.where(ok, hx / np.where(ok, norm, 1.0), 1.0)
+    h[:, 1] = np.where(ok, hy / np.where(ok, norm, 1.0), 0.0)
+    if "base_pos" in slices:
+        out[:, slices["base_pos"]] = qpos[:, 0:3]
+
+
+def features(qpos: np.ndarray, qvel: np.ndarray) -> dict[str, np.ndarray]:
+    """Physical features of N states as a dict of ``[N, d]`` float64 arrays (see
+    :func:`write_features`)."""
+    keys = NOISY_KEYS + ("heading", "base_pos")
+    slices, start = {}, 0
+    for key in keys:
+        slices[key] = slice(start, start + FEATURE_SIZES[key])
+        start += FEATURE_SIZES[key]
+    out = np.empty((qpos.shape[0], start))
+    write_features(qpos, qvel, out, slices)
+    return {key: out[:, sl] for key, sl in slices.items()}
 
 
 def phase_clock(step_count: np.ndarray, config: Solo12Config) -> np.ndarray:

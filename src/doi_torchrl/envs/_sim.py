@@ -154,35 +154,38 @@ class BatchedSolo12:
         """Features of the current states.
 
         Returns:
-            ``(values, slices, fell)``: ``values [N, obs_dim + 3]`` float32 holding the
-            observation keys in order (their concatenation is ``values[:, :obs_dim]``) then
+            ``(values, slices, fell)``: ``values [N, obs_dim + 3]`` float32 (a new array) holding
+            the observation keys in order (their concatenation is ``values[:, :obs_dim]``) then
             ``base_pos``; ``slices`` maps each key (and ``"observation"``) to its columns;
             ``fell [N]`` bool, the fall test on the noise-free state (non-finite states count
-            as falls).
+            as falls). The noise-free tracking reward is kept for :meth:`reward`.
         """
         cfg = self.config
-        feats = F.features(self.qpos, self.qvel)
-        feats["last_action"] = self.last_action
+        slices = self.slices
+        out = np.empty((self.num_envs, self.obs_dim + 3), dtype=np.float32)
+        F.write_features(self.qpos, self.qvel, out, slices)
+        out[:, slices["last_action"]] = self.last_action
         if cfg.phase_clock:
-            feats["phase"] = F.phase_clock(self.step_count, cfg)
-        fell = F.fallen(feats["base_height"], feats["gravity"], cfg) | self._diverged
-        keys = self.observation_keys + ("base_pos",)
-        values = np.concatenate([feats[k] for k in keys], axis=1)
-        finite = np.isfinite(values).all(axis=1)
+            out[:, slices["phase"]] = F.phase_clock(self.step_count, cfg)
+        fell = F.fallen(out[:, slices["base_height"]], out[:, slices["gravity"]], cfg)
+        fell |= self._diverged
+        finite = np.isfinite(out).all(axis=1)
         if not finite.all():  # pragma: no cover - diverged physics
-            values[~finite] = 0.0
-            fell = fell | ~finite
-        self._last_feats = feats
-        out = values.astype(np.float32)
+            out[~finite] = 0.0
+            fell |= ~finite
+        self._reward = F.tracking_reward(
+            out[:, slices["base_linvel"]], out[:, slices["base_angvel"]], cfg
+        )
         if cfg.obs_noise_std > 0:
-            n_noisy = sum(F.FEATURE_SIZES[k] for k in F.NOISY_KEYS)
+            n_noisy = self._n_noisy
             out[:, :n_noisy] += self.rng.normal(
                 0.0, cfg.obs_noise_std, size=(self.num_envs, n_noisy)
             ).astype(np.float32)
-        return out, self.slices, fell
+        return out, slices, fell
 
     @property
     def slices(self) -> dict[str, slice]:
+        """Columns of each key in :meth:`observe`'s array."""
         if not hasattr(self, "_slices"):
             slices, start = {}, 0
             for key in self.observation_keys + ("base_pos",):
@@ -190,12 +193,12 @@ class BatchedSolo12:
                 start += F.FEATURE_SIZES[key]
             slices["observation"] = slice(0, self.obs_dim)
             self._slices = slices
+            self._n_noisy = sum(F.FEATURE_SIZES[k] for k in F.NOISY_KEYS)
         return self._slices
 
     def reward(self) -> np.ndarray:
         """Tracking reward [N] of the state of the last :meth:`observe` (noise-free)."""
-        f = self._last_feats
-        return F.tracking_reward(f["base_linvel"], f["base_angvel"], self.config)
+        return self._reward
 
     # ------------------------------------------------------------------ rendering
     def render(

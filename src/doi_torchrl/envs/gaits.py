@@ -37,11 +37,12 @@ _LEG_SIDE = (1.0, -1.0, 1.0, -1.0)
 _KNEE_SIGN = (-1.0, -1.0, 1.0, 1.0)
 
 #: A family of good trots with different base heights (the diversity of the datasets):
-#: ``TrotGait(**params)`` for each entry. Measured in the README table / report.
+#: ``TrotGait(**params)`` for each entry, all at 3.5 Hz (``python -m doi_torchrl.envs.gaits``
+#: prints their speeds).
 GAIT_FAMILY: tuple[dict[str, float], ...] = (
-    {"base_height": 0.16},
-    {"base_height": 0.20},
-    {"base_height": 0.24},
+    {"base_height": 0.16, "swing_height": 0.06},
+    {"base_height": 0.20, "stride": 0.19, "swing_height": 0.06},
+    {"base_height": 0.24},  # the reference expert, TrotGait()
     {"base_height": 0.27},
     {"base_height": 0.30},
 )
@@ -79,7 +80,7 @@ class TrotGait(TensorDictModuleBase):
         duty: _Param = 0.5,
         *,
         yaw_gain: _Param = 2.0,
-        yaw_rate_gain: _Param = 0.2,
+        yaw_rate_gain: _Param = 0.0,
         max_correction: float = 0.3,
         action_noise: _Param = 0.0,
         seed: int | None = None,
@@ -194,3 +195,65 @@ class TrotGait(TensorDictModuleBase):
             action = action + noise * self.action_noise[..., None]
         tensordict.set("action", action.clamp(-1.0, 1.0))
         return tensordict
+
+
+def gait_table(
+    gaits: Sequence[dict[str, float]] = GAIT_FAMILY,
+    num_envs: int = 20,
+    steps: int | None = None,
+    seed: int = 0,
+    **env_options,
+) -> list[dict[str, float]]:
+    """Roll each gait out in ``num_envs`` envs (one batched env per gait, seeds differ by env)
+    and return per gait: its parameters, mean body-frame v_x, mean base height, mean world-frame
+    x progress per second and the number of envs that fell."""
+    from .solo12_env import Solo12Env
+
+    rows = []
+    for params in gaits:
+        env = Solo12Env(num_envs=num_envs, device="cpu", seed=seed, **env_options)
+        gait = TrotGait.for_env(env, **params)
+        n = env.config.episode_length if steps is None else steps
+        with torch.no_grad():
+            ro = env.rollout(n, gait, break_when_any_done=False)
+        nxt = ro["next"]
+        fell = nxt["terminated"].any(dim=1).squeeze(-1)
+        x = nxt["base_pos"][..., 0]
+        rows.append(
+            {
+                "base_height": float(gait.base_height),
+                "frequency": float(gait.frequency),
+                "stride": float(gait.stride),
+                "swing_height": float(gait.swing_height),
+                "mean_vx": float(nxt["base_linvel"][..., 0].mean()),
+                "mean_height": float(nxt["base_height"].mean()),
+                "world_vx": float((x[:, -1] - x[:, 0]).mean() / ((n - 1) * env.config.control_dt)),
+                "mean_reward": float(nxt["reward"].mean()),
+                "falls": int(fell.sum()),
+                "num_envs": num_envs,
+            }
+        )
+        env.close()
+    return rows
+
+
+if __name__ == "__main__":  # python -m doi_torchrl.envs.gaits: the gait table
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Measure the TrotGait family on Solo12Env.")
+    parser.add_argument("--num-envs", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    family = [dict(g) for g in GAIT_FAMILY]
+    family += [
+        {"base_height": 0.24, "frequency": 3.0, "stride": 0.19},
+        {"base_height": 0.24, "frequency": 2.5, "stride": 0.22},
+    ]
+    print("base_height frequency stride swing | mean_vx world_vx mean_height reward | falls/envs")
+    for r in gait_table(family, num_envs=args.num_envs, seed=args.seed):
+        print(
+            f"{r['base_height']:.2f} {r['frequency']:.1f} {r['stride']:.2f} "
+            f"{r['swing_height']:.2f} | "
+            f"{r['mean_vx']:.3f} {r['world_vx']:.3f} {r['mean_height']:.3f} "
+            f"{r['mean_reward']:.3f} | {r['falls']}/{r['num_envs']}"
+        )

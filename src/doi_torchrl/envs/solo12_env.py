@@ -78,6 +78,8 @@ class Solo12Env(EnvBase):
         self.sim = BatchedSolo12(self.num_envs, config, seed=seed, num_threads=num_threads)
         self.observation_keys = self.sim.observation_keys
         self._cpu = torch.device(self.device).type == "cpu"
+        self._split_keys = self.observation_keys + ("base_pos",)
+        self._split_sizes = [F.FEATURE_SIZES[k] for k in self._split_keys]
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
@@ -108,14 +110,17 @@ class Solo12Env(EnvBase):
 
     # ------------------------------------------------------------------ core
     def _observation_dict(self) -> tuple[dict[str, torch.Tensor], np.ndarray]:
-        values, slices, fell = self.sim.observe()
+        values, _, fell = self.sim.observe()
         flat = torch.from_numpy(values)
-        out = {key: flat[:, sl] for key, sl in slices.items()}
+        # one split call for all the named views (keys are contiguous, in order)
+        out = dict(zip(self._split_keys, flat.split(self._split_sizes, dim=1), strict=True))
+        out["observation"] = flat[:, : self.sim.obs_dim]
         out["step_count"] = torch.from_numpy(self.sim.step_count.reshape(-1, 1).copy())
         return out, fell
 
     def _to_td(self, data: dict[str, torch.Tensor]) -> TensorDict:
-        td = TensorDict(data, batch_size=self.batch_size)
+        # the entries are fresh CPU tensors of the right shapes: skip TensorDict's checks
+        td = TensorDict._new_unsafe(data, batch_size=self.batch_size)
         return td if self._cpu else td.to(self.device, non_blocking=True)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
