@@ -154,9 +154,13 @@ class SkillDiscriminatorLoss(LossModule):
     def _make_vmap(self) -> None:
         vmapped = _vmap_func(self.discriminator, (None, 0), randomness=self.vmap_randomness)
         if self.ensemble_size == 1:
+            module = self.discriminator
 
             def call(td: TensorDictBase, params: TensorDictParams) -> TensorDictBase:
-                return vmapped(td, params.unsqueeze(0))
+                # a single member needs no vmap: call it directly and add the member dim
+                with params.to_module(module, preserve_module_state=False):
+                    out = module(td)
+                return out.unsqueeze(0)
 
             self._vmap_discriminator = call
         else:
