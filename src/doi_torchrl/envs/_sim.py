@@ -100,7 +100,7 @@ class BatchedSolo12:
             self._mass = self.batch.expand("body_mass")
             self._nominal_mass = float(self.model.body_mass[self._base_body])
         self._diverged = np.zeros(num_envs, dtype=bool)
-        self._renderer: mujoco.Renderer | None = None
+        self._renderer = None
         self._render_data: mujoco.MjData | None = None
 
     def seed(self, seed: int | None) -> None:
@@ -205,23 +205,21 @@ class BatchedSolo12:
         self, index: int = 0, camera: str | int = "track", width: int = 320, height: int = 240
     ) -> np.ndarray:
         """RGB frame ``[height, width, 3]`` uint8 of simulation ``index`` seen by ``camera``."""
-        from .render import ensure_gl
+        from .render import OffscreenRenderer
 
-        ensure_gl()
         if not 0 <= index < self.num_envs:
             raise IndexError(f"render index {index} out of range for {self.num_envs} envs")
         r = self._renderer
         if r is None or (r.height, r.width) != (height, width):
             if r is not None:
                 r.close()
-            self._renderer = r = mujoco.Renderer(self.model, height=height, width=width)
+            self._renderer = r = OffscreenRenderer(self.model, width=width, height=height)
             self._render_data = mujoco.MjData(self.model)
         data = self._render_data
         data.qpos[:] = self.qpos[index]
         data.qvel[:] = self.qvel[index]
         mujoco.mj_forward(self.model, data)
-        r.update_scene(data, camera=camera)
-        return r.render().copy()
+        return r.render(self.model, data, camera)
 
     def close(self) -> None:
         if self._renderer is not None:

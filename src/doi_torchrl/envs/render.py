@@ -15,12 +15,77 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ensure_gl", "render_rollout", "write_video"]
+__all__ = ["OffscreenRenderer", "ensure_gl", "render_rollout", "write_video"]
 
 
 def ensure_gl() -> None:
     """Select a headless OpenGL backend (EGL) unless ``MUJOCO_GL`` is already set."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _gl_context_class():
+    """The OpenGL context class: MuJoCo's choice, or EGL when that choice (GLFW) cannot work
+    headless (MuJoCo picks its backend at import, possibly before :func:`ensure_gl` ran)."""
+    import platform
+
+    backend = os.environ.get("MUJOCO_GL", "").lower().strip()
+    headless = platform.system() == "Linux" and not os.environ.get("DISPLAY")
+    if headless and backend in ("", "egl", "glfw", "enable", "enabled", "on", "true", "1"):
+        from mujoco.egl import GLContext
+
+        return GLContext
+    from mujoco.rendering.classic import gl_context
+
+    return gl_context.GLContext
+
+
+class OffscreenRenderer:
+    """Minimal offscreen MuJoCo renderer (RGB frames from a named camera), headless-safe."""
+
+    def __init__(self, model: Any, width: int, height: int) -> None:
+        import mujoco
+
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ValueError(
+                f"render size {width}x{height} exceeds the offscreen buffer "
+                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
+            )
+        self.width, self.height = width, height
+        self._ctx = _gl_context_class()(width, height)
+        self._ctx.make_current()
+        self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr)
+        self._scene = mujoco.MjvScene(model, maxgeom=1000)
+        self._opt = mujoco.MjvOption()
+        self._pert = mujoco.MjvPerturb()
+        self._cam = mujoco.MjvCamera()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+
+    def render(self, model: Any, data: Any, camera: str | int = "track") -> np.ndarray:
+        """RGB frame ``[height, width, 3]`` uint8 of ``data`` (forwarded) seen by ``camera``."""
+        import mujoco
+
+        cam_id = model.camera(camera).id if isinstance(camera, str) else int(camera)
+        if not 0 <= cam_id < model.ncam:
+            raise ValueError(f"camera {camera!r} not in the model ({model.ncam} cameras)")
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = cam_id
+        self._ctx.make_current()
+        mujoco.mjv_updateScene(
+            model, data, self._opt, self._pert, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+        )
+        mujoco.mjr_render(self._rect, self._scene, self._mjr)
+        pixels = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(pixels, None, self._rect, self._mjr)
+        return np.flipud(pixels).copy()
+
+    def close(self) -> None:
+        if self._mjr is not None:
+            self._mjr.free()
+            self._mjr = None
+        if self._ctx is not None:
+            self._ctx.free()
+            self._ctx = None
 
 
 def write_video(
