@@ -89,7 +89,9 @@ def _plain(x: Any) -> Any:
     if isinstance(x, torch.Tensor):
         return x.tolist()
     if isinstance(x, np.generic):
-        return x.item()
+        return _plain(x.item())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
     return x
 
 

@@ -8,7 +8,8 @@ step, every source gets exactly its budget, and the flattened data is grouped by
 whole episodes contiguous.
 
 Episodes: a fall ends one as ``terminated`` and the env partially resets that slot (the next
-episode starts at once); the env's 250-step time limit ends one as ``truncated``. Where a
+episode starts at once); the env's 250-step time limit ends one as ``truncated`` (a fall on
+that very step is recorded as the time limit too: the format forbids ``terminated`` there). Where a
 slot's block of one source ends (a block boundary, or the end of the slot's T steps), the
 running episode is cut: its last transition is marked ``truncated`` (a time-limit-like end, not
 an MDP termination) and the slot is reset. Grid cells past ``total`` (padding of the last slot)
@@ -258,8 +259,12 @@ def collect_transitions(
         else:
             cut = torch.ones(num_envs, dtype=torch.bool, device=device)
         cut = cut.unsqueeze(-1)
-        terminated = nxt.get("terminated")
-        truncated = nxt.get("truncated") | (cut & ~terminated)
+        # A fall on the time-limit step itself is recorded as the time limit (truncated), as
+        # the dataset format requires (DESIGN §3: no ``terminated`` at the time limit).
+        at_limit = nxt.get("step_count") >= episode_length
+        terminated = nxt.get("terminated") & ~at_limit
+        truncated = nxt.get("truncated") | at_limit | (cut & ~terminated)
+        nxt.set("terminated", terminated)
         nxt.set("truncated", truncated)
         nxt.set("done", terminated | truncated)
 

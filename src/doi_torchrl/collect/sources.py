@@ -185,7 +185,10 @@ def allocate_budgets(sources: Sequence[SourceSpec], total: int, episode_length: 
     if left < 0 or (left > 0 and not shared):
         # No remainder source: absorb rounding into the largest fixed source.
         if shared or left < -total:
-            raise ValueError(f"source budgets {budgets} do not fit {total} transitions")
+            raise ValueError(
+                f"{total} transitions are too few for this composition: the sources with a "
+                f"fixed fraction already need {fixed} (budgets {budgets}); collect more"
+            )
         i = max(range(len(budgets)), key=lambda j: budgets[j] or 0)
         budgets[i] = int(budgets[i] or 0) + left
         left = 0
