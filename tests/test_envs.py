@@ -219,3 +219,25 @@ def test_reference_gait_and_family_over_20_seeds() -> None:
         assert row["mean_vx"] >= 0.8, row
     ref = next(r for r in rows if abs(r["base_height"] - 0.24) < 1e-6)
     assert abs(ref["mean_vx"] - 1.0) <= 0.1, ref
+
+
+def test_domain_randomisation_options() -> None:
+    from doi_torchrl.envs import SUPP_C_RANDOMIZATION
+
+    env = Solo12Env(num_envs=3, device="cpu", seed=0, **SUPP_C_RANDOMIZATION)
+    check_env_specs(env)
+    sim = env.sim
+    base = sim.model.body("base_link").id
+    masses = sim.batch.expanded("body_mass")[:, base]
+    assert np.all(np.abs(masses - sim.model.body_mass[base]) <= 0.5) and np.ptp(masses) > 0
+    frictions = sim.batch.expanded("geom_friction")[:, 0, 0]
+    assert np.all((frictions >= 0.5) & (frictions <= 1.5)) and np.ptp(frictions) > 0
+    assert sim.config.lag_substeps == 3
+    ro = env.rollout(60, TrotGait(), break_when_any_done=False)
+    assert not ro["next", "terminated"].any()
+    # dm_control takes the same options
+    dm = solo12.load("walk", random=0, **SUPP_C_RANDOMIZATION)
+    ts = dm.reset()
+    for _ in range(3):
+        ts = dm.step(np.zeros(12))
+    assert np.isfinite(ts.observation["joint_pos"]).all()
