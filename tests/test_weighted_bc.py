@@ -11,6 +11,14 @@ from doi_torchrl.models import make_actor
 from doi_torchrl.objectives import WeightedBCLoss
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 class _FreeMean(nn.Module):
     """π(a|s) = N(m, 0.5²): a learnable mean that ignores the state."""
 
@@ -40,7 +48,7 @@ def _two_clusters(n=64):
     ), action
 
 
-def _fit(loss, td, steps=300):
+def _fit(loss, td, steps=200):
     opt = torch.optim.Adam(loss.parameters(), lr=0.05)
     for _ in range(steps):
         out = loss(td)

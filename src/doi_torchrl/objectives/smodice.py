@@ -197,7 +197,9 @@ class SMODICELoss(LossModule):
     def residual(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``(e [B, 1], V(s0) [B, 1])`` with gradients (the dual's two ingredients)."""
         who = type(self).__name__
-        b = td.shape[0] if td.batch_dims == 1 else -1
+        if td.batch_dims != 1:
+            raise ValueError(f"{who}: expected a flat batch [B], got batch size {td.batch_size}")
+        b = td.shape[0]
         reward = _get(td, self.tensor_keys.reward, who)
         terminated = _get(td, self.tensor_keys.terminated, who)
         _check_column(reward, self.tensor_keys.reward, b, who)
