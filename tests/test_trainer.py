@@ -1,0 +1,200 @@
+"""DOITrainer (exact resume, logging, samplers) and the pre-computation loops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import OneHotCategorical, ProbabilisticActor
+from torchrl.record.loggers.csv import CSVLogger
+
+from doi_torchrl import tabular as tb
+from doi_torchrl.objectives.doi import DOILoss
+from doi_torchrl.objectives.smodice import SMODICELoss
+from doi_torchrl.objectives.state_discriminator import StateDiscriminatorLoss
+from doi_torchrl.trainers import (
+    DOITrainer,
+    precompute_expert_log_weights,
+    train_smodice,
+    train_state_discriminator,
+)
+from test_doi_tabular import multimodal_problem, tabular_doi_loss
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return multimodal_problem()
+
+
+class MinibatchSampler:
+    """Random minibatches with its own generator (like the data package's sampler)."""
+
+    def __init__(self, td: TensorDict, batch_size: int, seed: int) -> None:
+        self.td, self.batch_size = td, batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def sample(self) -> TensorDict:
+        idx = torch.randint(self.td.shape[0], (self.batch_size,), generator=self.generator)
+        return self.td[idx]
+
+
+class TableActor(nn.Module):
+    def __init__(self, s: int, z: int, a: int) -> None:
+        super().__init__()
+        self.obs = nn.Linear(s, a, bias=False)
+        self.skill = nn.Linear(z, a, bias=False)
+
+    def forward(self, obs, skill):
+        return self.obs(obs) + self.skill(skill)
+
+
+def _loss_with_actor(problem, seed: int, **kwargs) -> DOILoss:
+    base = tabular_doi_loss(problem, 3, seed, epsilon=1.0, diversity_scale=10.0, **kwargs)
+    s, a = problem.mdp.num_states, problem.mdp.num_actions
+    actor = ProbabilisticActor(
+        TensorDictModule(TableActor(s, 3, a), ["observation", "skill"], ["logits"]),
+        in_keys=["logits"],
+        out_keys=["action"],
+        distribution_class=OneHotCategorical,
+    )
+    value = base.get_stateful_net("value_network")
+    disc = base.discriminator_loss.get_stateful_net("discriminator")
+    return DOILoss(
+        value,
+        actor,
+        disc,
+        num_skills=3,
+        epsilon=1.0,
+        diversity_scale=10.0,
+        gamma=problem.mdp.gamma,
+        **kwargs,
+    )
+
+
+def _trainer(problem, seed, tmp_path=None, **kw):
+    loss = _loss_with_actor(problem, seed)
+    return DOITrainer(
+        loss,
+        MinibatchSampler(problem.td, 16, seed),
+        steps_per_phase=(2, 1, 1, 1),
+        lrs={"value": 0.05, "discriminator": 0.05, "multiplier": 0.05, "actor": 0.05},
+        checkpoint_dir=tmp_path,
+        device="cpu",
+        **kw,
+    )
+
+
+def test_resume_repeats_an_uninterrupted_run_exactly(problem, tmp_path):
+    full = _trainer(problem, seed=0)
+    full.train(8, progress=False)
+
+    first = _trainer(problem, seed=0, tmp_path=tmp_path / "run")
+    first.train(4, progress=False)  # saves at the end of train()
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["checkpoint.pt"]
+    torch.manual_seed(1234)  # disturb the global RNG: the checkpoint must restore it
+    resumed = _trainer(problem, seed=7, tmp_path=tmp_path / "run")  # other init and sampler seed
+    assert resumed.load_checkpoint()
+    assert resumed.iteration == 4
+    resumed.train(8, progress=False)
+
+    for key in ("loss_value", "loss_discriminator", "loss_actor", "loss_multiplier", "eta_l1"):
+        assert resumed.history[key] == full.history[key], key
+    assert resumed.history["multiplier"] == full.history["multiplier"]
+    for a, b in zip(resumed.loss.parameters(), full.loss.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_history_logger_and_per_skill_scalars(problem, tmp_path):
+    logger = CSVLogger("doi", log_dir=str(tmp_path))
+    trainer = _trainer(problem, seed=0, logger=logger)
+    history = trainer.train(3, progress=False)
+    assert history["iteration"] == [1, 2, 3]
+    assert np.array(history["multiplier"]).shape == (3, 3)
+    assert np.array(history["kl_estimate"]).shape == (3, 3)
+    scalars = tmp_path / "doi" / "scalars" / "train"
+    for name in ("multiplier/0", "multiplier/2", "kl_estimate/1", "loss_value", "eta_l1"):
+        assert (scalars / f"{name}.csv").is_file(), name
+
+
+def test_replay_buffer_sampler_simultaneous_mode_and_fixed_multiplier(problem):
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(problem.td.shape[0]), batch_size=16)
+    rb.extend(problem.td)
+    loss = tabular_doi_loss(problem, 3, 0, epsilon=1.0, fixed_multiplier=0.5)
+    trainer = DOITrainer(loss, rb, mode="simultaneous", steps_per_phase=(2, 0, 0, 0), device="cpu")
+    assert set(trainer.optimizers) == {"value", "discriminator"}
+    before = [p.detach().clone() for p in loss.parameters()]
+    trainer.train(2, progress=False)
+    assert all(not torch.equal(a, b) for a, b in zip(before, loss.parameters(), strict=True))
+    assert trainer.history["multiplier"][-1] == [0.5, 0.5, 0.5]
+    trainer.load_state_dict(trainer.state_dict())  # buffers are not put in the state
+
+
+def test_non_finite_loss_is_reported(problem):
+    td = problem.td.clone()
+    td["expert_log_weight"][0] = float("nan")
+    trainer = DOITrainer(
+        tabular_doi_loss(problem, 3, 0, epsilon=1.0), MinibatchSampler(td, 30, 0), device="cpu"
+    )
+    with pytest.raises(FloatingPointError, match="loss_value"):
+        trainer.train(1, progress=False)
+
+
+def test_bad_arguments(problem):
+    loss = tabular_doi_loss(problem, 3, 0, epsilon=1.0)
+    with pytest.raises(TypeError, match="sample"):
+        DOITrainer(loss, object())
+    with pytest.raises(ValueError, match="steps_per_phase"):
+        DOITrainer(loss, MinibatchSampler(problem.td, 4, 0), steps_per_phase=(1, 1))
+    with pytest.raises(ValueError, match="lr groups"):
+        DOITrainer(loss, MinibatchSampler(problem.td, 4, 0), lrs={"critic": 1.0})
+
+
+def test_smodice_pretraining_and_expert_log_weights(problem):
+    """train_smodice on the full batch recovers the exact expert ratios; they get stored."""
+    mdp = problem.mdp
+    reward = tb.smodice_reward(tb.multimodal_expert(mdp), problem.d_o)
+    td = tb.transitions_tensordict(mdp, reward=reward)
+    v = nn.Linear(mdp.num_states, 1, bias=False)
+    nn.init.zeros_(v.weight)
+    loss = SMODICELoss(TensorDictModule(v, ["observation"], ["state_value"]), gamma=mdp.gamma)
+
+    class Full:
+        def sample(self):
+            return td
+
+    hist = train_smodice(loss, Full(), 800, lr=0.05, progress=False, device="cpu")
+    assert hist["loss_value"][-1] < hist["loss_value"][0]
+    log_w = precompute_expert_log_weights(loss, td, chunk_size=7, device="cpu")
+    assert log_w.shape == (td.shape[0], 1) and "expert_log_weight" in td.keys()
+    torch.testing.assert_close(log_w.exp().mean(), torch.tensor(1.0))
+    got = tb.aggregate_occupancy(mdp, td, log_w.exp())
+    assert tb.total_variation(got, problem.expert.occupancy) < 0.02
+
+
+def test_state_discriminator_pretraining_learns_the_log_ratio():
+    torch.manual_seed(0)
+    n = 64
+    expert = torch.randn(n, 1) + 2.0
+    offline = torch.randn(n, 1)
+
+    class Pairs:
+        def sample(self):
+            return TensorDict({"expert": {"x": expert}, "offline": {"x": offline}}, [n])
+
+    disc = TensorDictModule(nn.Linear(1, 1), ["x"], ["logit"])
+    loss = StateDiscriminatorLoss(disc, gradient_penalty=0.0)
+    hist = train_state_discriminator(loss, Pairs(), 300, lr=0.05, progress=False, device="cpu")
+    assert hist["accuracy"][-1] > 0.8
+    assert float(disc.module.weight.detach()) > 0.5  # the logit grows toward the expert mean
