@@ -121,7 +121,8 @@ def resolve_config(
 
 
 def _config_hash(cfg: Mapping[str, Any]) -> str:
-    text = json.dumps(_plain(cfg), sort_keys=True)
+    """Hash of everything that shapes the data (not ``num_threads``: results are identical)."""
+    text = json.dumps(_plain({k: v for k, v in cfg.items() if k != "num_threads"}), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
