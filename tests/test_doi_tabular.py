@@ -187,6 +187,16 @@ def test_large_budget_separates_skills_onto_modes(problem, seed):
     assert np.all(r["multiplier"] < 0.2)  # slack constraint: λ falls
 
 
+def test_disdain_ensemble_also_separates(problem):
+    """Same with a 3-member discriminator ensemble and the information-gain bonus."""
+    r = run_doi(
+        2.0, 10.0, seed=0, problem=problem, iterations=120, ensemble_size=3, info_gain_coef=1.0
+    )
+    assert np.all(r["branch_mass"].max(1) > 0.9)
+    assert sorted(r["branch_mass"].argmax(1).tolist()) == [0, 1, 2]
+    assert np.all(r["phi"] <= 2.0 + 0.05)
+
+
 def test_paper_scale_alpha_one_collapses(problem):
     """α = 1 (the paper's scale): symmetric collapse, skills stay ~equal even with ε = 2."""
     r = run_doi(2.0, 1.0, seed=0, problem=problem, iterations=120)
