@@ -1,0 +1,18 @@
+# The CPU default (`make run`): a few minutes per configuration on 2 cores.
+name: quick
+data_preset: quick
+batch_size: 512
+hidden: [256, 256]
+disc_hidden: [128, 128]
+state_disc_steps: 3000
+smodice_steps: 5000
+doi_iterations: 150
+steps_per_phase: {value: 20, discriminator: 20, multiplier: 20, actor: 0}
+bc_steps: 6000
+lr: 3.0e-4
+skill_disc_lr: 1.0e-3
+multiplier_lr: 1.0e-2
+eval_rollouts: 30
+eval_steps: 250
+video_steps: 250
+checkpoint_every: 25

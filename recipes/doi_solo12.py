@@ -1,0 +1,406 @@
+"""Diverse Offline Imitation on the SOLO12 quadruped, end to end.
+
+    python recipes/doi_solo12.py                                 # quick preset (CPU minutes)
+    python recipes/doi_solo12.py preset=tiny epsilon=2 logger=none
+    python recipes/doi_solo12.py -m epsilon=0,1,2,4 seed=0,1     # Hydra multirun
+
+Stages (Algorithm 1 of the paper; ../shared/DESIGN.md §1):
+  0. datasets D_E (expert states) and D_O (offline transitions), collected into a cache if absent
+  1. state discriminator c(s) on the projection (v_x, v_y, ω_z)  -> SMODICE reward R_E
+  2. SMODICE value V_E -> log η_Ẽ(s, a) for every transition of D_O (cached: ε-independent)
+  3. DOI: V_z, q(z|s), μ_z alternating (eq. 11-14) -> η_z(s, a) for every transition
+  4. skill policies π(a|s, z) by weighted BC on η_z (Lemma 3.2)
+  5. evaluation in the batched Solo12Env: return % of the expert, heights, successor features
+  6. outputs in out_dir: metrics.json, plots, a video per skill, checkpoints, exported policies
+
+Re-running into an out_dir holding a checkpoint of the same config resumes it; a different config
+there is refused unless overwrite=true. The configuration lives in recipes/config/solo12/.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.envs import Solo12Env, TrotGait
+from doi_torchrl.evaluation import evaluate_skills
+from doi_torchrl.models import make_actor
+from doi_torchrl.pipeline import (
+    atomic_write_json,
+    build_doi_loss,
+    dataset_skill_log_weights,
+    export_policies,
+    load_solo12_data,
+    plot_source_mass,
+    plot_training,
+    skill_weight_report,
+    train_expert_ratios,
+    write_skill_videos,
+)
+from doi_torchrl.pipeline.skills import DOI_KEYS
+from doi_torchrl.trainers import DOITrainer, atomic_save
+from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
+
+# keys that do not change the results (everything else must match to resume an out_dir)
+_NON_RESULT_KEYS = ("logger", "progress", "overwrite", "out_dir", "device", "wandb_project")
+
+
+# ----------------------------------------------------------------------------- config helpers
+def validate_config(cfg: DictConfig) -> None:
+    """Refuse a configuration that cannot run, naming the key."""
+    errors = []
+    if not (
+        isinstance(cfg.epsilon, int | float) and cfg.epsilon >= 0 and math.isfinite(cfg.epsilon)
+    ):
+        errors.append(f"epsilon must be a finite number >= 0, got {cfg.epsilon!r}")
+    if not (isinstance(cfg.num_skills, int) and cfg.num_skills >= 1):
+        errors.append(f"num_skills must be an integer >= 1, got {cfg.num_skills!r}")
+    if not (isinstance(cfg.diversity_scale, int | float) and cfg.diversity_scale >= 0):
+        errors.append(f"diversity_scale must be >= 0, got {cfg.diversity_scale!r}")
+    if not (isinstance(cfg.ensemble_size, int) and cfg.ensemble_size >= 1):
+        errors.append(f"ensemble_size must be an integer >= 1, got {cfg.ensemble_size!r}")
+    if cfg.fixed_multiplier is not None and not 0.0 <= float(cfg.fixed_multiplier) <= 1.0:
+        errors.append(f"fixed_multiplier must be null or in [0, 1], got {cfg.fixed_multiplier!r}")
+    if not 0.0 <= float(cfg.gamma) < 1.0:
+        errors.append(f"gamma must lie in [0, 1), got {cfg.gamma!r}")
+    if cfg.logger not in ("wandb", "csv", "none", None):
+        errors.append(f"logger must be wandb | csv | none, got {cfg.logger!r}")
+    p = cfg.preset
+    for key in ("batch_size", "doi_iterations", "eval_rollouts", "eval_steps"):
+        if int(p[key]) < 1:
+            errors.append(f"preset.{key} must be >= 1, got {p[key]!r}")
+    if errors:
+        raise ValueError("invalid configuration:\n  " + "\n  ".join(errors))
+
+
+def resolve_device(name: str) -> torch.device:
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={name!r} but CUDA is not available")
+    return device
+
+
+def default_out_dir(cfg: DictConfig) -> Path:
+    try:  # Hydra multirun: one directory per job
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        hc = HydraConfig.get()
+        if hc.mode == RunMode.MULTIRUN:
+            return Path(hc.sweep.dir) / hc.sweep.subdir
+    except (ImportError, ValueError):
+        pass
+    name = f"eps{cfg.epsilon}-z{cfg.num_skills}-a{cfg.diversity_scale}-s{cfg.seed}"
+    return Path("outputs") / "doi_solo12" / cfg.preset.name / name
+
+
+def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:
+    """Create ``out_dir`` with ``config.json``; ``True`` if it resumes a run of the same config."""
+    config_file = out_dir / "config.json"
+    if config_file.exists():
+        previous = json.loads(config_file.read_text())
+        if previous == signature:
+            print(f"resuming the run in {out_dir}")
+            return True
+        if not overwrite:
+            diff = sorted(
+                k for k in set(previous) | set(signature) if previous.get(k) != signature.get(k)
+            )
+            raise FileExistsError(
+                f"{out_dir} holds a run of a different config (differs in {diff}); "
+                "pass overwrite=true to replace it or choose another out_dir"
+            )
+        shutil.rmtree(out_dir)
+    elif out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out_dir} is not empty and holds no run; pass overwrite=true")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(signature, config_file)
+    return False
+
+
+def make_logger(cfg: DictConfig, out_dir: Path, signature: dict):
+    if cfg.logger in (None, "none"):
+        return None
+    from torchrl.record.loggers import CSVLogger, WandbLogger
+
+    name = out_dir.name
+    if cfg.logger == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(out_dir / "logs"))
+    # offline unless the user configured W&B (an API key, or WANDB_MODE=online)
+    mode = os.environ.get("WANDB_MODE") or (
+        "online" if os.environ.get("WANDB_API_KEY") else "offline"
+    )
+    return WandbLogger(
+        exp_name=name,
+        save_dir=str(out_dir),
+        project=cfg.wandb_project,
+        offline=mode == "offline",
+        config=signature,
+    )
+
+
+def log_files(logger, images: dict[str, Path], videos: dict[str, Path]) -> None:
+    """Plots and videos to W&B (the CSV logger keeps them as files in out_dir)."""
+    from torchrl.record.loggers import WandbLogger
+
+    if isinstance(logger, WandbLogger):
+        import wandb
+
+        logger.experiment.log({k: wandb.Image(str(v)) for k, v in images.items()})
+        logger.experiment.log(
+            {k: wandb.Video(str(v), format=v.suffix[1:]) for k, v in videos.items()}
+        )
+
+
+# ----------------------------------------------------------------------------------- the job
+def run(cfg: DictConfig) -> dict:
+    validate_config(cfg)
+    P = cfg.preset
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    signature = {
+        k: v
+        for k, v in OmegaConf.to_container(cfg, resolve=True).items()
+        if k not in _NON_RESULT_KEYS
+    }
+    out_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg)
+    resumed = prepare_out_dir(out_dir, signature, bool(cfg.overwrite))
+    data_dir = Path(cfg.data_dir or f"outputs/data/solo12-{P.data_preset}-s{cfg.data_seed}")
+    logger = make_logger(cfg, out_dir, signature)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        timings[name] = round(time.perf_counter() - t0 - sum(timings.values()), 2)
+
+    # 0. datasets and the projections Π
+    data = load_solo12_data(
+        data_dir,
+        preset=P.data_preset,
+        seed=cfg.data_seed,
+        expert_features=[tuple(x) for x in cfg.expert_features],
+        skill_features=[tuple(x) for x in cfg.skill_features],
+        progress=cfg.progress,
+    )
+    lap("data")
+
+    # 1-2. expert classifier c(s) and SMODICE expert ratios log η_Ẽ (cached beside the data)
+    ratios = train_expert_ratios(
+        data,
+        batch_size=P.batch_size,
+        disc_steps=P.state_disc_steps,
+        smodice_steps=P.smodice_steps,
+        gamma=cfg.gamma,
+        hidden=tuple(P.hidden),
+        disc_hidden=tuple(P.disc_hidden),
+        lr=P.lr,
+        seed=cfg.data_seed,
+        device=device,
+        cache_dir=data_dir / "cache",
+        logger=logger,
+        progress=cfg.progress,
+    )
+    data.offline_td.set("expert_log_weight", ratios.log_weights)
+    lap("expert_ratios")
+
+    # 3. DOI: alternating phases over V_z, q(z|s), μ_z
+    loss = build_doi_loss(
+        data,
+        num_skills=cfg.num_skills,
+        epsilon=cfg.epsilon,
+        gamma=cfg.gamma,
+        diversity_scale=cfg.diversity_scale,
+        ensemble_size=cfg.ensemble_size,
+        info_gain_coef=cfg.info_gain_coef,
+        fixed_multiplier=cfg.fixed_multiplier,
+        hidden=tuple(P.hidden),
+        disc_hidden=tuple(P.disc_hidden),
+        seed=cfg.seed,
+    )
+    sampler = TransitionSampler(
+        data.offline_td,
+        P.batch_size,
+        keys=list(DOI_KEYS),
+        initial_indices=data.initial_indices,
+        initial_keys=["observation"],
+        seed=cfg.seed,
+        device=device,
+    )
+    steps = P.steps_per_phase
+    trainer = DOITrainer(
+        loss,
+        sampler,
+        lrs={"value": P.lr, "discriminator": P.skill_disc_lr, "multiplier": P.multiplier_lr},
+        value_weight_decay=1e-4,
+        steps_per_phase=(steps.value, steps.discriminator, steps.multiplier, steps.actor),
+        logger=logger,
+        checkpoint_dir=out_dir / "checkpoints",
+        checkpoint_every=P.checkpoint_every,
+        device=device,
+    )
+    if resumed and trainer.load_checkpoint():
+        print(f"DOI resumed at iteration {trainer.iteration}/{P.doi_iterations}")
+    history = trainer.train(P.doi_iterations, progress=cfg.progress)
+    log_eta = dataset_skill_log_weights(loss, data.offline_td, device=device)
+    offline = skill_weight_report(log_eta, ratios.log_weights, data)
+    lap("doi")
+
+    # 4. skill policies by weighted BC on the fixed η_z
+    actor = make_actor(
+        data.obs_dim,
+        data.action_dim,
+        cfg.num_skills,
+        stats=data.observation_stats,
+        hidden=tuple(P.hidden),
+    ).to(device)
+    policy_file = out_dir / "checkpoints" / "policy.pt"
+    if resumed and policy_file.exists():
+        actor.load_state_dict(torch.load(policy_file, map_location=device))
+    else:
+        bc_sampler = SkillWeightedSampler(
+            data.offline_td,
+            log_eta,
+            P.batch_size,
+            keys=["observation", "action"],
+            seed=cfg.seed,
+            device=device,
+        )
+        torch.manual_seed(cfg.seed)
+        extract_policy(actor, bc_sampler, P.bc_steps, lr=P.lr, progress=cfg.progress, logger=logger)
+        atomic_save(actor.state_dict(), policy_file)
+    lap("policy_extraction")
+
+    # 5. evaluation: every skill at once in one batched env, the expert gait beside it
+    def make_env(n: int, seed: int) -> Solo12Env:
+        return Solo12Env(n, device=device, seed=seed, **data.env_options)
+
+    result = evaluate_skills(
+        make_env,
+        actor,
+        cfg.num_skills,
+        TrotGait(),
+        rollouts=P.eval_rollouts,
+        steps=P.eval_steps,
+        sf_stats=data.sf_stats,
+        gamma=cfg.gamma,
+        seed=10_000 + cfg.seed,
+    )
+    lap("evaluation")
+
+    # 6. outputs
+    metrics = {
+        "epsilon": cfg.epsilon,
+        "num_skills": cfg.num_skills,
+        "diversity_scale": cfg.diversity_scale,
+        "seed": cfg.seed,
+        "preset": P.name,
+        "eta_l1_distance": offline["eta_l1_distance"],
+        "sf_l2_distance": result.sf_l2_distance,
+        "return_pct_expert": result.return_pct_expert,
+        "base_height_std": result.base_height_std,
+        "kl_estimate": offline["kl_estimate_dataset"],
+        "kl_estimate_batch": history["kl_estimate"][-1],
+        "multiplier": [float(x) for x in loss.multiplier.detach().cpu()],
+        "expert_return": result.expert_return,
+        "per_skill": result.per_skill,
+        "eta_mass_by_source": offline["eta_mass_by_source"],
+        "expert_eta_mass_by_source": ratios.info["eta_mass_by_source"],
+        "expert_ratios": {k: v for k, v in ratios.info.items() if k != "eta_mass_by_source"},
+        "weights": offline["weights"],
+        "features": {
+            "expert_classifier": OmegaConf.to_container(cfg.expert_features),
+            "skill_discriminator": OmegaConf.to_container(cfg.skill_features),
+        },
+        "device": str(device),
+    }
+    plots = {
+        "eta_by_source": plot_source_mass(
+            offline["eta_mass_by_source"],
+            out_dir / "plots" / "eta_by_source.png",
+            expert_mass=ratios.info["eta_mass_by_source"],
+            title=f"η_z over D_O by source (ε = {cfg.epsilon})",
+        ),
+        "training": plot_training(history, cfg.epsilon, out_dir / "plots" / "training.png"),
+    }
+    atomic_write_json(history, out_dir / "history.json")
+    videos = {}
+    if P.video_steps > 0:
+        paths = write_skill_videos(
+            make_env,
+            actor,
+            cfg.num_skills,
+            out_dir / "videos",
+            steps=P.video_steps,
+            seed=20_000 + cfg.seed,
+        )
+        videos = {f"video/skill_{z}": p for z, p in enumerate(paths)}
+    export_policies(
+        actor,
+        cfg.num_skills,
+        data.obs_dim,
+        out_dir / "policies",
+        {
+            "observation_keys": list(data.offline.observation_keys),
+            "env_options": data.env_options,
+            "action": "joint targets = stance + action_scale * action, action in [-1, 1]",
+            "usage": "torch.export.load('skill_<z>.pt2').module()(observation[B, obs_dim])",
+        },
+    )
+    lap("outputs")
+    metrics["timings_s"] = timings
+    metrics["total_time_s"] = round(time.perf_counter() - t0, 2)
+    atomic_write_json(metrics, out_dir / "metrics.json")
+    if logger is not None:
+        for key in ("eta_l1_distance", "sf_l2_distance", "return_pct_expert", "base_height_std"):
+            logger.log_scalar(f"eval/{key}", float(metrics[key]), step=trainer.iteration)
+        for s in result.per_skill:
+            for key in ("return_pct_expert", "base_height", "forward_velocity", "world_velocity"):
+                logger.log_scalar(f"eval/{key}/{s['skill']}", float(s[key]), step=trainer.iteration)
+        log_files(logger, plots, videos)
+    print_summary(metrics, out_dir)
+    return metrics
+
+
+def print_summary(metrics: dict, out_dir: Path) -> None:
+    print(
+        f"\nDOI on SOLO12: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
+        f"α = {metrics['diversity_scale']}  ->  {out_dir}"
+    )
+    print(
+        f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   SF ℓ2 {metrics['sf_l2_distance']:.3f}"
+        f"   return {metrics['return_pct_expert']:.1f}% of expert   std_z(height) "
+        f"{100 * metrics['base_height_std']:.2f} cm"
+    )
+    print("  skill  return%  height(m)  v_x(m/s)  world v(m/s)  falls   φ_z    σ(μ_z)")
+    for s, phi, lam in zip(
+        metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
+    ):
+        print(
+            f"  {s['skill']:>5}  {s['return_pct_expert']:7.1f}  {s['base_height']:9.3f}  "
+            f"{s['forward_velocity']:8.3f}  {s['world_velocity']:12.3f}  {s['falls']:5d}  "
+            f"{phi:5.2f}  {lam:6.3f}"
+        )
+    print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
+
+
+@hydra.main(config_path="config/solo12", config_name="doi_solo12", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    metrics = run(cfg)
+    return metrics["return_pct_expert"]
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,192 @@
+"""Stages 1-2 of the SOLO12 pipeline (Algorithm 1's pre-computation): the state discriminator
+c(s) and SMODICE's expert ratios log η_Ẽ(s, a) for every transition of D_O.
+
+The result does not depend on ε, |Z| or α, so it is cached (atomically) next to the datasets,
+keyed by everything it does depend on: an ε sweep pays for it once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.models import make_state_discriminator, make_value_network
+from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
+from doi_torchrl.pipeline.data import SoloData
+from doi_torchrl.trainers import (
+    atomic_save,
+    precompute_expert_log_weights,
+    train_smodice,
+    train_state_discriminator,
+)
+
+__all__ = ["ExpertRatios", "PairedSampler", "train_expert_ratios"]
+
+#: R_E = log c/(1-c) is clipped to this range before SMODICE (the GP-regularised logit stays far
+#: inside it; the clip only guards the exp in the dual against a diverging discriminator).
+REWARD_CLIP = 20.0
+
+
+class PairedSampler:
+    """``{"expert": [B], "offline": [B]}`` batches for :class:`StateDiscriminatorLoss`."""
+
+    def __init__(self, expert: TransitionSampler, offline: TransitionSampler) -> None:
+        self.expert, self.offline = expert, offline
+
+    def sample(self) -> TensorDict:
+        e = self.expert.sample().exclude("index")
+        o = self.offline.sample().exclude("index")
+        return TensorDict({"expert": e, "offline": o}, batch_size=e.batch_size, device=e.device)
+
+
+@dataclass
+class ExpertRatios:
+    """log η_Ẽ ``[N, 1]`` (whole-dataset normalised), the SMODICE reward ``[N, 1]`` and
+    diagnostics (discriminator accuracy, η_Ẽ mass per data source)."""
+
+    log_weights: torch.Tensor
+    reward: torch.Tensor
+    info: dict[str, Any]
+
+
+def _cache_key(data: SoloData, settings: dict[str, Any]) -> str:
+    card = data.offline.card
+    blob = json.dumps(
+        {
+            "offline": [card.num_transitions, card.seed, card.extra.get("config_hash")],
+            "expert": [data.expert.card.num_transitions, data.expert.card.seed],
+            "settings": settings,
+        },
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def source_mass(weights: torch.Tensor, source: torch.Tensor, names: list[str]) -> dict[str, Any]:
+    """Share of the total weight per data source; ``weights`` ``[N, K]`` → ``{name: [K]}``."""
+    total = weights.sum(0).clamp_min(1e-12)
+    return {name: (weights[source == i].sum(0) / total).tolist() for i, name in enumerate(names)}
+
+
+def train_expert_ratios(
+    data: SoloData,
+    *,
+    batch_size: int,
+    disc_steps: int,
+    smodice_steps: int,
+    gamma: float,
+    hidden: tuple[int, ...],
+    disc_hidden: tuple[int, ...],
+    lr: float = 3e-4,
+    gradient_penalty: float = 10.0,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    cache_dir: str | os.PathLike | None = None,
+    logger: Any = None,
+    progress: bool = True,
+) -> ExpertRatios:
+    """Train c(s) on (expert vs offline) ``"expert_features"``, write R_E = logit for every
+    transition, train SMODICE's V_E on it (KL, eq. 11) and return whole-dataset log η_Ẽ."""
+    settings = dict(
+        batch_size=batch_size,
+        disc_steps=disc_steps,
+        smodice_steps=smodice_steps,
+        gamma=gamma,
+        hidden=list(hidden),
+        disc_hidden=list(disc_hidden),
+        lr=lr,
+        gradient_penalty=gradient_penalty,
+        seed=seed,
+        expert_feature_stats=[t.tolist() for t in data.expert_feature_stats],
+    )
+    cache = None
+    if cache_dir is not None:
+        cache = Path(cache_dir) / f"expert_ratios-{_cache_key(data, settings)}.pt"
+        if cache.exists():
+            state = torch.load(cache, weights_only=False)
+            print(f"using cached expert ratios {cache}")
+            return ExpertRatios(state["log_weights"], state["reward"], state["info"])
+
+    torch.manual_seed(seed)
+    td = data.offline_td
+    # --- state discriminator c(s) (Algorithm 1, pre-compute; WGAN-GP penalty) ---
+    disc = make_state_discriminator(td["expert_features"].shape[-1], hidden=disc_hidden)
+    disc_loss = StateDiscriminatorLoss(disc, gradient_penalty=gradient_penalty)
+    feats = ["expert_features"]
+    pairs = PairedSampler(
+        TransitionSampler(
+            data.expert_td, batch_size, keys=feats, with_initial=False, seed=seed, device=device
+        ),
+        TransitionSampler(
+            td, batch_size, keys=feats, with_initial=False, seed=seed + 1, device=device
+        ),
+    )
+    disc_hist = train_state_discriminator(
+        disc_loss, pairs, disc_steps, lr=lr, device=device, logger=logger, progress=progress
+    )
+    with torch.no_grad():
+        disc = disc.to(device)
+        logits = torch.cat(
+            [disc(c.to(device))["logit"].cpu() for c in td.select(*feats).split(65536)]
+        )
+    reward = logits.clamp(-REWARD_CLIP, REWARD_CLIP)
+    td.set("smodice_reward", reward)
+
+    # --- SMODICE expert ratios (eq. 11-12 with R = R_E) ---
+    value = make_value_network(data.obs_dim, 1, stats=data.observation_stats, hidden=hidden)
+    smodice = SMODICELoss(value, divergence="kl", gamma=gamma)
+    smodice.set_keys(reward="smodice_reward")
+    keys = ["observation", ("next", "observation"), ("next", "terminated"), "smodice_reward"]
+    sampler = TransitionSampler(
+        td,
+        batch_size,
+        keys=keys,
+        initial_indices=data.initial_indices,
+        initial_keys=["observation"],
+        seed=seed + 2,
+        device=device,
+    )
+    smodice_hist = train_smodice(
+        smodice,
+        sampler,
+        smodice_steps,
+        lr=lr,
+        weight_decay=1e-4,
+        device=device,
+        logger=logger,
+        progress=progress,
+    )
+
+    def with_initial(chunk):  # log η needs no s0; the loss's single V pass still reads one
+        chunk.set("initial", chunk.select("observation"))
+        return chunk
+
+    log_w = precompute_expert_log_weights(
+        smodice, td.select(*keys), transform=with_initial, device=device, write=False
+    )
+    td.del_("smodice_reward")
+    eta = log_w.exp()
+    info = {
+        "discriminator_accuracy": disc_hist.get("accuracy", [float("nan")])[-1],
+        "smodice_loss": smodice_hist.get("loss_value", [float("nan")])[-1],
+        "reward_mean_expert_rows": float(
+            reward[td["source"] == data.source_names.index("expert")].mean()
+        )
+        if "expert" in data.source_names
+        else None,
+        "reward_mean": float(reward.mean()),
+        "eta_mass_by_source": source_mass(eta, td["source"], data.source_names),
+        "effective_sample_size": float(eta.sum() ** 2 / (eta.pow(2).sum() * eta.shape[0])),
+    }
+    if cache is not None:
+        atomic_save({"log_weights": log_w, "reward": reward, "info": info}, cache)
+    return ExpertRatios(log_w, reward, info)

@@ -1,0 +1,160 @@
+"""What a pipeline run leaves in its ``out_dir``: metrics, plots, videos, exported policies.
+
+Every file is written to a temporary name and renamed, so an interrupted run never leaves a
+half-written output that looks complete.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "atomic_write_json",
+    "export_policies",
+    "plot_source_mass",
+    "plot_training",
+    "write_skill_videos",
+]
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def atomic_write_json(obj: Any, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp(path)
+    tmp.write_text(json.dumps(obj, indent=2, default=float) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def _save_figure(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight", format=path.suffix.lstrip("."))
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_source_mass(
+    mass: Mapping[str, Sequence[float]],
+    path: str | os.PathLike,
+    *,
+    expert_mass: Mapping[str, Sequence[float]] | None = None,
+    title: str = "",
+) -> Path:
+    """Bar chart: share of each skill's η_z over D_O by data source (and the expert's η_Ẽ)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(mass)
+    values = np.array([mass[n] for n in names])  # [sources, Z]
+    columns = [f"skill {z}" for z in range(values.shape[1])]
+    if expert_mass is not None:
+        values = np.concatenate([np.array([expert_mass[n] for n in names]), values], axis=1)
+        columns = ["expert η_Ẽ", *columns]
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(names) * len(columns) / 2), 3.5))
+    width = 0.8 / len(columns)
+    x = np.arange(len(names))
+    for j, col in enumerate(columns):
+        ax.bar(x + j * width, values[:, j], width, label=col)
+    ax.set_xticks(x + 0.4 - width / 2, names, rotation=30, ha="right")
+    ax.set_ylabel("share of the weight")
+    ax.set_title(title or "η over D_O by data source")
+    ax.legend(fontsize=8)
+    return _save_figure(fig, Path(path))
+
+
+def plot_training(
+    history: Mapping[str, list], epsilon: float, path: str | os.PathLike, title: str = ""
+) -> Path:
+    """σ(μ_z) and φ_z − ε over DOI iterations (paper Fig. 4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = np.asarray(history.get("iteration", []))
+    lam = np.asarray(history.get("multiplier", []))
+    phi = np.asarray(history.get("kl_estimate", []))
+    fig, axes = plt.subplots(1, 3 if "eta_l1" in history else 2, figsize=(12, 3.2))
+    if len(it):
+        for z in range(lam.shape[1]):
+            axes[0].plot(it, lam[:, z], label=f"skill {z}")
+            axes[1].plot(it, phi[:, z] - epsilon, label=f"skill {z}")
+    axes[0].set_ylabel("σ(μ_z)")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].axhline(0.0, color="k", lw=0.8)
+    axes[1].set_ylabel("φ_z − ε")
+    if len(axes) == 3:
+        axes[2].plot(it, history["eta_l1"])
+        axes[2].set_ylabel("η ℓ1 distance (batch)")
+    for ax in axes:
+        ax.set_xlabel("DOI iteration")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title or f"DOI training, ε = {epsilon}")
+    return _save_figure(fig, Path(path))
+
+
+def write_skill_videos(
+    make_env, actor, num_skills: int, out_dir: str | os.PathLike, *, steps: int, seed: int = 0
+) -> list[Path]:
+    """One MP4 per skill (env 0 of a 1-env ``Solo12Env``, tracking camera)."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from doi_torchrl.envs import render_rollout
+    from doi_torchrl.models import SkillConditionedPolicy
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for z in range(num_skills):  # videos only: not a training hot path
+        env = make_env(1, seed + z)
+        policy = SkillConditionedPolicy(actor, torch.tensor([z], device=env.device), num_skills)
+        path = out_dir / f"skill_{z}.mp4"
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            render_rollout(env, policy, path, max_steps=steps)
+        env.close()
+        paths.append(path if path.exists() else path.with_suffix(".gif"))
+    return paths
+
+
+def export_policies(
+    actor, num_skills: int, obs_dim: int, out_dir: str | os.PathLike, info: Mapping[str, Any]
+) -> list[Path]:
+    """Each skill's deterministic policy ``observation -> action`` as a ``torch.export`` program
+    (``skill_<z>.pt2``, load with ``torch.export.load(path).module()``), the observation
+    standardisation inside, plus ``policies.json`` describing the observation and action."""
+    from doi_torchrl.models import DeployablePolicy
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    example = torch.zeros(1, obs_dim)
+    for z in range(num_skills):
+        module = copy.deepcopy(DeployablePolicy(actor, z, num_skills)).to("cpu").eval()
+        program = torch.export.export(module, (example,))
+        path = out_dir / f"skill_{z}.pt2"
+        tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+        torch.export.save(program, tmp)
+        os.replace(tmp, path)
+        paths.append(path)
+    atomic_write_json(
+        {"num_skills": num_skills, "obs_dim": obs_dim, **info}, out_dir / "policies.json"
+    )
+    return paths

@@ -1,0 +1,100 @@
+"""Stages 3-4 of the SOLO12 pipeline: DOI (Algorithm 1's loop) and skill-policy extraction.
+
+DOI runs as ratios only (``actor_network=None``): its output is η_z(s, a) for every transition
+of D_O. The skill policy is then fitted once to those fixed weights
+(:mod:`doi_torchrl.trainers.extraction`, Lemma 3.2), which is both cheaper than fitting π during
+the alternation and robust to the early, still-symmetric weights.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from doi_torchrl.metrics import eta_l1_distance, kl_estimate, weight_diagnostics
+from doi_torchrl.models import make_skill_discriminator, make_value_network
+from doi_torchrl.objectives.doi import DOILoss
+from doi_torchrl.objectives.functional import normalize_log_weights
+from doi_torchrl.pipeline.data import SoloData
+from doi_torchrl.pipeline.expert import source_mass
+
+__all__ = ["build_doi_loss", "dataset_skill_log_weights", "skill_weight_report"]
+
+
+def build_doi_loss(
+    data: SoloData,
+    *,
+    num_skills: int,
+    epsilon: float,
+    gamma: float,
+    diversity_scale: float,
+    ensemble_size: int,
+    info_gain_coef: float,
+    fixed_multiplier: float | None,
+    hidden: tuple[int, ...],
+    disc_hidden: tuple[int, ...],
+    seed: int = 0,
+) -> DOILoss:
+    """V_z (one network, |Z| outputs) and q(z|s) on ``"skill_features"``; no actor."""
+    torch.manual_seed(seed)
+    value = make_value_network(
+        data.obs_dim, num_skills, stats=data.observation_stats, hidden=hidden
+    )
+    q_dim = data.offline_td["skill_features"].shape[-1]
+    discriminator = make_skill_discriminator(q_dim, num_skills, hidden=disc_hidden)
+    return DOILoss(
+        value,
+        None,
+        discriminator,
+        num_skills=num_skills,
+        epsilon=epsilon,
+        gamma=gamma,
+        diversity_scale=diversity_scale,
+        ensemble_size=ensemble_size,
+        info_gain_coef=info_gain_coef,
+        fixed_multiplier=fixed_multiplier,
+    )
+
+
+DOI_KEYS = (
+    "observation",
+    ("next", "observation"),
+    ("next", "terminated"),
+    "skill_features",
+    "expert_log_weight",
+)
+
+
+@torch.no_grad()
+def dataset_skill_log_weights(
+    loss: DOILoss, td: TensorDictBase, *, device: Any = "cpu", chunk_size: int = 65536
+) -> torch.Tensor:
+    """log η_z ``[N, Z]`` over the whole of D_O, each column normalised with one logsumexp
+    (``mean(exp(.)) == 1`` per skill)."""
+    loss = loss.to(device)
+    chunks = []
+    for chunk in td.select(*DOI_KEYS).split(chunk_size):
+        chunk = chunk.to(device)
+        chunk.set("initial", chunk.select("observation"))  # one V pass reads s0 too; unused
+        chunks.append(loss.log_weights(chunk).cpu())
+    return torch.cat(normalize_log_weights(chunks))
+
+
+def skill_weight_report(
+    log_eta: torch.Tensor, log_eta_expert: torch.Tensor, data: SoloData
+) -> dict[str, Any]:
+    """Whole-dataset offline metrics: η ℓ1 distance, φ_z (Lemma 3.4), ESS, mass by source."""
+    eta = log_eta.exp()
+    phi = kl_estimate(log_eta, log_eta_expert.clamp_min(-20.0))
+    report = {
+        "eta_l1_distance": float(eta_l1_distance(eta)),
+        "kl_estimate_dataset": [float(x) for x in phi],
+        "eta_mass_by_source": source_mass(eta, data.offline_td["source"], data.source_names),
+        "weights": weight_diagnostics(eta),
+    }
+    if not all(math.isfinite(x) for x in report["kl_estimate_dataset"]):
+        raise FloatingPointError("non-finite whole-dataset KL estimate")
+    return report

@@ -1,0 +1,153 @@
+"""Policy extraction from fixed DOI weights (Lemma 3.2): weighted behaviour cloning.
+
+After DOI the ratios η_z(s, a) of every transition of D_O are fixed. The skill policy maximises
+``E_{p(z)} E_{D_O}[η_z(s, a) log π(a | s, z)]``. Two unbiased estimators of that objective:
+
+* ``"sample"`` (default, weight-proportional sampling): each batch draws B/|Z| rows per skill
+  with probability ∝ η_z over the whole dataset and minimises the plain mean of −log π on them.
+  Same expectation as the weighted loss (η_z is normalised to mean 1 over D_O), but every row of
+  the batch carries information: with concentrated weights the weighted loss spends most of a
+  uniform batch on rows of weight ≈ 0.
+* ``"weighted"``: uniform rows, loss ``−mean(η_z log π)`` over all skills (the textbook form).
+
+``temperature`` τ ∈ (0, 1] optionally tempers the weights to η_z^τ (renormalised): τ < 1 lowers
+the variance when a few transitions dominate, at the price of a bias towards D_O (τ = 0 would be
+plain BC on D_O). The default τ = 1 is unbiased.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from tqdm.auto import tqdm
+
+from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
+
+__all__ = ["SkillWeightedSampler", "extract_policy"]
+
+_FILE = "doi_torchrl/trainers/extraction.py"
+
+
+class SkillWeightedSampler:
+    """Batches of ``(transition, skill)`` pairs for weighted BC.
+
+    Args:
+        td: the offline data (batch ``[N]``; only ``keys`` are read).
+        log_weights: ``[N, Z]`` log η_z over the whole dataset (any normalisation).
+        batch_size: B (a multiple of Z for ``mode="sample"``; rounded down otherwise).
+        keys: the keys the actor needs (observation keys and ``"action"``).
+        mode: ``"sample"`` or ``"weighted"`` (see the module docstring).
+        temperature: τ in ``η_z^τ``.
+        device: where batches go.
+        seed: the sampler's ``torch.Generator`` seed.
+    """
+
+    def __init__(
+        self,
+        td: TensorDictBase,
+        log_weights: torch.Tensor,
+        batch_size: int,
+        *,
+        keys: Sequence[NestedKey],
+        mode: str = "sample",
+        temperature: float = 1.0,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        if mode not in ("sample", "weighted"):
+            raise ValueError(f"SkillWeightedSampler: mode must be 'sample' or 'weighted' ({_FILE})")
+        if log_weights.ndim != 2 or log_weights.shape[0] != td.shape[0]:
+            raise ValueError(
+                f"SkillWeightedSampler: log_weights must be [N={td.shape[0]}, Z], got "
+                f"{tuple(log_weights.shape)} ({_FILE})"
+            )
+        if not 0.0 < temperature <= 1.0:
+            raise ValueError(f"SkillWeightedSampler: temperature must lie in (0, 1] ({_FILE})")
+        if not torch.isfinite(log_weights).any(0).all():
+            raise ValueError(f"SkillWeightedSampler: a skill has no finite weight ({_FILE})")
+        self.data = td.select(*keys, strict=True)
+        self.num_skills = log_weights.shape[1]
+        self.mode = mode
+        self.device = torch.device(device)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        log_w = temperature * log_weights.float().cpu()
+        # η_z normalised to mean 1 per column (softmax · N), computed in log space
+        self.weights = torch.softmax(log_w, dim=0) * log_w.shape[0]
+        per_skill = batch_size // self.num_skills if mode == "sample" else batch_size
+        if per_skill < 1:
+            raise ValueError(
+                f"SkillWeightedSampler: batch_size {batch_size} < num_skills {self.num_skills}"
+            )
+        self.per_skill = per_skill
+
+    def sample(self) -> TensorDictBase:
+        z_count = self.num_skills
+        if self.mode == "sample":
+            rows = torch.multinomial(
+                self.weights.T, self.per_skill, replacement=True, generator=self.generator
+            )  # [Z, B/Z]
+            skills = torch.arange(z_count).unsqueeze(1).expand_as(rows).reshape(-1)
+            rows = rows.reshape(-1)
+            weight = torch.ones(rows.shape[0], 1)
+        else:
+            rows = torch.randint(
+                0, self.weights.shape[0], (self.per_skill,), generator=self.generator
+            )
+            skills = torch.randint(0, z_count, (self.per_skill,), generator=self.generator)
+            weight = self.weights[rows, skills].unsqueeze(-1)
+        batch = self.data[rows].clone()
+        batch.set("skill", torch.nn.functional.one_hot(skills, z_count).float())
+        batch.set("weight", weight)
+        return batch.to(self.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+
+
+def extract_policy(
+    actor: torch.nn.Module,
+    sampler: SkillWeightedSampler,
+    steps: int,
+    *,
+    lr: float = 3e-4,
+    progress: bool = True,
+    logger: Any = None,
+    log_every: int = 100,
+) -> dict[str, list[float]]:
+    """Train ``actor`` (a ``ProbabilisticActor`` reading ``"skill"``) by weighted BC.
+
+    Returns a history with ``"step"`` and ``"loss_actor"``.
+    """
+    loss = WeightedBCLoss(actor)
+    params = [p for p in loss.parameters() if p.requires_grad]
+    optim = torch.optim.Adam(params, lr=lr)
+    device = sampler.device
+    loss.to(device)
+    history: dict[str, list[float]] = {"step": [], "loss_actor": []}
+    for step in tqdm(range(steps), desc="policy extraction", disable=not progress):
+        out = loss(sampler.sample())
+        value = out["loss_actor"]
+        if not torch.isfinite(value):
+            raise FloatingPointError(f"extract_policy: non-finite BC loss at step {step} ({_FILE})")
+        optim.zero_grad(set_to_none=True)
+        value.backward()
+        optim.step()
+        if step % log_every == 0 or step == steps - 1:
+            history["step"].append(step)
+            history["loss_actor"].append(float(value.detach()))
+            if logger is not None:
+                logger.log_scalar("extraction/loss_actor", float(value.detach()), step=step)
+    return history
+
+
+def _ensure_td(x: Any) -> TensorDictBase:  # pragma: no cover - small guard for users
+    if not isinstance(x, TensorDictBase):
+        raise TypeError(f"expected a TensorDict, got {type(x).__name__} ({_FILE})")
+    return x if isinstance(x, TensorDict) else x.to_tensordict()
