@@ -1,0 +1,260 @@
+"""recipes/plot_sweep.py and doi_torchrl.pipeline.sweep on fake run folders (no recipe run)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from doi_torchrl.pipeline.sweep import SweepError, _aligned, discover_runs, group_runs, load_run
+
+REPO = Path(__file__).resolve().parents[1]
+PNGS = ("fig2b_eta_l1", "fig3_online", "fig4_training", "skills_height_vs_return")
+Z = 3
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("plot_sweep", REPO / "recipes" / "plot_sweep.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _metrics(eps: float, seed: int) -> dict:
+    """Deterministic, plausible numbers of one run (diversity grows with ε)."""
+    rng = np.random.default_rng(int(100 * eps) + seed)
+    heights = 0.24 + 0.02 * eps * rng.uniform(-1, 1, Z)
+    returns = 90.0 - 10 * eps + rng.uniform(-5, 5, Z)
+    per_skill = [
+        {
+            "skill": z,
+            "return_pct_expert": float(returns[z]),
+            "forward_velocity": 0.5,
+            "world_velocity": 0.45,
+            "base_height": float(heights[z]),
+            "falls": 0,
+            "episode_length": 200.0,
+        }
+        for z in range(Z)
+    ]
+    return {
+        "epsilon": eps,
+        "num_skills": Z,
+        "diversity_scale": 10.0,
+        "seed": seed,
+        "preset": "tiny",
+        "eta_l1_distance": float(0.3 * eps + rng.uniform(0, 0.1)),
+        "sf_l2_distance": float(0.5 * eps + rng.uniform(0, 0.2)),
+        "return_pct_expert": float(returns.mean()),
+        "base_height_std": float(heights.std()),
+        "kl_estimate": [float(eps + 0.1 * rng.normal()) for _ in range(Z)],
+        "kl_estimate_batch": [float(eps) for _ in range(Z)],
+        "multiplier": [float(rng.uniform(0.2, 0.8)) for _ in range(Z)],
+        "expert_return": 150.0,
+        "per_skill": per_skill,
+        "eta_mass_by_source": {"expert": [0.6] * Z, "random": [0.4] * Z},
+        "expert_eta_mass_by_source": {"expert": [0.7], "random": [0.3]},
+        "timings_s": {"doi": 1.0},
+        "total_time_s": 2.0,
+    }
+
+
+def _history(eps: float, seed: int, iterations: int = 6) -> dict:
+    it = list(range(1, iterations + 1))
+    lam = [[1.0 / (1 + t + z + seed) for z in range(Z)] for t in it]
+    phi = [[eps + 1.0 / (t + z + 1) for z in range(Z)] for t in it]
+    return {
+        "iteration": it,
+        "multiplier": lam,
+        "kl_estimate": phi,
+        "eta_l1": [0.1 * t for t in it],
+        "loss_value": [1.0 / t for t in it],
+    }
+
+
+def _write_run(folder: Path, eps: float, seed: int, history: bool = True) -> dict:
+    folder.mkdir(parents=True)
+    m = _metrics(eps, seed)
+    (folder / "metrics.json").write_text(json.dumps(m))
+    (folder / "config.json").write_text(
+        json.dumps({"epsilon": eps, "seed": seed, "preset": {"name": "tiny"}})
+    )
+    if history:
+        (folder / "history.json").write_text(json.dumps(_history(eps, seed)))
+    return m
+
+
+@pytest.fixture
+def sweep(tmp_path: Path) -> tuple[Path, dict]:
+    root = tmp_path / "multirun" / "doi_solo12" / "2025-01-01_00-00-00"
+    runs = {}
+    job = 0
+    for eps in (0.5, 2.0):
+        for seed in (0, 1):
+            runs[(eps, seed)] = _write_run(root / f"{job}-eps{eps}-z{Z}-s{seed}", eps, seed)
+            job += 1
+    return root, runs
+
+
+def _table_rows(text: str) -> dict[str, list[str]]:
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("|") and cells[0] not in ("ε",) and not cells[0].startswith("---"):
+            rows[cells[0]] = cells
+    return rows
+
+
+def test_cli_writes_figures_and_seed_means(sweep, capsys):
+    root, runs = sweep
+    summary = _recipe().main([str(root)])
+    out = root / "plots"  # default --out
+    for name in PNGS:
+        data = (out / f"{name}.png").read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left
+    assert summary["num_runs"] == 4
+
+    table = (out / "table.md").read_text()
+    assert table in capsys.readouterr().out
+    rows = _table_rows(table)
+    assert set(rows) == {"0.5", "2"}
+    saved = json.loads((out / "summary.json").read_text())
+    for eps, key in ((0.5, "0.5"), (2.0, "2")):
+        seeds = [runs[(eps, s)] for s in (0, 1)]
+        cells = rows[key]
+        assert cells[1] == "0, 1"
+        for col, metric, factor, digits in (
+            (2, "eta_l1_distance", 1, 3),
+            (3, "sf_l2_distance", 1, 3),
+            (4, "return_pct_expert", 1, 1),
+            (5, "base_height_std", 100, 3),
+        ):
+            values = factor * np.array([m[metric] for m in seeds])
+            expected = f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}"
+            assert cells[col] == expected, (eps, metric)
+        heights = np.array([sorted(s["base_height"] for s in m["per_skill"]) for m in seeds])
+        assert cells[6] == " / ".join(f"{100 * h:.1f}" for h in heights.mean(0))
+        group = next(g for g in saved["groups"] if g["epsilon"] == eps)
+        assert group["seeds"] == [0, 1]
+        np.testing.assert_allclose(
+            group["eta_l1_distance"]["mean"], np.mean([m["eta_l1_distance"] for m in seeds])
+        )
+        np.testing.assert_allclose(group["skill_heights_sorted"]["mean"], heights.mean(0))
+        assert all(r["has_history"] for r in group["runs"])
+
+
+def test_discovers_multirun_default_tree_and_wandb_runs(tmp_path):
+    multirun = tmp_path / "multirun" / "doi_solo12" / "2025-02-03_04-05-06"
+    _write_run(multirun / f"0-eps1.0-z{Z}-s0", 1.0, 0)
+    tree = tmp_path / "outputs" / "doi_solo12" / "tiny"
+    run_b = tree / f"eps2.0-z{Z}-a10.0-s1"
+    _write_run(run_b, 2.0, 1, history=False)
+    # the recipe's W&B logger writes inside its out_dir: must not count twice
+    nested = run_b / "wandb" / "run-20250101_000000-abc" / "files"
+    nested.mkdir(parents=True)
+    (nested / "wandb-summary.json").write_text("{}")
+    (nested / "config.yaml").write_text("epsilon:\n  value: 2.0\nnum_skills:\n  value: 3\n")
+    # a bare synced W&B run (no metrics.json): read from its summary and config
+    m = _metrics(4.0, 2)
+    bare = tmp_path / "outputs" / "wandb" / "offline-run-20250101_000000-xyz" / "files"
+    bare.mkdir(parents=True)
+    summary = {f"eval/{k}": m[k] for k in ("eta_l1_distance", "sf_l2_distance")}
+    summary |= {f"eval/{k}": m[k] for k in ("return_pct_expert", "base_height_std")}
+    for s in m["per_skill"]:
+        summary[f"eval/base_height/{s['skill']}"] = s["base_height"]
+        summary[f"eval/return_pct_expert/{s['skill']}"] = s["return_pct_expert"]
+        summary[f"train/multiplier/{s['skill']}"] = 0.5
+    (bare / "wandb-summary.json").write_text(json.dumps(summary))
+    (bare / "config.yaml").write_text(
+        "_wandb:\n  value: {cli_version: 0.31.0}\n"
+        "epsilon:\n  desc: null\n  value: 4.0\nnum_skills:\n  value: 3\nseed:\n  value: 2\n"
+        "diversity_scale:\n  value: 10.0\npreset:\n  value: {name: tiny, batch_size: 64}\n"
+    )
+    # the single-policy SMODICE recipe's metrics.json is not a DOI run: skipped
+    smodice = tmp_path / "outputs" / "smodice_solo12" / "tiny" / "s0"
+    smodice.mkdir(parents=True)
+    (smodice / "metrics.json").write_text(json.dumps({"seed": 0, "return_pct_expert": 80.0}))
+
+    # overlapping directories: every run once
+    runs = discover_runs([tmp_path / "multirun", tmp_path / "outputs", tree])
+    assert [(r.epsilon, r.seed, r.source) for r in runs] == [
+        (1.0, 0, "metrics.json"),
+        (2.0, 1, "metrics.json"),
+        (4.0, 2, "wandb"),
+    ]
+    assert runs[0].history is not None and runs[1].history is None
+    assert runs[0].preset == "tiny" and runs[2].preset == "tiny"
+    assert runs[2].diversity_scale == 10.0
+    np.testing.assert_allclose(runs[2].skill_heights, [s["base_height"] for s in m["per_skill"]])
+    assert runs[2].metrics["eta_l1_distance"] == m["eta_l1_distance"]
+    assert runs[2].multiplier == [0.5] * Z and runs[2].kl_estimate == []
+    assert [g.epsilon for g in group_runs(runs)] == [1.0, 2.0, 4.0]
+
+
+def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
+    main = _recipe().main
+    empty = tmp_path / "empty_sweep"
+    (empty / "job0").mkdir(parents=True)
+    with pytest.raises(SweepError, match="no DOI runs.*empty_sweep"):
+        main([str(empty)])
+    with pytest.raises(SweepError, match="not a directory.*nowhere"):
+        main([str(tmp_path / "nowhere")])
+
+    root, _ = sweep
+    bad = root / f"0-eps0.5-z{Z}-s0" / "metrics.json"
+    m = json.loads(bad.read_text())
+    del m["sf_l2_distance"]
+    bad.write_text(json.dumps(m))
+    with pytest.raises(SweepError, match=r"0-eps0\.5-z3-s0/metrics\.json.*'sf_l2_distance'"):
+        main([str(root)])
+
+    other = tmp_path / "other" / "run"
+    _write_run(other, 1.0, 0)
+    m = _metrics(1.0, 0)
+    del m["per_skill"][1]["base_height"]
+    (other / "metrics.json").write_text(json.dumps(m))
+    with pytest.raises(SweepError, match=r"run/metrics\.json.*per_skill\[1\]\.base_height"):
+        load_run(other)
+    m = _metrics(1.0, 0)
+    (other / "metrics.json").write_text(json.dumps(m))
+    h = _history(1.0, 0)
+    h["multiplier"] = [row[:2] for row in h["multiplier"]]
+    (other / "history.json").write_text(json.dumps(h))
+    with pytest.raises(SweepError, match=r"history\.json.*'multiplier'.*\[6, 2\]"):
+        load_run(other)
+
+
+def test_training_curves_align_runs_on_other_grids(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    _write_run(a, 1.0, 0)
+    _write_run(b, 1.0, 1)
+    hb = _history(1.0, 1, iterations=12)
+    hb["iteration"] = [0.5 * t for t in hb["iteration"]]  # logged twice as often
+    (b / "history.json").write_text(json.dumps(hb))
+    runs = [load_run(a), load_run(b)]
+    grid, values = _aligned(runs, "kl_estimate", offset=1.0)
+    np.testing.assert_array_equal(grid, [1, 2, 3, 4, 5, 6])
+    assert values.shape == (6, 2 * Z)  # [T, runs × skills]
+    expected_a = np.array(_history(1.0, 0)["kl_estimate"]) - 1.0
+    np.testing.assert_allclose(values[:, :Z], expected_a)
+    hb_phi = np.array(hb["kl_estimate"])
+    np.testing.assert_allclose(values[:, Z:], hb_phi[1::2] - 1.0)  # t = 1..6 are samples 2, 4..
+
+
+def test_wandb_logs_the_figures_offline(sweep, tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    root, _ = sweep
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    out = tmp_path / "report"
+    _recipe().main([str(root), "--out", str(out), "--wandb"])
+    assert all((out / f"{name}.png").exists() for name in PNGS)
+    (run_dir,) = (out / "wandb").glob("offline-run-*")
+    (log,) = run_dir.glob("run-*.wandb")
+    assert log.stat().st_size > 1000
+    # the report's own W&B run holds no DOI results: a second pass still finds the 4 runs
+    assert len(discover_runs([root, out])) == 4
