@@ -19,10 +19,8 @@ there is refused unless overwrite=true. The configuration lives in recipes/confi
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -48,6 +46,7 @@ from doi_torchrl.pipeline import (
     train_expert_ratios,
     write_skill_videos,
 )
+from doi_torchrl.pipeline.runs import log_files, make_logger, prepare_out_dir, resolve_device
 from doi_torchrl.pipeline.skills import DOI_KEYS
 from doi_torchrl.trainers import DOITrainer, atomic_save
 from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
@@ -76,21 +75,18 @@ def validate_config(cfg: DictConfig) -> None:
         errors.append(f"gamma must lie in [0, 1), got {cfg.gamma!r}")
     if cfg.logger not in ("wandb", "csv", "none", None):
         errors.append(f"logger must be wandb | csv | none, got {cfg.logger!r}")
+    if cfg.extraction.mode not in ("sample", "weighted"):
+        errors.append(f"extraction.mode must be sample | weighted, got {cfg.extraction.mode!r}")
+    if not 0.0 < float(cfg.extraction.temperature) <= 1.0:
+        errors.append(
+            f"extraction.temperature must lie in (0, 1], got {cfg.extraction.temperature}"
+        )
     p = cfg.preset
     for key in ("batch_size", "doi_iterations", "eval_rollouts", "eval_steps"):
         if int(p[key]) < 1:
             errors.append(f"preset.{key} must be >= 1, got {p[key]!r}")
     if errors:
         raise ValueError("invalid configuration:\n  " + "\n  ".join(errors))
-
-
-def resolve_device(name: str) -> torch.device:
-    if name in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device={name!r} but CUDA is not available")
-    return device
 
 
 def default_out_dir(cfg: DictConfig) -> Path:
@@ -105,64 +101,6 @@ def default_out_dir(cfg: DictConfig) -> Path:
         pass
     name = f"eps{cfg.epsilon}-z{cfg.num_skills}-a{cfg.diversity_scale}-s{cfg.seed}"
     return Path("outputs") / "doi_solo12" / cfg.preset.name / name
-
-
-def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:
-    """Create ``out_dir`` with ``config.json``; ``True`` if it resumes a run of the same config."""
-    config_file = out_dir / "config.json"
-    if config_file.exists():
-        previous = json.loads(config_file.read_text())
-        if previous == signature:
-            print(f"resuming the run in {out_dir}")
-            return True
-        if not overwrite:
-            diff = sorted(
-                k for k in set(previous) | set(signature) if previous.get(k) != signature.get(k)
-            )
-            raise FileExistsError(
-                f"{out_dir} holds a run of a different config (differs in {diff}); "
-                "pass overwrite=true to replace it or choose another out_dir"
-            )
-        shutil.rmtree(out_dir)
-    elif out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out_dir} is not empty and holds no run; pass overwrite=true")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(signature, config_file)
-    return False
-
-
-def make_logger(cfg: DictConfig, out_dir: Path, signature: dict):
-    if cfg.logger in (None, "none"):
-        return None
-    from torchrl.record.loggers import CSVLogger, WandbLogger
-
-    name = out_dir.name
-    if cfg.logger == "csv":
-        return CSVLogger(exp_name=name, log_dir=str(out_dir / "logs"))
-    # offline unless the user configured W&B (an API key, or WANDB_MODE=online)
-    mode = os.environ.get("WANDB_MODE") or (
-        "online" if os.environ.get("WANDB_API_KEY") else "offline"
-    )
-    return WandbLogger(
-        exp_name=name,
-        save_dir=str(out_dir),
-        project=cfg.wandb_project,
-        offline=mode == "offline",
-        config=signature,
-    )
-
-
-def log_files(logger, images: dict[str, Path], videos: dict[str, Path]) -> None:
-    """Plots and videos to W&B (the CSV logger keeps them as files in out_dir)."""
-    from torchrl.record.loggers import WandbLogger
-
-    if isinstance(logger, WandbLogger):
-        import wandb
-
-        logger.experiment.log({k: wandb.Image(str(v)) for k, v in images.items()})
-        logger.experiment.log(
-            {k: wandb.Video(str(v), format=v.suffix[1:]) for k, v in videos.items()}
-        )
 
 
 # ----------------------------------------------------------------------------------- the job
@@ -259,12 +197,17 @@ def run(cfg: DictConfig) -> dict:
     lap("doi")
 
     # 4. skill policies by weighted BC on the fixed η_z
+    obs_keys = list(data.offline.observation_keys)
+    obs_indices = None
+    if not cfg.extraction.phase_clock and "phase" in obs_keys:
+        obs_indices = list(range(data.obs_dim - 2))  # "phase" (sin, cos) is appended last
     actor = make_actor(
         data.obs_dim,
         data.action_dim,
         cfg.num_skills,
         stats=data.observation_stats,
         hidden=tuple(P.hidden),
+        obs_indices=obs_indices,
     ).to(device)
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
@@ -275,6 +218,8 @@ def run(cfg: DictConfig) -> dict:
             log_eta,
             P.batch_size,
             keys=["observation", "action"],
+            mode=cfg.extraction.mode,
+            temperature=cfg.extraction.temperature,
             seed=cfg.seed,
             device=device,
         )

@@ -95,13 +95,21 @@ class _SkillActorNet(nn.Module):
         num_skills: int,
         stats: tuple[torch.Tensor, torch.Tensor] | None,
         hidden: Sequence[int],
+        obs_indices: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
-        self.standardize = _stats(stats, obs_dim)
-        self.body = mlp(obs_dim + num_skills, 2 * action_dim, hidden)
+        idx = torch.arange(obs_dim) if obs_indices is None else torch.as_tensor(obs_indices)
+        if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= obs_dim:
+            raise ValueError(f"obs_indices must select features of the {obs_dim}-dim observation")
+        self.register_buffer("obs_indices", idx.long())
+        if stats is not None:
+            stats = (torch.as_tensor(stats[0])[idx], torch.as_tensor(stats[1])[idx])
+        self.standardize = _stats(stats, idx.numel())
+        self.body = mlp(idx.numel() + num_skills, 2 * action_dim, hidden)
         self.params = NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-3)
 
     def forward(self, obs: torch.Tensor, skill: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        obs = obs.index_select(-1, self.obs_indices)
         x = torch.cat([self.standardize(obs), skill.to(obs.dtype)], dim=-1)
         return self.params(self.body(x))
 
@@ -114,10 +122,15 @@ def make_actor(
     stats: tuple[torch.Tensor, torch.Tensor] | None = None,
     obs_key: NestedKey = "observation",
     hidden: Sequence[int] = (256, 256),
+    obs_indices: Sequence[int] | None = None,
 ) -> ProbabilisticActor:
     """π(a | s, z): a Tanh-Gaussian ``ProbabilisticActor`` on ``[-1, 1]`` reading ``obs_key`` and
-    ``"skill"`` (one-hot ``[B, Z]``). Its deterministic action is ``tanh(loc)``."""
-    net = _SkillActorNet(obs_dim, action_dim, num_skills, stats, hidden)
+    ``"skill"`` (one-hot ``[B, Z]``). Its deterministic action is ``tanh(loc)``.
+
+    ``obs_indices`` restricts the policy to some features of the observation (e.g. without the
+    gait-phase clock); the full observation is still what it is fed, so exported policies keep
+    the env's observation layout."""
+    net = _SkillActorNet(obs_dim, action_dim, num_skills, stats, hidden, obs_indices)
     module = TensorDictModule(net, in_keys=[obs_key, "skill"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,

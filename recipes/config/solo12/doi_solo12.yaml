@@ -22,8 +22,13 @@ expert_features: [[base_linvel, [0, 1]], [base_angvel, [2]]]
 # skill discriminator q(z|s): the state minus the expert projection (base height, vertical
 # velocity, roll/pitch rates, gravity direction, joint positions), standardised with D_O's stats
 skill_features: [[base_height, null], [base_linvel, [2]], [base_angvel, [0, 1]], [gravity, null], [joint_pos, null]]
-# the policy and V read the full observation (+ the gait-phase clock)
-phase_clock: true
+# the policy and V read the full observation (the datasets include the gait-phase clock)
+
+# --- policy extraction: weighted BC on the fixed η_z (Lemma 3.2) ---
+extraction:
+  mode: sample          # sample: rows drawn ∝ η_z (default) | weighted: uniform rows, loss η_z·log π
+  temperature: 1.0      # η_z^τ; τ < 1 lowers variance, biased towards D_O (1 = unbiased)
+  phase_clock: true     # the policy reads the gait-phase clock (sin, cos) of the observation
 
 seed: 0
 data_seed: 0

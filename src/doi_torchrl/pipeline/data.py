@@ -74,7 +74,7 @@ class SoloData:
     env_options: dict[str, Any]
     observation_stats: tuple[torch.Tensor, torch.Tensor]
     expert_feature_stats: tuple[torch.Tensor, torch.Tensor]
-    skill_feature_stats: tuple[torch.Tensor, torch.Tensor]
+    skill_feature_stats: tuple[torch.Tensor, torch.Tensor] | None
     sf_stats: tuple[torch.Tensor, torch.Tensor]
     source_names: list[str] = field(default_factory=list)
 
@@ -124,8 +124,10 @@ def load_solo12_data(
     off_e, _ = _standardised(offline_td, expert_features, expert_td)
     expert_td.set("expert_features", exp_e)
     offline_td.set("expert_features", off_e)
-    off_q, skill_stats = _standardised(offline_td, skill_features)
-    offline_td.set("skill_features", off_q)
+    skill_stats = None
+    if skill_features:  # the single-policy SMODICE baseline has no skill discriminator
+        off_q, skill_stats = _standardised(offline_td, skill_features)
+        offline_td.set("skill_features", off_q)
 
     obs = offline_td["observation"]
     obs_stats = (obs.mean(0), obs.std(0, unbiased=False).clamp_min(1e-6))

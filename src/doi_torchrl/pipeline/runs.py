@@ -1,0 +1,87 @@
+"""Run directories, devices and loggers of the SOLO12 recipes.
+
+An ``out_dir`` holds one run: ``config.json`` is its signature (the resolved config minus keys
+that do not change results). Re-running the same signature into it resumes; another signature
+is refused unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from doi_torchrl.pipeline.outputs import atomic_write_json
+
+__all__ = ["log_files", "make_logger", "prepare_out_dir", "resolve_device"]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={name!r} but CUDA is not available")
+    return device
+
+
+def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:
+    """Create ``out_dir`` with ``config.json``; ``True`` if it resumes a run of the same config."""
+    config_file = out_dir / "config.json"
+    if config_file.exists():
+        previous = json.loads(config_file.read_text())
+        if previous == signature:
+            print(f"resuming the run in {out_dir}")
+            return True
+        if not overwrite:
+            diff = sorted(
+                k for k in set(previous) | set(signature) if previous.get(k) != signature.get(k)
+            )
+            raise FileExistsError(
+                f"{out_dir} holds a run of a different config (differs in {diff}); "
+                "pass overwrite=true to replace it or choose another out_dir"
+            )
+        shutil.rmtree(out_dir)
+    elif out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out_dir} is not empty and holds no run; pass overwrite=true")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(signature, config_file)
+    return False
+
+
+def make_logger(cfg: Any, out_dir: Path, signature: dict):
+    if cfg.logger in (None, "none"):
+        return None
+    from torchrl.record.loggers import CSVLogger, WandbLogger
+
+    name = out_dir.name
+    if cfg.logger == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(out_dir / "logs"))
+    # offline unless the user configured W&B (an API key, or WANDB_MODE=online)
+    mode = os.environ.get("WANDB_MODE") or (
+        "online" if os.environ.get("WANDB_API_KEY") else "offline"
+    )
+    return WandbLogger(
+        exp_name=name,
+        save_dir=str(out_dir),
+        project=cfg.wandb_project,
+        offline=mode == "offline",
+        config=signature,
+    )
+
+
+def log_files(logger, images: dict[str, Path], videos: dict[str, Path]) -> None:
+    """Plots and videos to W&B (the CSV logger keeps them as files in out_dir)."""
+    from torchrl.record.loggers import WandbLogger
+
+    if isinstance(logger, WandbLogger):
+        import wandb
+
+        logger.experiment.log({k: wandb.Image(str(v)) for k, v in images.items()})
+        logger.experiment.log(
+            {k: wandb.Video(str(v), format=v.suffix[1:]) for k, v in videos.items()}
+        )

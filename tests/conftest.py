@@ -1,0 +1,16 @@
+"""Test-session settings shared by every test module.
+
+* One torch thread: the tests use tiny tensors, for which a second thread on this 2-core machine
+  only adds synchronisation cost (and results stay bit-reproducible).
+* Headless rendering (EGL) and W&B offline: nothing may reach the network.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("WANDB_MODE", "offline")
+os.environ.setdefault("WANDB_SILENT", "true")
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
