@@ -31,25 +31,25 @@ from omegaconf import DictConfig, OmegaConf
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from doi_torchrl.data.sampling import TransitionSampler
-from doi_torchrl.envs import Solo12Env, TrotGait
-from doi_torchrl.evaluation import evaluate_skills
-from doi_torchrl.models import make_actor
 from doi_torchrl.pipeline import (
     atomic_write_json,
-    build_doi_loss,
     dataset_skill_log_weights,
     export_policies,
-    load_solo12_data,
     plot_source_mass,
     plot_training,
     skill_weight_report,
-    train_expert_ratios,
     write_skill_videos,
+)
+from doi_torchrl.pipeline.config import (
+    actor_from_config,
+    doi_loss_from_config,
+    evaluate_from_config,
+    expert_stage,
+    train_policy,
 )
 from doi_torchrl.pipeline.runs import log_files, make_logger, prepare_out_dir, resolve_device
 from doi_torchrl.pipeline.skills import DOI_KEYS
 from doi_torchrl.trainers import DOITrainer, atomic_save
-from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
 # keys that do not change the results (everything else must match to resume an out_dir)
 _NON_RESULT_KEYS = ("logger", "progress", "overwrite", "out_dir", "device", "wandb_project")
@@ -116,7 +116,6 @@ def run(cfg: DictConfig) -> dict:
     }
     out_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg)
     resumed = prepare_out_dir(out_dir, signature, bool(cfg.overwrite))
-    data_dir = Path(cfg.data_dir or f"outputs/data/solo12-{P.data_preset}-s{cfg.data_seed}")
     logger = make_logger(cfg, out_dir, signature)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -124,50 +123,12 @@ def run(cfg: DictConfig) -> dict:
     def lap(name: str) -> None:
         timings[name] = round(time.perf_counter() - t0 - sum(timings.values()), 2)
 
-    # 0. datasets and the projections Π
-    data = load_solo12_data(
-        data_dir,
-        preset=P.data_preset,
-        seed=cfg.data_seed,
-        expert_features=[tuple(x) for x in cfg.expert_features],
-        skill_features=[tuple(x) for x in cfg.skill_features],
-        progress=cfg.progress,
-    )
-    lap("data")
-
-    # 1-2. expert classifier c(s) and SMODICE expert ratios log η_Ẽ (cached beside the data)
-    ratios = train_expert_ratios(
-        data,
-        batch_size=P.batch_size,
-        disc_steps=P.state_disc_steps,
-        smodice_steps=P.smodice_steps,
-        gamma=cfg.gamma,
-        hidden=tuple(P.hidden),
-        disc_hidden=tuple(P.disc_hidden),
-        lr=P.lr,
-        seed=cfg.data_seed,
-        device=device,
-        cache_dir=data_dir / "cache",
-        logger=logger,
-        progress=cfg.progress,
-    )
-    data.offline_td.set("expert_log_weight", ratios.log_weights)
-    lap("expert_ratios")
+    # 0-2. datasets and projections Π; expert classifier c(s) and SMODICE log η_Ẽ (cached)
+    data, ratios = expert_stage(cfg, device, logger)
+    lap("data_and_expert_ratios")
 
     # 3. DOI: alternating phases over V_z, q(z|s), μ_z
-    loss = build_doi_loss(
-        data,
-        num_skills=cfg.num_skills,
-        epsilon=cfg.epsilon,
-        gamma=cfg.gamma,
-        diversity_scale=cfg.diversity_scale,
-        ensemble_size=cfg.ensemble_size,
-        info_gain_coef=cfg.info_gain_coef,
-        fixed_multiplier=cfg.fixed_multiplier,
-        hidden=tuple(P.hidden),
-        disc_hidden=tuple(P.disc_hidden),
-        seed=cfg.seed,
-    )
+    loss = doi_loss_from_config(cfg, data)
     sampler = TransitionSampler(
         data.offline_td,
         P.batch_size,
@@ -197,52 +158,28 @@ def run(cfg: DictConfig) -> dict:
     lap("doi")
 
     # 4. skill policies by weighted BC on the fixed η_z
-    obs_keys = list(data.offline.observation_keys)
-    obs_indices = None
-    if not cfg.extraction.phase_clock and "phase" in obs_keys:
-        obs_indices = list(range(data.obs_dim - 2))  # "phase" (sin, cos) is appended last
-    actor = make_actor(
-        data.obs_dim,
-        data.action_dim,
-        cfg.num_skills,
-        stats=data.observation_stats,
-        hidden=tuple(P.hidden),
-        obs_indices=obs_indices,
-    ).to(device)
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
+        actor = actor_from_config(cfg, data, cfg.num_skills, phase_clock=cfg.extraction.phase_clock)
+        actor = actor.to(device)
         actor.load_state_dict(torch.load(policy_file, map_location=device))
     else:
-        bc_sampler = SkillWeightedSampler(
-            data.offline_td,
+        actor = train_policy(
+            cfg,
+            data,
             log_eta,
-            P.batch_size,
-            keys=["observation", "action"],
+            device,
             mode=cfg.extraction.mode,
             temperature=cfg.extraction.temperature,
+            phase_clock=cfg.extraction.phase_clock,
             seed=cfg.seed,
-            device=device,
+            logger=logger,
         )
-        torch.manual_seed(cfg.seed)
-        extract_policy(actor, bc_sampler, P.bc_steps, lr=P.lr, progress=cfg.progress, logger=logger)
         atomic_save(actor.state_dict(), policy_file)
     lap("policy_extraction")
 
     # 5. evaluation: every skill at once in one batched env, the expert gait beside it
-    def make_env(n: int, seed: int) -> Solo12Env:
-        return Solo12Env(n, device=device, seed=seed, **data.env_options)
-
-    result = evaluate_skills(
-        make_env,
-        actor,
-        cfg.num_skills,
-        TrotGait(),
-        rollouts=P.eval_rollouts,
-        steps=P.eval_steps,
-        sf_stats=data.sf_stats,
-        gamma=cfg.gamma,
-        seed=10_000 + cfg.seed,
-    )
+    result, make_env = evaluate_from_config(cfg, data, actor, cfg.num_skills, device)
     lap("evaluation")
 
     # 6. outputs

@@ -23,20 +23,20 @@ from omegaconf import DictConfig, OmegaConf
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.envs import Solo12Env, TrotGait
-from doi_torchrl.evaluation import evaluate_skills
-from doi_torchrl.models import make_actor
 from doi_torchrl.pipeline import (
     atomic_write_json,
     export_policies,
-    load_solo12_data,
     plot_source_mass,
-    train_expert_ratios,
     write_skill_videos,
+)
+from doi_torchrl.pipeline.config import (
+    actor_from_config,
+    evaluate_from_config,
+    expert_stage,
+    train_policy,
 )
 from doi_torchrl.pipeline.runs import log_files, make_logger, prepare_out_dir, resolve_device
 from doi_torchrl.trainers import atomic_save
-from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
 _NON_RESULT_KEYS = ("logger", "progress", "overwrite", "out_dir", "device", "wandb_project")
 
@@ -54,69 +54,23 @@ def run(cfg: DictConfig) -> dict:
     }
     out_dir = Path(cfg.out_dir or f"outputs/smodice_solo12/{P.name}/s{cfg.seed}")
     resumed = prepare_out_dir(out_dir, signature, bool(cfg.overwrite))
-    data_dir = Path(cfg.data_dir or f"outputs/data/solo12-{P.data_preset}-s{cfg.data_seed}")
     logger = make_logger(cfg, out_dir, signature)
     t0 = time.perf_counter()
 
     # 1-2. expert classifier and SMODICE ratios (shared cache with the DOI recipe)
-    data = load_solo12_data(
-        data_dir,
-        preset=P.data_preset,
-        seed=cfg.data_seed,
-        expert_features=[tuple(x) for x in cfg.expert_features],
-        skill_features=[],
-        progress=cfg.progress,
-    )
-    ratios = train_expert_ratios(
-        data,
-        batch_size=P.batch_size,
-        disc_steps=P.state_disc_steps,
-        smodice_steps=P.smodice_steps,
-        gamma=cfg.gamma,
-        hidden=tuple(P.hidden),
-        disc_hidden=tuple(P.disc_hidden),
-        lr=P.lr,
-        seed=cfg.data_seed,
-        device=device,
-        cache_dir=data_dir / "cache",
-        logger=logger,
-        progress=cfg.progress,
-    )
+    data, ratios = expert_stage(cfg, device, logger, skill_features=False)
 
     # 3. weighted BC on η_Ẽ (one "skill")
-    actor = make_actor(
-        data.obs_dim, data.action_dim, 1, stats=data.observation_stats, hidden=tuple(P.hidden)
-    ).to(device)
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
+        actor = actor_from_config(cfg, data, 1).to(device)
         actor.load_state_dict(torch.load(policy_file, map_location=device))
     else:
-        sampler = SkillWeightedSampler(
-            data.offline_td,
-            ratios.log_weights,
-            P.batch_size,
-            keys=["observation", "action"],
-            seed=cfg.seed,
-            device=device,
-        )
-        extract_policy(actor, sampler, P.bc_steps, lr=P.lr, progress=cfg.progress, logger=logger)
+        actor = train_policy(cfg, data, ratios.log_weights, device, seed=cfg.seed, logger=logger)
         atomic_save(actor.state_dict(), policy_file)
 
     # 4. evaluation against the scripted expert from the same initial states
-    def make_env(n: int, seed: int) -> Solo12Env:
-        return Solo12Env(n, device=device, seed=seed, **data.env_options)
-
-    result = evaluate_skills(
-        make_env,
-        actor,
-        1,
-        TrotGait(),
-        rollouts=P.eval_rollouts,
-        steps=P.eval_steps,
-        sf_stats=data.sf_stats,
-        gamma=cfg.gamma,
-        seed=10_000 + cfg.seed,
-    )
+    result, make_env = evaluate_from_config(cfg, data, actor, 1, device)
     skill = result.per_skill[0]
     metrics = {
         "seed": cfg.seed,

@@ -7,7 +7,6 @@ defaults:
 
 gamma: 0.99
 expert_features: [[base_linvel, [0, 1]], [base_angvel, [2]]]
-skill_features: []     # unused (one policy)
 seed: 0
 data_seed: 0
 device: auto

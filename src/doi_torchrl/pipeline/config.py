@@ -1,0 +1,162 @@
+"""Build the pipeline's stages from a recipe config (``recipes/config/solo12/*.yaml``).
+
+One place maps config keys to stage arguments, so the DOI recipe, the SMODICE baseline and the
+extraction study build exactly the same data, expert ratios, DOI loss and policy.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from doi_torchrl.models import make_actor
+from doi_torchrl.objectives.doi import DOILoss
+from doi_torchrl.pipeline.data import SoloData, load_solo12_data
+from doi_torchrl.pipeline.expert import ExpertRatios, train_expert_ratios
+from doi_torchrl.pipeline.skills import build_doi_loss
+
+__all__ = [
+    "actor_from_config",
+    "data_dir_from_config",
+    "doi_loss_from_config",
+    "evaluate_from_config",
+    "expert_stage",
+    "train_policy",
+]
+
+
+def data_dir_from_config(cfg: Any) -> Path:
+    """``cfg.data_dir`` or the shared cache ``outputs/data/solo12-<data preset>-s<data_seed>``."""
+    return Path(cfg.data_dir or f"outputs/data/solo12-{cfg.preset.data_preset}-s{cfg.data_seed}")
+
+
+def expert_stage(
+    cfg: Any, device: torch.device, logger: Any = None, *, skill_features: bool = True
+) -> tuple[SoloData, ExpertRatios]:
+    """Datasets with the projections Π, then c(s) and SMODICE's log η_Ẽ (cached), written into
+    the offline working copy as ``"expert_log_weight"``."""
+    p = cfg.preset
+    data_dir = data_dir_from_config(cfg)
+    data = load_solo12_data(
+        data_dir,
+        preset=p.data_preset,
+        seed=cfg.data_seed,
+        expert_features=[tuple(x) for x in cfg.expert_features],
+        skill_features=[tuple(x) for x in cfg.skill_features] if skill_features else [],
+        progress=cfg.progress,
+    )
+    ratios = train_expert_ratios(
+        data,
+        batch_size=p.batch_size,
+        disc_steps=p.state_disc_steps,
+        smodice_steps=p.smodice_steps,
+        gamma=cfg.gamma,
+        hidden=tuple(p.hidden),
+        disc_hidden=tuple(p.disc_hidden),
+        lr=p.lr,
+        seed=cfg.data_seed,
+        device=device,
+        cache_dir=data_dir / "cache",
+        logger=logger,
+        progress=cfg.progress,
+    )
+    data.offline_td.set("expert_log_weight", ratios.log_weights)
+    return data, ratios
+
+
+def doi_loss_from_config(cfg: Any, data: SoloData) -> DOILoss:
+    """The :class:`DOILoss` of the config (V_z, q(z|s) on ``"skill_features"``, no actor)."""
+    p = cfg.preset
+    return build_doi_loss(
+        data,
+        num_skills=cfg.num_skills,
+        epsilon=cfg.epsilon,
+        gamma=cfg.gamma,
+        diversity_scale=cfg.diversity_scale,
+        ensemble_size=cfg.ensemble_size,
+        info_gain_coef=cfg.info_gain_coef,
+        fixed_multiplier=cfg.fixed_multiplier,
+        hidden=tuple(p.hidden),
+        disc_hidden=tuple(p.disc_hidden),
+        seed=cfg.seed,
+    )
+
+
+def actor_from_config(
+    cfg: Any, data: SoloData, num_skills: int, *, phase_clock: bool = True
+) -> torch.nn.Module:
+    """π(a|s, z) on the full observation, or without the trailing gait-phase clock."""
+    obs_indices = None
+    if not phase_clock and "phase" in data.offline.observation_keys:
+        if data.offline.observation_keys[-1] != "phase":
+            raise ValueError("the gait-phase clock must be the last observation key to drop it")
+        obs_indices = list(range(data.obs_dim - 2))
+    return make_actor(
+        data.obs_dim,
+        data.action_dim,
+        num_skills,
+        stats=data.observation_stats,
+        hidden=tuple(cfg.preset.hidden),
+        obs_indices=obs_indices,
+    )
+
+
+def train_policy(
+    cfg: Any,
+    data: SoloData,
+    log_weights: torch.Tensor,
+    device: torch.device,
+    *,
+    mode: str = "sample",
+    temperature: float = 1.0,
+    phase_clock: bool = True,
+    seed: int = 0,
+    logger: Any = None,
+) -> torch.nn.Module:
+    """Weighted BC of a fresh π(a|s, z) on fixed log-weights ``[N, Z]`` (Lemma 3.2)."""
+    from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
+
+    torch.manual_seed(seed)
+    actor = actor_from_config(cfg, data, log_weights.shape[1], phase_clock=phase_clock)
+    actor = actor.to(device)
+    sampler = SkillWeightedSampler(
+        data.offline_td,
+        log_weights,
+        cfg.preset.batch_size,
+        keys=["observation", "action"],
+        mode=mode,
+        temperature=temperature,
+        seed=seed,
+        device=device,
+    )
+    extract_policy(
+        actor, sampler, cfg.preset.bc_steps, lr=cfg.preset.lr, progress=cfg.progress, logger=logger
+    )
+    return actor
+
+
+def evaluate_from_config(
+    cfg: Any, data: SoloData, actor: torch.nn.Module, num_skills: int, device: torch.device
+):
+    """:func:`~doi_torchrl.evaluation.evaluate_skills` in the env the data was collected in,
+    against the scripted reference gait from the same initial states."""
+    from doi_torchrl.envs import Solo12Env, TrotGait
+    from doi_torchrl.evaluation import evaluate_skills
+
+    def make_env(n: int, seed: int) -> Solo12Env:
+        return Solo12Env(n, device=device, seed=seed, **data.env_options)
+
+    result = evaluate_skills(
+        make_env,
+        actor,
+        num_skills,
+        TrotGait(),
+        rollouts=cfg.preset.eval_rollouts,
+        steps=cfg.preset.eval_steps,
+        sf_stats=data.sf_stats,
+        gamma=cfg.gamma,
+        seed=10_000 + cfg.seed,
+    )
+    return result, make_env
