@@ -1,0 +1,183 @@
+"""What each policy-extraction choice buys, on finished DOI runs (same η_z, same seeds).
+
+    python recipes/extraction_study.py outputs/sweeps/quick/*-eps1.0-z3-s* [--out table.md]
+
+For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI checkpoint gives
+η_z(s, a) over D_O; each variant below then fits fresh skill policies to those fixed weights
+(Lemma 3.2) and evaluates them in Solo12Env exactly like the recipe:
+
+* ``default``: rows drawn ∝ η_z (weight-proportional sampling), gait-phase clock in the input;
+* ``weighted_loss``: uniform rows, loss −η_z log π (the textbook estimator);
+* ``no_phase_clock``: the default without the clock features;
+* ``tempered_0.5``: rows ∝ η_z^0.5 (lower variance, biased towards D_O);
+* ``best_of_3``: three BC seeds on 90% of D_O, the one with the highest held-out η-weighted
+  log-likelihood kept (selection uses offline data only).
+
+Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
+falls, and how well each skill's height follows its η-weighted data height (correlation, mean
+absolute error) — the prototype's weak link (DESIGN §4b).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
+from doi_torchrl.pipeline import dataset_skill_log_weights
+from doi_torchrl.pipeline.config import (
+    doi_loss_from_config,
+    evaluate_from_config,
+    expert_stage,
+    train_policy,
+)
+from doi_torchrl.pipeline.outputs import atomic_write_json
+from doi_torchrl.pipeline.runs import resolve_device
+
+VARIANTS = {
+    "default": {},
+    "weighted_loss": {"mode": "weighted"},
+    "no_phase_clock": {"phase_clock": False},
+    "tempered_0.5": {"temperature": 0.5},
+    "best_of_3": {"select": 3},
+}
+
+
+@torch.no_grad()
+def held_out_log_likelihood(actor, data, log_eta, rows: torch.Tensor, device) -> float:
+    """Σ_z E_{D_O}[η_z log π(a|s, z)] / |Z| on held-out ``rows`` (η_z normalised on them)."""
+    loss = WeightedBCLoss(actor)
+    td = data.offline_td[rows].select("observation", "action").to(device)
+    eta = torch.softmax(log_eta[rows], 0) * rows.numel()
+    total = 0.0
+    for z in range(log_eta.shape[1]):  # evaluation only, not a training hot path
+        batch = td.clone()
+        batch.set(
+            "skill",
+            torch.nn.functional.one_hot(torch.full((rows.numel(),), z), log_eta.shape[1])
+            .float()
+            .to(device),
+        )
+        lp = loss.log_prob(batch).reshape(-1)
+        total += float((eta[:, z].to(device) * lp).mean())
+    return total / log_eta.shape[1]
+
+
+def fit(cfg, data, log_eta, device, seed: int, variant: dict):
+    kw = {k: v for k, v in variant.items() if k != "select"}
+    select = variant.get("select", 0)
+    if not select:
+        return train_policy(cfg, data, log_eta, device, seed=seed, **kw), {}
+    gen = torch.Generator().manual_seed(seed)
+    held = torch.rand(log_eta.shape[0], generator=gen) < 0.1
+    train_w = log_eta.masked_fill(held.unsqueeze(1), float("-inf"))
+    rows = held.nonzero().squeeze(1)
+    best, scores = None, []
+    for k in range(select):
+        actor = train_policy(cfg, data, train_w, device, seed=seed + 1000 * k, **kw)
+        scores.append(held_out_log_likelihood(actor, data, log_eta, rows, device))
+        if best is None or scores[-1] > max(scores[:-1]):
+            best = actor
+    return best, {"held_out_log_likelihood": scores}
+
+
+def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
+    cfg = OmegaConf.create(json.loads((run_dir / "config.json").read_text()))
+    cfg.progress = False
+    cfg.data_dir = cfg.get("data_dir")
+    data, ratios = expert_stage(cfg, device)
+    loss = doi_loss_from_config(cfg, data)
+    state = torch.load(
+        run_dir / "checkpoints" / "checkpoint.pt", map_location="cpu", weights_only=False
+    )
+    loss.load_state_dict(state["loss"])
+    log_eta = dataset_skill_log_weights(loss, data.offline_td, device=device)
+    eta = log_eta.exp()
+    height = data.offline_td["base_height"].reshape(-1, 1)
+    data_heights = (eta * height).sum(0) / eta.sum(0)
+    rows = []
+    for name, variant in variants.items():
+        actor, extra = fit(cfg, data, log_eta, device, int(cfg.seed), variant)
+        result, _ = evaluate_from_config(cfg, data, actor, cfg.num_skills, device)
+        heights = torch.tensor([s["base_height"] for s in result.per_skill])
+        corr = torch.corrcoef(torch.stack([heights, data_heights.float()]))[0, 1]
+        rows.append(
+            {
+                "run": run_dir.name,
+                "seed": int(cfg.seed),
+                "epsilon": float(cfg.epsilon),
+                "variant": name,
+                "return_pct_expert": result.return_pct_expert,
+                "height_span_cm": 100 * float(heights.max() - heights.min()),
+                "base_height_std_cm": 100 * result.base_height_std,
+                "falls": sum(s["falls"] for s in result.per_skill),
+                "height_corr_with_weights": float(corr),
+                "height_abs_error_cm": 100 * float((heights - data_heights).abs().mean()),
+                "skill_heights": heights.tolist(),
+                "weighted_data_heights": data_heights.tolist(),
+                **extra,
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    cols = [
+        "return_pct_expert",
+        "height_span_cm",
+        "base_height_std_cm",
+        "falls",
+        "height_corr_with_weights",
+        "height_abs_error_cm",
+    ]
+    lines = ["| variant | runs | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for name in dict.fromkeys(r["variant"] for r in rows):
+        sel = [r for r in rows if r["variant"] == name]
+        cells = []
+        for c in cols:
+            v = torch.tensor([float(r[c]) for r in sel])
+            cells.append(
+                f"{v.mean():.2f} ± {v.std(unbiased=False):.2f}"
+                if len(sel) > 1
+                else f"{v.mean():.2f}"
+            )
+        lines.append(f"| {name} | {len(sel)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> str:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="finished doi_solo12 run directories")
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--out", type=Path, default=None, help="markdown table (and .json)")
+    parser.add_argument("--device", default="auto")
+    args = parser.parse_args(argv)
+    device = resolve_device(args.device)
+    for run in args.runs:
+        if not (run / "checkpoints" / "checkpoint.pt").is_file():
+            sys.exit(f"extraction_study: {run} holds no DOI checkpoint (checkpoints/checkpoint.pt)")
+    rows = []
+    for run in args.runs:
+        rows += study_run(run, {k: VARIANTS[k] for k in args.variants}, device)
+    text = table(rows)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_name(f".tmp-{args.out.name}")
+        tmp.write_text(text + "\n")
+        os.replace(tmp, args.out)
+        atomic_write_json(rows, args.out.with_suffix(".json"))
+    return text
+
+
+if __name__ == "__main__":
+    main()
