@@ -8,9 +8,8 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
-export WANDB_MODE ?= offline
 
-.PHONY: run test lint install clean
+.PHONY: run example test lint install clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,6 +21,9 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
+	$(BIN)/python recipes/doi_solo12.py
+
+example: $(STAMP)
 	$(BIN)/python examples/tabular_smodice.py
 
 test: $(STAMP)

@@ -47,12 +47,15 @@ from doi_torchrl.pipeline.config import (
     expert_stage,
     train_policy,
 )
-from doi_torchrl.pipeline.runs import log_files, make_logger, prepare_out_dir, resolve_device
+from doi_torchrl.pipeline.runs import (
+    log_files,
+    make_logger,
+    prepare_out_dir,
+    resolve_device,
+    run_signature,
+)
 from doi_torchrl.pipeline.skills import DOI_KEYS
 from doi_torchrl.trainers import DOITrainer, atomic_save
-
-# keys that do not change the results (everything else must match to resume an out_dir)
-_NON_RESULT_KEYS = ("logger", "progress", "overwrite", "out_dir", "device", "wandb_project")
 
 
 # ----------------------------------------------------------------------------- config helpers
@@ -108,12 +111,10 @@ def run(cfg: DictConfig) -> dict:
     validate_config(cfg)
     P = cfg.preset
     device = resolve_device(cfg.device)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
     torch.manual_seed(cfg.seed)
-    signature = {
-        k: v
-        for k, v in OmegaConf.to_container(cfg, resolve=True).items()
-        if k not in _NON_RESULT_KEYS
-    }
+    signature = run_signature(cfg)
     out_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg)
     resumed = prepare_out_dir(out_dir, signature, bool(cfg.overwrite))
     logger = make_logger(cfg, out_dir, signature)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -35,10 +35,14 @@ from doi_torchrl.pipeline.config import (
     expert_stage,
     train_policy,
 )
-from doi_torchrl.pipeline.runs import log_files, make_logger, prepare_out_dir, resolve_device
+from doi_torchrl.pipeline.runs import (
+    log_files,
+    make_logger,
+    prepare_out_dir,
+    resolve_device,
+    run_signature,
+)
 from doi_torchrl.trainers import atomic_save
-
-_NON_RESULT_KEYS = ("logger", "progress", "overwrite", "out_dir", "device", "wandb_project")
 
 
 def run(cfg: DictConfig) -> dict:
@@ -46,12 +50,10 @@ def run(cfg: DictConfig) -> dict:
     if not 0.0 <= float(cfg.gamma) < 1.0:
         raise ValueError(f"gamma must lie in [0, 1), got {cfg.gamma!r}")
     device = resolve_device(cfg.device)
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
     torch.manual_seed(cfg.seed)
-    signature = {
-        k: v
-        for k, v in OmegaConf.to_container(cfg, resolve=True).items()
-        if k not in _NON_RESULT_KEYS
-    }
+    signature = run_signature(cfg)
     out_dir = Path(cfg.out_dir or f"outputs/smodice_solo12/{P.name}/s{cfg.seed}")
     resumed = prepare_out_dir(out_dir, signature, bool(cfg.overwrite))
     logger = make_logger(cfg, out_dir, signature)

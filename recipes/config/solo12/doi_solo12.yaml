@@ -32,7 +32,8 @@ extraction:
 
 seed: 0
 data_seed: 0
-device: auto            # auto | cpu | cuda | cuda:N
+device: auto
+num_threads: null      # torch CPU threads (null: torch's default); 1 is often faster on 2-core CPUs            # auto | cpu | cuda | cuda:N
 logger: csv             # wandb | csv | none
 wandb_project: doi-torchrl
 out_dir: null           # default: outputs/doi_solo12/<preset>/eps<ε>-z<Z>-a<α>-s<seed>

@@ -10,6 +10,7 @@ expert_features: [[base_linvel, [0, 1]], [base_angvel, [2]]]
 seed: 0
 data_seed: 0
 device: auto
+num_threads: null      # torch CPU threads (null: torch's default); 1 is often faster on 2-core CPUs
 logger: csv            # wandb | csv | none
 wandb_project: doi-torchrl
 out_dir: null          # default: outputs/smodice_solo12/<preset>/s<seed>

@@ -145,10 +145,11 @@ def export_policies(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    example = torch.zeros(1, obs_dim)
+    example = torch.zeros(2, obs_dim)
+    batch = {0: torch.export.Dim.DYNAMIC}  # any batch size
     for z in range(num_skills):
         module = copy.deepcopy(DeployablePolicy(actor, z, num_skills)).to("cpu").eval()
-        program = torch.export.export(module, (example,))
+        program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
         path = out_dir / f"skill_{z}.pt2"
         tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
         torch.export.save(program, tmp)

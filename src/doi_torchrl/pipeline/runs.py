@@ -17,7 +17,34 @@ import torch
 
 from doi_torchrl.pipeline.outputs import atomic_write_json
 
-__all__ = ["log_files", "make_logger", "prepare_out_dir", "resolve_device"]
+__all__ = [
+    "NON_RESULT_KEYS",
+    "log_files",
+    "make_logger",
+    "prepare_out_dir",
+    "resolve_device",
+    "run_signature",
+    "wandb_configured",
+]
+
+#: Config keys that do not change a run's results (everything else must match to resume).
+NON_RESULT_KEYS = (
+    "logger",
+    "progress",
+    "overwrite",
+    "out_dir",
+    "device",
+    "num_threads",
+    "wandb_project",
+)
+
+
+def run_signature(cfg: Any) -> dict:
+    """The resolved config minus :data:`NON_RESULT_KEYS`: what ``config.json`` records."""
+    from omegaconf import OmegaConf
+
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    return {k: v for k, v in resolved.items() if k not in NON_RESULT_KEYS}
 
 
 def resolve_device(name: str) -> torch.device:
@@ -53,6 +80,22 @@ def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:
     return False
 
 
+def wandb_configured() -> bool:
+    """W&B runs online only if the user set it up: ``WANDB_MODE`` (honoured as given), an API
+    key in the environment or stored by ``wandb login`` (``~/.netrc``). Otherwise offline."""
+    mode = os.environ.get("WANDB_MODE")
+    if mode:
+        return mode in ("online", "run")
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    import netrc
+
+    try:
+        return netrc.netrc().authenticators("api.wandb.ai") is not None
+    except (FileNotFoundError, netrc.NetrcParseError, OSError):
+        return False
+
+
 def make_logger(cfg: Any, out_dir: Path, signature: dict):
     if cfg.logger in (None, "none"):
         return None
@@ -61,10 +104,7 @@ def make_logger(cfg: Any, out_dir: Path, signature: dict):
     name = out_dir.name
     if cfg.logger == "csv":
         return CSVLogger(exp_name=name, log_dir=str(out_dir / "logs"))
-    # offline unless the user configured W&B (an API key, or WANDB_MODE=online)
-    mode = os.environ.get("WANDB_MODE") or (
-        "online" if os.environ.get("WANDB_API_KEY") else "offline"
-    )
+    mode = "online" if wandb_configured() else "offline"
     return WandbLogger(
         exp_name=name,
         save_dir=str(out_dir),
