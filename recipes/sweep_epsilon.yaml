@@ -10,8 +10,8 @@
 # each agent pulls the next configuration of the grid until all 12 have run. `wandb sweep` and
 # `wandb agent` need a W&B account (`wandb login`) and the network.
 #
-# Offline by default: the recipe logs to W&B online only when WANDB_MODE=online or WANDB_API_KEY
-# is set in the agent's environment; otherwise each run is written as an offline run under
+# Offline by default: the recipe logs to W&B online only when WANDB_MODE=online, WANDB_API_KEY
+# is set, or `wandb login` stored a key (~/.netrc); otherwise each run is written as an offline run under
 # <out_dir>/wandb/offline-run-* (upload it later with `wandb sync <that folder>`). Everything
 # else the recipe writes (metrics.json, plots, videos, checkpoints, policies) lands in the run's
 # out_dir, by default outputs/doi_solo12/<preset>/eps<ε>-z<Z>-a<α>-s<seed>: every grid point has
