@@ -17,14 +17,6 @@ from doi_torchrl.objectives.functional import log_mean_exp
 B, D, A, Z = 32, 5, 3, 4
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 class SkillPolicy(nn.Module):
     def __init__(self):
         super().__init__()

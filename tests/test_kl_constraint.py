@@ -9,15 +9,6 @@ from tensordict import TensorDict
 from doi_torchrl.objectives.kl_constraint import KLConstraintLoss
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny tensors: intra-op threads only add contention on a shared 2-core machine
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_learned_multiplier_loss_and_gradient_sign():
     loss = KLConstraintLoss(3, epsilon=0.5)
     torch.testing.assert_close(loss.multiplier, torch.full((3,), 0.5))

@@ -15,15 +15,6 @@ from doi_torchrl.objectives.skill_discriminator import SkillDiscriminatorLoss, f
 B, D, Z = 16, 4, 3
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny tensors: intra-op threads only add contention on a shared 2-core machine
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _disc(hidden: int = 8) -> TensorDictModule:
     net = nn.Sequential(nn.Linear(D, hidden), nn.Tanh(), nn.Linear(hidden, Z))
     return TensorDictModule(net, ["feat"], ["logits"])

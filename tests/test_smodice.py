@@ -50,15 +50,6 @@ def _grid_problem():
 PROBLEMS = {"multimodal": _multimodal_problem, "grid": _grid_problem}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Tiny full-batch problems: threads only add contention on a shared 2-core machine.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _train(loss, td, steps, lr=0.1):
     opt = torch.optim.Adam(loss.parameters(), lr=lr)
     for _ in range(steps):

@@ -9,14 +9,6 @@ from torch import nn
 from doi_torchrl.objectives import StateDiscriminatorLoss
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _gaussian_batch(b, mu_e, mu_o, gen):
     d = mu_e.shape[0]
     return TensorDict(

@@ -25,14 +25,6 @@ from doi_torchrl.trainers import (
 from test_doi_tabular import multimodal_problem, tabular_doi_loss
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def problem():
     return multimodal_problem()

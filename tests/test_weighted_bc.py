@@ -11,14 +11,6 @@ from doi_torchrl.models import make_actor
 from doi_torchrl.objectives import WeightedBCLoss
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 class _FreeMean(nn.Module):
     """π(a|s) = N(m, 0.5²): a learnable mean that ignores the state."""
 
