@@ -48,6 +48,7 @@ from doi_torchrl.pipeline.config import (
     train_policy,
 )
 from doi_torchrl.pipeline.runs import (
+    close_logger,
     log_files,
     make_logger,
     prepare_out_dir,
@@ -253,6 +254,7 @@ def run(cfg: DictConfig) -> dict:
             for key in ("return_pct_expert", "base_height", "forward_velocity", "world_velocity"):
                 logger.log_scalar(f"eval/{key}/{s['skill']}", float(s[key]), step=trainer.iteration)
         log_files(logger, plots, videos)
+        close_logger(logger)
     print_summary(metrics, out_dir)
     return metrics
 

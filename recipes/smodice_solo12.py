@@ -36,6 +36,7 @@ from doi_torchrl.pipeline.config import (
     train_policy,
 )
 from doi_torchrl.pipeline.runs import (
+    close_logger,
     log_files,
     make_logger,
     prepare_out_dir,
@@ -111,6 +112,7 @@ def run(cfg: DictConfig) -> dict:
     if logger is not None:
         logger.log_scalar("eval/return_pct_expert", result.return_pct_expert, step=0)
         log_files(logger, plots, videos)
+        close_logger(logger)
     print(
         f"\nSMODICE on SOLO12 -> {out_dir}\n  return {result.return_pct_expert:.1f}% of expert, "
         f"v_x {skill['forward_velocity']:.3f} m/s, world {skill['world_velocity']:.3f} m/s, "

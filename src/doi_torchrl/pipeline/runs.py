@@ -19,6 +19,7 @@ from doi_torchrl.pipeline.outputs import atomic_write_json
 
 __all__ = [
     "NON_RESULT_KEYS",
+    "close_logger",
     "log_files",
     "make_logger",
     "prepare_out_dir",
@@ -112,6 +113,14 @@ def make_logger(cfg: Any, out_dir: Path, signature: dict):
         offline=mode == "offline",
         config=signature,
     )
+
+
+def close_logger(logger: Any) -> None:
+    """Finish a W&B run (so every job of a Hydra multirun or sweep gets its own, complete run)."""
+    from torchrl.record.loggers import WandbLogger
+
+    if isinstance(logger, WandbLogger):
+        logger.experiment.finish()
 
 
 def log_files(logger, images: dict[str, Path], videos: dict[str, Path]) -> None:
