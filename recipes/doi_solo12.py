@@ -85,6 +85,10 @@ def validate_config(cfg: DictConfig) -> None:
         errors.append(
             f"extraction.temperature must lie in (0, 1], got {cfg.extraction.temperature}"
         )
+    if not (isinstance(cfg.extraction.select, int) and cfg.extraction.select >= 1):
+        errors.append(f"extraction.select must be an integer >= 1, got {cfg.extraction.select!r}")
+    if cfg.extraction.select > 1 and not 0.0 < float(cfg.extraction.held_out) < 1.0:
+        errors.append(f"extraction.held_out must lie in (0, 1), got {cfg.extraction.held_out!r}")
     p = cfg.preset
     for key in ("batch_size", "doi_iterations", "eval_rollouts", "eval_steps"):
         if int(p[key]) < 1:
@@ -174,6 +178,8 @@ def run(cfg: DictConfig) -> dict:
             mode=cfg.extraction.mode,
             temperature=cfg.extraction.temperature,
             phase_clock=cfg.extraction.phase_clock,
+            select=cfg.extraction.select,
+            held_out=cfg.extraction.held_out,
             seed=cfg.seed,
             logger=logger,
         )
@@ -207,6 +213,10 @@ def run(cfg: DictConfig) -> dict:
         "features": {
             "expert_classifier": OmegaConf.to_container(cfg.expert_features),
             "skill_discriminator": OmegaConf.to_container(cfg.skill_features),
+        },
+        "extraction": {
+            **OmegaConf.to_container(cfg.extraction),
+            "selection_scores": getattr(actor, "selection_scores", None),
         },
         "device": str(device),
     }

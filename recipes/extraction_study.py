@@ -6,12 +6,13 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 η_z(s, a) over D_O; each variant below then fits fresh skill policies to those fixed weights
 (Lemma 3.2) and evaluates them in Solo12Env exactly like the recipe:
 
-* ``default``: rows drawn ∝ η_z (weight-proportional sampling), gait-phase clock in the input;
+* ``single_fit``: one BC run, rows drawn ∝ η_z (weight-proportional sampling), with the
+  gait-phase clock in the input;
 * ``weighted_loss``: uniform rows, loss −η_z log π (the textbook estimator);
-* ``no_phase_clock``: the default without the clock features;
+* ``no_phase_clock``: ``single_fit`` without the clock features;
 * ``tempered_0.5``: rows ∝ η_z^0.5 (lower variance, biased towards D_O);
-* ``best_of_3``: three BC seeds on 90% of D_O, the one with the highest held-out η-weighted
-  log-likelihood kept (selection uses offline data only).
+* ``best_of_3`` (the recipe's default, ``extraction.select=3``): three BC seeds on 90% of D_O,
+  the one with the highest held-out η-weighted log-likelihood kept (offline data only).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -31,7 +32,6 @@ from omegaconf import OmegaConf
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
 from doi_torchrl.pipeline import dataset_skill_log_weights
 from doi_torchrl.pipeline.config import (
     doi_loss_from_config,
@@ -43,50 +43,18 @@ from doi_torchrl.pipeline.outputs import atomic_write_json
 from doi_torchrl.pipeline.runs import resolve_device
 
 VARIANTS = {
-    "default": {},
+    "single_fit": {},
     "weighted_loss": {"mode": "weighted"},
     "no_phase_clock": {"phase_clock": False},
     "tempered_0.5": {"temperature": 0.5},
-    "best_of_3": {"select": 3},
+    "best_of_3": {"select": 3},  # the recipe default
 }
 
 
-@torch.no_grad()
-def held_out_log_likelihood(actor, data, log_eta, rows: torch.Tensor, device) -> float:
-    """Σ_z E_{D_O}[η_z log π(a|s, z)] / |Z| on held-out ``rows`` (η_z normalised on them)."""
-    loss = WeightedBCLoss(actor)
-    td = data.offline_td[rows].select("observation", "action").to(device)
-    eta = torch.softmax(log_eta[rows], 0) * rows.numel()
-    total = 0.0
-    for z in range(log_eta.shape[1]):  # evaluation only, not a training hot path
-        batch = td.clone()
-        batch.set(
-            "skill",
-            torch.nn.functional.one_hot(torch.full((rows.numel(),), z), log_eta.shape[1])
-            .float()
-            .to(device),
-        )
-        lp = loss.log_prob(batch).reshape(-1)
-        total += float((eta[:, z].to(device) * lp).mean())
-    return total / log_eta.shape[1]
-
-
 def fit(cfg, data, log_eta, device, seed: int, variant: dict):
-    kw = {k: v for k, v in variant.items() if k != "select"}
-    select = variant.get("select", 0)
-    if not select:
-        return train_policy(cfg, data, log_eta, device, seed=seed, **kw), {}
-    gen = torch.Generator().manual_seed(seed)
-    held = torch.rand(log_eta.shape[0], generator=gen) < 0.1
-    train_w = log_eta.masked_fill(held.unsqueeze(1), float("-inf"))
-    rows = held.nonzero().squeeze(1)
-    best, scores = None, []
-    for k in range(select):
-        actor = train_policy(cfg, data, train_w, device, seed=seed + 1000 * k, **kw)
-        scores.append(held_out_log_likelihood(actor, data, log_eta, rows, device))
-        if best is None or scores[-1] > max(scores[:-1]):
-            best = actor
-    return best, {"held_out_log_likelihood": scores}
+    actor = train_policy(cfg, data, log_eta, device, seed=seed, **variant)
+    scores = getattr(actor, "selection_scores", None)
+    return actor, ({"held_out_log_likelihood": scores} if scores else {})
 
 
 def study_run(run_dir: Path, variants: dict, device) -> list[dict]:

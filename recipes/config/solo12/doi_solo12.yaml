@@ -29,6 +29,9 @@ extraction:
   mode: sample          # sample: rows drawn ∝ η_z (default) | weighted: uniform rows, loss η_z·log π
   temperature: 1.0      # η_z^τ; τ < 1 lowers variance, biased towards D_O (1 = unbiased)
   phase_clock: true     # the policy reads the gait-phase clock (sin, cos) of the observation
+  select: 3             # fit this many BC seeds on 90% of D_O, keep the best held-out
+                        # η-weighted log-likelihood (1: one fit on all of D_O)
+  held_out: 0.1         # share of D_O held out for that selection
 
 seed: 0
 data_seed: 0

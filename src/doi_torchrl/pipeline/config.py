@@ -112,10 +112,53 @@ def train_policy(
     mode: str = "sample",
     temperature: float = 1.0,
     phase_clock: bool = True,
+    select: int = 1,
+    held_out: float = 0.1,
     seed: int = 0,
     logger: Any = None,
 ) -> torch.nn.Module:
-    """Weighted BC of a fresh π(a|s, z) on fixed log-weights ``[N, Z]`` (Lemma 3.2)."""
+    """Weighted BC of a fresh π(a|s, z) on fixed log-weights ``[N, Z]`` (Lemma 3.2).
+
+    ``select > 1``: fit ``select`` policies (seeds ``seed + 1000 k``) on a random ``1 − held_out``
+    of D_O and keep the one with the highest held-out η-weighted log-likelihood
+    (:func:`~doi_torchrl.trainers.extraction.held_out_log_likelihood`): model selection with
+    offline data only, which makes the extracted skills far less dependent on the BC seed.
+    """
+    from doi_torchrl.trainers.extraction import held_out_log_likelihood
+
+    if select <= 1:
+        return _fit_policy(
+            cfg, data, log_weights, device, mode, temperature, phase_clock, seed, logger
+        )
+    if not 0.0 < held_out < 1.0:
+        raise ValueError(f"held_out must lie in (0, 1), got {held_out}")
+    gen = torch.Generator().manual_seed(seed)
+    held = torch.rand(log_weights.shape[0], generator=gen) < held_out
+    rows = held.nonzero().squeeze(1)
+    train_weights = log_weights.masked_fill(held.unsqueeze(1), float("-inf"))
+    best, best_score, scores = None, float("-inf"), []
+    for k in range(select):
+        actor = _fit_policy(
+            cfg,
+            data,
+            train_weights,
+            device,
+            mode,
+            temperature,
+            phase_clock,
+            seed + 1000 * k,
+            logger,
+        )
+        scores.append(
+            held_out_log_likelihood(actor, data.offline_td, log_weights, rows, device=device)
+        )
+        if scores[-1] > best_score:
+            best, best_score = actor, scores[-1]
+    best.selection_scores = scores  # held-out log-likelihood of every candidate
+    return best
+
+
+def _fit_policy(cfg, data, log_weights, device, mode, temperature, phase_clock, seed, logger):
     from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
     torch.manual_seed(seed)

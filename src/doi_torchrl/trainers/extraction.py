@@ -21,13 +21,13 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
 
 from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
 
-__all__ = ["SkillWeightedSampler", "extract_policy"]
+__all__ = ["SkillWeightedSampler", "extract_policy", "held_out_log_likelihood"]
 
 _FILE = "doi_torchrl/trainers/extraction.py"
 
@@ -147,7 +147,24 @@ def extract_policy(
     return history
 
 
-def _ensure_td(x: Any) -> TensorDictBase:  # pragma: no cover - small guard for users
-    if not isinstance(x, TensorDictBase):
-        raise TypeError(f"expected a TensorDict, got {type(x).__name__} ({_FILE})")
-    return x if isinstance(x, TensorDict) else x.to_tensordict()
+@torch.no_grad()
+def held_out_log_likelihood(
+    actor: torch.nn.Module,
+    td: TensorDictBase,
+    log_weights: torch.Tensor,
+    rows: torch.Tensor,
+    *,
+    keys: Sequence[NestedKey] = ("observation", "action"),
+    device: torch.device | str = "cpu",
+) -> float:
+    """``(1/|Z|) Σ_z E[η_z log π(a|s, z)]`` on held-out ``rows`` of ``td`` (η_z renormalised on
+    them): Lemma 3.2's objective on data the policy did not see, for selecting among BC runs."""
+    loss = WeightedBCLoss(actor)
+    z_count = log_weights.shape[1]
+    data = td[rows].select(*keys).to(device)
+    eta = (torch.softmax(log_weights[rows].float(), 0) * rows.numel()).to(device)
+    batch = data.unsqueeze(0).expand(z_count, rows.numel()).clone()  # one row block per skill
+    eye = torch.eye(z_count, device=device)
+    batch.set("skill", eye[:, None, :].expand(z_count, rows.numel(), z_count))
+    log_prob = loss.log_prob(batch).reshape(z_count, rows.numel())
+    return float((eta.T * log_prob).mean())
