@@ -66,8 +66,11 @@ def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:
             print(f"resuming the run in {out_dir}")
             return True
         if not overwrite:
+            missing = object()  # a key present on one side only differs, whatever its value
             diff = sorted(
-                k for k in set(previous) | set(signature) if previous.get(k) != signature.get(k)
+                k
+                for k in set(previous) | set(signature)
+                if previous.get(k, missing) != signature.get(k, missing)
             )
             raise FileExistsError(
                 f"{out_dir} holds a run of a different config (differs in {diff}); "
