@@ -1,0 +1,38 @@
+"""Run directories and logger mode of the recipes (doi_torchrl.pipeline.runs)."""
+
+import json
+
+import pytest
+
+from doi_torchrl.pipeline.runs import prepare_out_dir, wandb_configured
+
+
+def test_prepare_out_dir_resumes_same_and_names_keys_present_on_one_side(tmp_path):
+    out = tmp_path / "run"
+    assert prepare_out_dir(out, {"epsilon": 1, "seed": 0}, overwrite=False) is False
+    assert json.loads((out / "config.json").read_text()) == {"epsilon": 1, "seed": 0}
+    assert prepare_out_dir(out, {"epsilon": 1, "seed": 0}, overwrite=False) is True
+    # a key whose value is null on one side and absent on the other still differs, by name
+    with pytest.raises(FileExistsError, match=r"differs in \['extra'\]"):
+        prepare_out_dir(out, {"epsilon": 1, "seed": 0, "extra": None}, overwrite=False)
+    with pytest.raises(FileExistsError, match=r"differs in \['epsilon'\]"):
+        prepare_out_dir(out, {"epsilon": 2, "seed": 0}, overwrite=False)
+    (out / "metrics.json").write_text("{}")
+    assert prepare_out_dir(out, {"epsilon": 2, "seed": 0}, overwrite=True) is False
+    assert not (out / "metrics.json").exists()
+
+
+def test_wandb_is_offline_unless_configured(monkeypatch, tmp_path):
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    assert wandb_configured() is False
+    monkeypatch.setenv("WANDB_API_KEY", "x" * 40)
+    assert wandb_configured() is True
+    monkeypatch.setenv("WANDB_MODE", "offline")  # an explicit mode wins
+    assert wandb_configured() is False
+    monkeypatch.delenv("WANDB_API_KEY")
+    monkeypatch.delenv("WANDB_MODE")
+    (tmp_path / ".netrc").write_text("machine api.wandb.ai\n  login user\n  password secret\n")
+    (tmp_path / ".netrc").chmod(0o600)
+    assert wandb_configured() is True
