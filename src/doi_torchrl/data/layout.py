@@ -180,6 +180,21 @@ def _check_shape(value: torch.Tensor, key: NestedKey, path: Any, shape: tuple, w
         )
 
 
+def _check_exact(
+    value: torch.Tensor, key: NestedKey, path: Any, dtype: torch.dtype, shape: tuple, problem: str
+) -> None:
+    """Refuse ``value`` unless it has exactly ``dtype`` and ``shape``."""
+    if value.dtype != dtype or tuple(value.shape) != tuple(shape):
+        dims = ", ".join(str(d) for d in shape)
+        raise DatasetError(
+            problem,
+            key=key,
+            expected=f"{str(dtype).removeprefix('torch.')} shape [{dims}]",
+            found=_shape(value),
+            path=path,
+        )
+
+
 def _check_finite(td: TensorDictBase, path: Any, chunk_size: int) -> None:
     keys = [
         k
@@ -295,14 +310,7 @@ def validate_tensordict(
     flags = {}
     for key in FLAG_KEYS:
         value = _require(td, key, path, f"bool [{n}, 1]")
-        if value.dtype != torch.bool or tuple(value.shape) != (n, 1):
-            raise DatasetError(
-                "wrong flag",
-                key=key,
-                expected=f"bool shape [{n}, 1]",
-                found=_shape(value),
-                path=path,
-            )
+        _check_exact(value, key, path, torch.bool, (n, 1), "wrong flag")
         flags[key] = value.reshape(n)
     if not torch.equal(flags[DONE], flags[TERMINATED] | flags[TRUNCATED]):
         row = int((flags[DONE] != (flags[TERMINATED] | flags[TRUNCATED])).nonzero()[0, 0])
@@ -326,23 +334,9 @@ def validate_tensordict(
         )
     # --- episodes -----------------------------------------------------------------------
     episode = _require(td, EPISODE, path, f"int64 [{n}]")
-    if episode.dtype != torch.int64 or tuple(episode.shape) != (n,):
-        raise DatasetError(
-            "wrong episode ids",
-            key=EPISODE,
-            expected=f"int64 shape [{n}]",
-            found=_shape(episode),
-            path=path,
-        )
+    _check_exact(episode, EPISODE, path, torch.int64, (n,), "wrong episode ids")
     is_init = _require(td, IS_INIT, path, f"bool [{n}, 1]")
-    if is_init.dtype != torch.bool or tuple(is_init.shape) != (n, 1):
-        raise DatasetError(
-            "wrong is_init",
-            key=IS_INIT,
-            expected=f"bool shape [{n}, 1]",
-            found=_shape(is_init),
-            path=path,
-        )
+    _check_exact(is_init, IS_INIT, path, torch.bool, (n, 1), "wrong is_init")
     starts = _episode_starts(episode)
     num_runs = int(starts.sum())
     if num_runs != int(torch.unique(episode).numel()):
@@ -399,14 +393,7 @@ def validate_tensordict(
     # --- optional keys ------------------------------------------------------------------
     if _has(td, SOURCE):
         source = td.get(SOURCE)
-        if source.dtype != torch.int64 or tuple(source.shape) != (n,):
-            raise DatasetError(
-                "wrong source ids",
-                key=SOURCE,
-                expected=f"int64 shape [{n}]",
-                found=_shape(source),
-                path=path,
-            )
+        _check_exact(source, SOURCE, path, torch.int64, (n,), "wrong source ids")
         lo, hi = int(source.min()), int(source.max())
         if lo < 0 or hi >= len(card.sources):
             raise DatasetError(
