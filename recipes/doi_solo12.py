@@ -19,6 +19,7 @@ there is refused unless overwrite=true. The configuration lives in recipes/confi
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -165,10 +166,13 @@ def run(cfg: DictConfig) -> dict:
 
     # 4. skill policies by weighted BC on the fixed η_z
     policy_file = out_dir / "checkpoints" / "policy.pt"
+    selection_file = out_dir / "checkpoints" / "policy_selection.json"
     if resumed and policy_file.exists():
         actor = actor_from_config(cfg, data, cfg.num_skills, phase_clock=cfg.extraction.phase_clock)
         actor = actor.to(device)
         actor.load_state_dict(torch.load(policy_file, map_location=device))
+        if selection_file.exists():
+            actor.selection_scores = json.loads(selection_file.read_text())
     else:
         actor = train_policy(
             cfg,
@@ -183,6 +187,7 @@ def run(cfg: DictConfig) -> dict:
             seed=cfg.seed,
             logger=logger,
         )
+        atomic_write_json(getattr(actor, "selection_scores", None), selection_file)
         atomic_save(actor.state_dict(), policy_file)
     lap("policy_extraction")
 
