@@ -24,13 +24,14 @@ import json
 import math
 import os
 import shutil
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from doi_torchrl.data.atomic import replace_dir, staging_dir
 
 from .presets import CollectPreset, get_preset
 from .rollout import GAIT_PARAMS, CollectResult, collect_transitions
@@ -302,9 +303,7 @@ def collect_datasets(
     exp_sources = expert_sources(expert_params)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    token = uuid.uuid4().hex[:8]
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{token}"
-    old = out_dir.parent / f".{out_dir.name}.old-{token}"
+    tmp = staging_dir(out_dir)
     tmp.mkdir()
     summary: dict[str, Any] = {
         "preset": cfg["preset"],
@@ -373,11 +372,7 @@ def collect_datasets(
         # Swap into place only now that everything is complete.
         if out_dir.exists():
             _check_out_dir(out_dir, overwrite)
-            os.rename(out_dir, old)
-            os.rename(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out_dir)
+        replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from .atomic import replace_dir, staging_dir
 from .card import METADATA_FILE, DatasetCard, Source, package_versions
 from .errors import DatasetError
 from .layout import (
@@ -266,18 +266,11 @@ class OfflineDataset:
             if not path.is_dir() or (any(path.iterdir()) and not (path / METADATA_FILE).is_file()):
                 raise FileExistsError(f"{path} exists and is not a dataset; refusing to replace")
         path.parent.mkdir(parents=True, exist_ok=True)
-        token = uuid.uuid4().hex[:8]
-        tmp = path.parent / f".{path.name}.tmp-{token}"
-        old = path.parent / f".{path.name}.old-{token}"
+        tmp = staging_dir(path)
         try:
             _write_data(self._td, tmp)
             _write_card(self.card, tmp)
-            if path.exists():
-                os.rename(path, old)
-                os.rename(tmp, path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(tmp, path)
+            replace_dir(tmp, path)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
