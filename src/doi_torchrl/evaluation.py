@@ -72,12 +72,21 @@ def rollout_features(traj: TensorDictBase) -> dict[str, torch.Tensor]:
     }
 
 
-def sf_features(traj: TensorDictBase, stats: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    """φ(s_t) = (base height, vertical velocity, roll, pitch rate), standardised ``[N, T, 4]``."""
-    nxt = traj["next"]
-    phi = torch.cat(
-        [nxt["base_height"], nxt["base_linvel"][..., 2:3], nxt["base_angvel"][..., 0:2]], dim=-1
+#: The keys the successor features φ read.
+SF_KEYS = ("base_height", "base_linvel", "base_angvel")
+
+
+def sf_feature_values(td: TensorDictBase) -> torch.Tensor:
+    """φ(s) = (base height, vertical velocity, roll rate, pitch rate), unstandardised ``[..., 4]``
+    (DESIGN §5); D_O's statistics of it standardise the evaluation's φ."""
+    return torch.cat(
+        [td["base_height"], td["base_linvel"][..., 2:3], td["base_angvel"][..., 0:2]], dim=-1
     ).float()
+
+
+def sf_features(traj: TensorDictBase, stats: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """φ(s_t) of a ``[N, T]`` rollout, standardised with ``stats``: ``[N, T, 4]``."""
+    phi = sf_feature_values(traj["next"])
     mean, std = stats
     return (phi - mean.to(phi)) / std.to(phi).clamp_min(1e-6)
 

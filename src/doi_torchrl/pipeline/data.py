@@ -20,9 +20,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 
 from doi_torchrl.data import OfflineDataset, validate_pair
+from doi_torchrl.evaluation import SF_KEYS, sf_feature_values
 from doi_torchrl.models import FeatureProjection
 
 __all__ = ["EXPERT_FEATURES", "SKILL_FEATURES", "SoloData", "load_solo12_data", "projection"]
@@ -56,11 +57,9 @@ def projection(spec: FeatureSpec, out_key: str, stats=None) -> FeatureProjection
     return FeatureProjection([(k, None if i is None else list(i)) for k, i in spec], out_key, stats)
 
 
-def _standardised(td: TensorDictBase, spec: FeatureSpec, stats_td: TensorDictBase | None = None):
-    raw = projection(spec, "_").project(td)
-    ref = raw if stats_td is None else projection(spec, "_").project(stats_td)
-    mean, std = ref.mean(0), ref.std(0, unbiased=False).clamp_min(1e-6)
-    return (raw - mean) / std, (mean, std)
+def _mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature mean and population std (floored at 1e-6) over the rows of ``x``."""
+    return x.mean(0), x.std(0, unbiased=False).clamp_min(1e-6)
 
 
 @dataclass
@@ -107,9 +106,8 @@ def load_solo12_data(
     expert_path, offline_path = ensure_datasets(Path(data_dir), preset, seed, progress=progress)
     expert = OfflineDataset.load(expert_path)
     offline = OfflineDataset.load(offline_path)
-    # the successor features of the evaluation read base height, v_z and roll/pitch rates
-    sf_keys = {"base_height", "base_linvel", "base_angvel"}
-    feature_keys = sorted({k for k, _ in (*expert_features, *skill_features)} | sf_keys)
+    # the evaluation's successor features are standardised with D_O's statistics
+    feature_keys = sorted({k for k, _ in (*expert_features, *skill_features)} | set(SF_KEYS))
     validate_pair(expert, offline, feature_keys)
     if expert.td["observation"].shape[-1] != offline.td["observation"].shape[-1]:
         raise ValueError(
@@ -120,26 +118,20 @@ def load_solo12_data(
     expert_src = expert.td.select("observation", *feature_keys, strict=True)
     expert_td = expert_src.to_tensordict()
 
-    exp_e, exp_stats = _standardised(expert_td, expert_features)
-    off_e, _ = _standardised(offline_td, expert_features, expert_td)
-    expert_td.set("expert_features", exp_e)
-    offline_td.set("expert_features", off_e)
+    # c(s) reads Π_E(s) standardised with the expert's statistics, for both datasets
+    expert_proj = projection(expert_features, "_")
+    exp_raw = expert_proj.project(expert_td)
+    exp_mean, exp_std = exp_stats = _mean_std(exp_raw)
+    expert_td.set("expert_features", (exp_raw - exp_mean) / exp_std)
+    offline_td.set("expert_features", (expert_proj.project(offline_td) - exp_mean) / exp_std)
     skill_stats = None
     if skill_features:  # the single-policy SMODICE baseline has no skill discriminator
-        off_q, skill_stats = _standardised(offline_td, skill_features)
-        offline_td.set("skill_features", off_q)
+        q_raw = projection(skill_features, "_").project(offline_td)
+        q_mean, q_std = skill_stats = _mean_std(q_raw)
+        offline_td.set("skill_features", (q_raw - q_mean) / q_std)
 
-    obs = offline_td["observation"]
-    obs_stats = (obs.mean(0), obs.std(0, unbiased=False).clamp_min(1e-6))
-    phi = torch.cat(
-        [
-            offline_td["base_height"],
-            offline_td["base_linvel"][..., 2:3],
-            offline_td["base_angvel"][..., 0:2],
-        ],
-        -1,
-    )
-    sf_stats = (phi.mean(0), phi.std(0, unbiased=False).clamp_min(1e-6))
+    obs_stats = _mean_std(offline_td["observation"])
+    sf_stats = _mean_std(sf_feature_values(offline_td))
     card = offline.card
     env_options = dict(card.extra.get("env_options", {}))
     return SoloData(
