@@ -32,6 +32,7 @@ from omegaconf import OmegaConf
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from doi_torchrl.io import atomic_write_json, atomic_write_text
 from doi_torchrl.pipeline import dataset_skill_log_weights
 from doi_torchrl.pipeline.config import (
     doi_loss_from_config,
@@ -39,7 +40,6 @@ from doi_torchrl.pipeline.config import (
     expert_stage,
     train_policy,
 )
-from doi_torchrl.pipeline.outputs import atomic_write_json
 from doi_torchrl.pipeline.runs import resolve_device
 
 VARIANTS = {
@@ -139,10 +139,7 @@ def main(argv: list[str] | None = None) -> str:
     text = table(rows)
     print(text)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(f".tmp-{args.out.name}")
-        tmp.write_text(text + "\n")
-        os.replace(tmp, args.out)
+        atomic_write_text(text + "\n", args.out)
         atomic_write_json(rows, args.out.with_suffix(".json"))
     return text
 

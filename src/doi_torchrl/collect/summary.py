@@ -15,6 +15,8 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from doi_torchrl.plotting import pyplot, save_figure
+
 __all__ = ["format_table", "plot_summary", "source_table"]
 
 
@@ -88,10 +90,7 @@ def plot_summary(
     title: str = "",
 ) -> None:
     """Save histograms of base height and ``v_x`` by source to ``path`` (PNG, atomically)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     n = data.shape[0]
     src = data.get("source").reshape(-1) if "source" in data.keys() else torch.zeros(n).long()
@@ -118,8 +117,4 @@ def plot_summary(
     axes[1].legend(fontsize=7, ncol=2)
     fig.suptitle(title or f"{n} transitions")
     fig.tight_layout()
-    path = os.fspath(path)
-    tmp = f"{path}.tmp-{os.getpid()}.png"
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path, dpi=90)

@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from doi_torchrl.io import atomic_write_text
+
 from .errors import DatasetError
 
 __all__ = ["FORMAT_VERSION", "METADATA_FILE", "DatasetCard", "Source", "package_versions"]
@@ -109,13 +111,7 @@ class DatasetCard:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write ``metadata.json`` into directory ``path`` atomically (temp file, then replace)."""
-        target = Path(path) / METADATA_FILE
-        tmp = target.with_name(f".{METADATA_FILE}.tmp-{os.getpid()}")
-        with open(tmp, "w") as f:
-            json.dump(self.to_dict(), f, indent=2)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
+        atomic_write_text(json.dumps(self.to_dict(), indent=2), Path(path) / METADATA_FILE)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DatasetCard:

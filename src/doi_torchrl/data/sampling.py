@@ -25,6 +25,8 @@ from torchrl.data import (
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
+from doi_torchrl.device import resolve_device
+
 __all__ = ["SubsetSampler", "TransitionSampler"]
 
 
@@ -95,9 +97,7 @@ class TransitionSampler:
     ) -> None:
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
-        if device is None:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         self.batch_size = batch_size
         if seed is None:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))

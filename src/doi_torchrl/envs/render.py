@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import os
 import pathlib
-import tempfile
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+
+from doi_torchrl.io import atomic_write
 
 __all__ = ["OffscreenRenderer", "ensure_gl", "render_rollout", "write_video"]
 
@@ -106,18 +107,9 @@ def write_video(
             f"{frames.dtype} {tuple(frames.shape)} (for {os.fspath(path)!r})"
         )
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
 
     def _atomic(target: pathlib.Path, **kwargs: Any) -> pathlib.Path:
-        fd, tmp = tempfile.mkstemp(suffix=target.suffix, dir=target.parent)
-        os.close(fd)
-        try:
-            imageio.mimwrite(tmp, list(frames), **kwargs)
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-        return target
+        return atomic_write(target, lambda tmp: imageio.mimwrite(tmp, list(frames), **kwargs))
 
     if path.suffix.lower() == ".gif":
         return _atomic(path, duration=1.0 / fps, loop=0)

@@ -16,6 +16,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from doi_torchrl.device import resolve_device
+
 from . import _features as F
 from ._config import JOINT_NAMES, Solo12Config
 from ._sim import BatchedSolo12
@@ -69,8 +71,7 @@ class Solo12Env(EnvBase):
         num_threads: int = 1,
         **options: Any,
     ) -> None:
-        if device is None:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
+        device = resolve_device(device)
         config = Solo12Config.from_options(**options)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config

@@ -7,7 +7,6 @@ half-written output that looks complete.
 from __future__ import annotations
 
 import copy
-import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -15,6 +14,9 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from doi_torchrl.io import atomic_write, atomic_write_json
+from doi_torchrl.plotting import pyplot, save_figure
 
 __all__ = [
     "atomic_write_json",
@@ -25,30 +27,6 @@ __all__ = [
 ]
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def atomic_write_json(obj: Any, path: str | os.PathLike) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    tmp.write_text(json.dumps(obj, indent=2, default=float) + "\n")
-    os.replace(tmp, path)
-    return path
-
-
-def _save_figure(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format=path.suffix.lstrip("."))
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
-
-
 def plot_source_mass(
     mass: Mapping[str, Sequence[float]],
     path: str | os.PathLike,
@@ -57,10 +35,7 @@ def plot_source_mass(
     title: str = "",
 ) -> Path:
     """Bar chart: share of each skill's η_z over D_O by data source (and the expert's η_Ẽ)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     names = list(mass)
     values = np.array([mass[n] for n in names])  # [sources, Z]
@@ -77,17 +52,14 @@ def plot_source_mass(
     ax.set_ylabel("share of the weight")
     ax.set_title(title or "η over D_O by data source")
     ax.legend(fontsize=8)
-    return _save_figure(fig, Path(path))
+    return save_figure(fig, path)
 
 
 def plot_training(
     history: Mapping[str, list], epsilon: float, path: str | os.PathLike, title: str = ""
 ) -> Path:
     """σ(μ_z) and φ_z − ε over DOI iterations (paper Fig. 4)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     it = np.asarray(history.get("iteration", []))
     lam = np.asarray(history.get("multiplier", []))
@@ -108,7 +80,7 @@ def plot_training(
         ax.set_xlabel("DOI iteration")
     axes[0].legend(fontsize=8)
     fig.suptitle(title or f"DOI training, ε = {epsilon}")
-    return _save_figure(fig, Path(path))
+    return save_figure(fig, path)
 
 
 def write_skill_videos(
@@ -151,9 +123,7 @@ def export_policies(
         module = copy.deepcopy(DeployablePolicy(actor, z, num_skills)).to("cpu").eval()
         program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
         path = out_dir / f"skill_{z}.pt2"
-        tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-        torch.export.save(program, tmp)
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp, program=program: torch.export.save(program, tmp))
         paths.append(path)
     atomic_write_json(
         {"num_skills": num_skills, "obs_dim": obs_dim, **info}, out_dir / "policies.json"

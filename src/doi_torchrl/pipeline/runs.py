@@ -13,9 +13,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from doi_torchrl.pipeline.outputs import atomic_write_json
+from doi_torchrl.device import resolve_device  # noqa: F401  (re-exported for the recipes)
+from doi_torchrl.io import atomic_write_json
 
 __all__ = [
     "NON_RESULT_KEYS",
@@ -46,15 +45,6 @@ def run_signature(cfg: Any) -> dict:
 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     return {k: v for k, v in resolved.items() if k not in NON_RESULT_KEYS}
-
-
-def resolve_device(name: str) -> torch.device:
-    if name in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device={name!r} but CUDA is not available")
-    return device
 
 
 def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:

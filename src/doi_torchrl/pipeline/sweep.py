@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from doi_torchrl.pipeline.outputs import atomic_write_json
+from doi_torchrl.io import atomic_write_json, atomic_write_text
+from doi_torchrl.plotting import pyplot, save_figure
 
 __all__ = [
     "METRIC_COLUMNS",
@@ -402,29 +403,6 @@ def markdown_table(groups: Sequence[SweepGroup]) -> str:
 
 
 # --------------------------------------------------------------------------------- the figures
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> Path:
-    """Write a figure atomically (temporary name, then ``os.replace``)."""
-    plt = _pyplot()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    try:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
-    return path
-
-
 def _errorbar_vs_epsilon(ax, groups: Sequence[SweepGroup], key: str, factor: float) -> None:
     settings = _settings(groups)
     for setting in settings:
@@ -450,17 +428,17 @@ def _errorbar_vs_epsilon(ax, groups: Sequence[SweepGroup], key: str, factor: flo
 
 def plot_eta_l1(groups: Sequence[SweepGroup], path: str | os.PathLike) -> Path:
     """Fig. 2b: offline diversity (η ℓ1 distance) vs ε, mean ± std over seeds."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(4.5, 3.4))
     _errorbar_vs_epsilon(ax, groups, "eta_l1_distance", 1.0)
     ax.set_ylabel("η ℓ1 distance (mean over skill pairs)")
     ax.set_title("Offline diversity (Fig. 2b)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_online(groups: Sequence[SweepGroup], path: str | os.PathLike) -> Path:
     """Fig. 3: SF ℓ2 distance, return % of the expert and std_z(h) (cm) vs ε."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
     for ax, (key, _, factor), ylabel in zip(
         axes,
@@ -471,7 +449,7 @@ def plot_online(groups: Sequence[SweepGroup], path: str | os.PathLike) -> Path:
         _errorbar_vs_epsilon(ax, groups, key, factor)
         ax.set_ylabel(ylabel)
     fig.suptitle("Online diversity and task performance (Fig. 3), mean ± std over seeds")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def _aligned(runs: Sequence[RunRecord], key: str, offset: float) -> tuple[np.ndarray, np.ndarray]:
@@ -494,7 +472,7 @@ def _aligned(runs: Sequence[RunRecord], key: str, offset: float) -> tuple[np.nda
 def plot_training_curves(groups: Sequence[SweepGroup], path: str | os.PathLike) -> Path:
     """Fig. 4: σ(μ_z) and φ_z − ε over DOI iterations, one colour per ε; the line is the mean
     over skills and seeds, the band ± their std. Runs without ``history.json`` are left out."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
     settings = _settings(groups)
     eps_values = sorted({g.epsilon for g in groups})
@@ -530,13 +508,13 @@ def plot_training_curves(groups: Sequence[SweepGroup], path: str | os.PathLike) 
     else:
         axes[0].text(0.5, 0.5, "no history.json found", ha="center", transform=axes[0].transAxes)
     fig.suptitle("Multipliers and KL constraints over training (Fig. 4): mean over skills, seeds")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_height_vs_return(groups: Sequence[SweepGroup], path: str | os.PathLike) -> Path:
     """Every skill's mean base height (cm, x) vs its return % of the expert (y): colour per ε,
     marker per seed; one panel per setting."""
-    plt = _pyplot()
+    plt = pyplot()
     settings = _settings(groups)
     fig, axes = plt.subplots(1, len(settings), figsize=(5.5 * len(settings), 4), squeeze=False)
     eps_values = sorted({g.epsilon for g in groups})
@@ -569,7 +547,7 @@ def plot_height_vs_return(groups: Sequence[SweepGroup], path: str | os.PathLike)
     ] + [Line2D([], [], color="grey", marker=marker[s], ls="", label=f"seed {s}") for s in seeds]
     axes[0][0].legend(handles=handles, fontsize=8)
     fig.suptitle("Skills: base height vs return")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 # ------------------------------------------------------------------------------- the whole report
@@ -579,14 +557,6 @@ FIGURES = {
     "fig4_training": ("fig4_training.png", plot_training_curves),
     "skills_height_vs_return": ("skills_height_vs_return.png", plot_height_vs_return),
 }
-
-
-def _atomic_write_text(text: str, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
 
 
 def _finite(x: float) -> float | None:
@@ -650,7 +620,7 @@ def write_sweep_report(
     out = Path(out) if out is not None else dirs[0] / "plots"
     figures = {name: fn(groups, out / file) for name, (file, fn) in FIGURES.items()}
     table = markdown_table(groups)
-    _atomic_write_text(table, out / "table.md")
+    atomic_write_text(table, out / "table.md")
     summary = _summary(groups, dirs, figures)
     atomic_write_json(summary, out / "summary.json")
     summary["table"] = table

@@ -31,6 +31,8 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
+from doi_torchrl.device import resolve_device
+from doi_torchrl.io import atomic_save_torch
 from doi_torchrl.objectives.doi import TERMS, DOILoss
 
 __all__ = ["DEFAULT_LRS", "DOITrainer", "default_device"]
@@ -43,22 +45,11 @@ CHECKPOINT_NAME = "checkpoint.pt"
 
 
 def default_device() -> torch.device:
-    """``cuda`` when available, else ``cpu``."""
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """``cuda`` when available, else ``cpu`` (:func:`doi_torchrl.device.resolve_device`)."""
+    return resolve_device("auto")
 
 
-def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to ``path`` atomically (temp file in the same folder, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+atomic_save = atomic_save_torch
 
 
 def _sampler_generator(sampler: Any) -> torch.Generator | None:
