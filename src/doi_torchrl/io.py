@@ -178,7 +178,7 @@ def remove_stale_staging(target: str | os.PathLike) -> list[Path]:
             continue
         if rest.startswith(".tmp-"):
             pid = rest[len(".tmp-") :].split("-", 1)[0]
-            if pid.isdigit() and _pid_alive(int(pid)) and int(pid) != os.getpid():
+            if pid.isdigit() and _pid_alive(int(pid)):
                 continue
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry, ignore_errors=True)
