@@ -42,6 +42,7 @@ from .layout import (
     validate_pair,
     validate_tensordict,
 )
+from .minari import from_minari, to_minari
 from .normalization import ObservationNormalizer, compute_normalization
 from .sampling import SubsetSampler, TransitionSampler
 
@@ -69,8 +70,10 @@ __all__ = [
     "canonicalize",
     "chunks",
     "compute_normalization",
+    "from_minari",
     "observation_keys",
     "package_versions",
     "validate_pair",
+    "to_minari",
     "validate_tensordict",
 ]
