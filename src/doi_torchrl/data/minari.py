@@ -16,9 +16,8 @@ Measured on this machine (torchrl 0.15.0, minari 0.5.4, a local PointMaze datase
   ``memmap_like`` (same shapes, no content). Besides, it needs ``actions`` in every episode
   (it sizes episodes by them), reads the whole HDF5 file into memory, writes a second copy of
   the data under its own cache root (``~/.cache/torchrl/minari`` by default), and marks
-  neither ``is_init`` nor our card's fields. It is also slower than reading through minari on
-  small datasets (see ``tests/test_minari.py::test_reader_speed_and_torchrl_comparison``'s
-  printout).
+  neither ``is_init`` nor our card's fields. On a 100k-transition PointMaze dataset it took
+  7.7-11.8 s against 1.8-4.7 s for :func:`from_minari` (2 shared CPU cores, busy).
 - ``minari`` gives each episode as arrays (``observations`` with T+1 rows — the final state
   included, so ``("next", ...)`` is exact —, ``actions``, ``rewards``, ``terminations`` and
   ``truncations`` kept apart, ``infos``), the episode ids, dict observation spaces as dicts,
@@ -52,6 +51,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -603,7 +603,9 @@ def to_minari(
     _ensure_namespaces(dataset_id)
     stage_root = staging_dir(target)
     try:
-        with _store(stage_root):
+        with _store(stage_root), warnings.catch_warnings():
+            # minari's advice about author / e-mail / eval env metadata, not a problem of ours
+            warnings.simplefilter("ignore", UserWarning)
             created = minari.create_dataset_from_buffers(
                 dataset_id,
                 buffers,
