@@ -23,13 +23,12 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from tqdm.auto import tqdm
 
+from doi_torchrl.device import resolve_device
 from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
+from doi_torchrl.trainers.loop import optimize, train_loop
 
 __all__ = ["SkillWeightedSampler", "extract_policy", "held_out_log_likelihood"]
-
-_FILE = "doi_torchrl/trainers/extraction.py"
 
 
 class SkillWeightedSampler:
@@ -59,20 +58,20 @@ class SkillWeightedSampler:
         seed: int = 0,
     ) -> None:
         if mode not in ("sample", "weighted"):
-            raise ValueError(f"SkillWeightedSampler: mode must be 'sample' or 'weighted' ({_FILE})")
+            raise ValueError("SkillWeightedSampler: mode must be 'sample' or 'weighted'")
         if log_weights.ndim != 2 or log_weights.shape[0] != td.shape[0]:
             raise ValueError(
                 f"SkillWeightedSampler: log_weights must be [N={td.shape[0]}, Z], got "
-                f"{tuple(log_weights.shape)} ({_FILE})"
+                f"{tuple(log_weights.shape)}"
             )
         if not 0.0 < temperature <= 1.0:
-            raise ValueError(f"SkillWeightedSampler: temperature must lie in (0, 1] ({_FILE})")
+            raise ValueError("SkillWeightedSampler: temperature must lie in (0, 1]")
         if not torch.isfinite(log_weights).any(0).all():
-            raise ValueError(f"SkillWeightedSampler: a skill has no finite weight ({_FILE})")
+            raise ValueError("SkillWeightedSampler: a skill has no finite weight")
         self.data = td.select(*keys, strict=True)
         self.num_skills = log_weights.shape[1]
         self.mode = mode
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
         self.generator = torch.Generator().manual_seed(int(seed))
         log_w = temperature * log_weights.float().cpu()
         # η_z normalised to mean 1 per column (softmax · N), computed in log space
@@ -85,6 +84,7 @@ class SkillWeightedSampler:
         self.per_skill = per_skill
 
     def sample(self) -> TensorDictBase:
+        """A batch ``[B]`` with the actor's keys, a one-hot ``"skill"`` and a ``"weight"``."""
         z_count = self.num_skills
         if self.mode == "sample":
             rows = torch.multinomial(
@@ -105,9 +105,11 @@ class SkillWeightedSampler:
         return batch.to(self.device)
 
     def state_dict(self) -> dict[str, Any]:
+        """The generator's state (what a resumed run needs to draw the same batches)."""
         return {"generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
         self.generator.set_state(state["generator"])
 
 
@@ -123,28 +125,28 @@ def extract_policy(
 ) -> dict[str, list[float]]:
     """Train ``actor`` (a ``ProbabilisticActor`` reading ``"skill"``) by weighted BC.
 
-    Returns a history with ``"step"`` and ``"loss_actor"``.
+    Logs ``extraction/loss_actor`` every ``log_every`` steps and at the last; returns a history
+    with ``"step"`` and ``"loss_actor"``.
     """
     loss = WeightedBCLoss(actor)
-    params = [p for p in loss.parameters() if p.requires_grad]
-    optim = torch.optim.Adam(params, lr=lr)
-    device = sampler.device
-    loss.to(device)
-    history: dict[str, list[float]] = {"step": [], "loss_actor": []}
-    for step in tqdm(range(steps), desc="policy extraction", disable=not progress):
-        out = loss(sampler.sample())
-        value = out["loss_actor"]
-        if not torch.isfinite(value):
-            raise FloatingPointError(f"extract_policy: non-finite BC loss at step {step} ({_FILE})")
-        optim.zero_grad(set_to_none=True)
-        value.backward()
-        optim.step()
-        if step % log_every == 0 or step == steps - 1:
-            history["step"].append(step)
-            history["loss_actor"].append(float(value.detach()))
-            if logger is not None:
-                logger.log_scalar("extraction/loss_actor", float(value.detach()), step=step)
-    return history
+    optimizer = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=lr)
+    loss.to(sampler.device)
+
+    def update(step: int) -> TensorDictBase:
+        out = optimize(
+            loss(sampler.sample()), [optimizer], who="extract_policy", where=f"step {step}"
+        )
+        return out.select("loss_actor")
+
+    return train_loop(
+        update,
+        steps,
+        logger=logger,
+        prefix="extraction",
+        log_every=log_every,
+        desc="policy extraction",
+        progress=progress,
+    )
 
 
 @torch.no_grad()

@@ -9,9 +9,9 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tqdm.auto import tqdm
 
-from doi_torchrl.trainers.doi import default_device
+from doi_torchrl.device import resolve_device
+from doi_torchrl.trainers.loop import optimize, train_loop
 
 __all__ = [
     "precompute_expert_log_weights",
@@ -19,8 +19,6 @@ __all__ = [
     "train_smodice",
     "train_state_discriminator",
 ]
-
-_FILE = "doi_torchrl/trainers/pretrain.py"
 
 
 def train_loss(
@@ -41,45 +39,35 @@ def train_loss(
 ) -> dict[str, list[float]]:
     """Minimise the sum of every ``loss_*`` entry of ``loss(batch)`` for ``steps`` steps.
 
-    Each step draws ``sampler.sample()``, moves it to ``device``, applies ``transform`` (e.g.
-    writing the SMODICE reward from a trained discriminator) and takes one optimiser step (Adam
-    with ``lr``/``weight_decay`` unless ``optimizer`` is given). Scalar outputs are logged every
-    ``log_every`` steps (``{log_prefix}/{name}``) and returned as a history dict.
+    Each step draws ``sampler.sample()``, moves it to ``device`` (``None``/``"auto"``: CUDA when
+    available), applies ``transform`` (e.g. writing the SMODICE reward from a trained
+    discriminator) and takes one optimiser step (Adam with ``lr``/``weight_decay`` unless
+    ``optimizer`` is given). Scalar outputs are logged every ``log_every`` steps and at the last
+    (``{log_prefix}/{name}``, step numbers from 0) and returned as a history dict.
     """
-    device = torch.device(device) if device is not None else default_device()
+    device = resolve_device(device)
     loss = loss.to(device)
     if optimizer is None:
         params = [p for p in loss.parameters() if p.requires_grad]
         if not params:
-            raise ValueError(f"train_loss: the loss has no trainable parameters ({_FILE})")
+            raise ValueError("train_loss: the loss has no trainable parameters")
         optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-    history: dict[str, list[float]] = {"step": []}
-    for step in tqdm(range(steps), desc=desc, disable=not progress, dynamic_ncols=True):
+
+    def update(step: int) -> TensorDictBase:
         batch = sampler.sample().to(device)
         if transform is not None:
             batch = transform(batch)
-        out = loss(batch)
-        names = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss")]
-        if not names:
-            raise ValueError(f"train_loss: the loss returned no 'loss*' entries ({_FILE})")
-        total = sum(out.get(k) for k in names)
-        if not torch.isfinite(total):
-            raise FloatingPointError(
-                f"train_loss: non-finite loss {[(k, float(out.get(k))) for k in names]} at step "
-                f"{step} ({_FILE})"
-            )
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        if step % log_every == 0 or step == steps - 1:
-            history["step"].append(step)
-            for key, value in out.items():
-                if isinstance(key, str) and value.ndim == 0:
-                    v = float(value.detach())
-                    history.setdefault(key, []).append(v)
-                    if logger is not None:
-                        logger.log_scalar(f"{log_prefix}/{key}", v, step=step)
-    return history
+        return optimize(loss(batch), [optimizer], who="train_loss", where=f"step {step}")
+
+    return train_loop(
+        update,
+        steps,
+        logger=logger,
+        prefix=log_prefix,
+        log_every=log_every,
+        desc=desc,
+        progress=progress,
+    )
 
 
 def train_state_discriminator(
@@ -141,13 +129,13 @@ def precompute_expert_log_weights(
     if log_w.shape != (dataset_td.shape[0], 1):
         raise ValueError(
             f"precompute_expert_log_weights: got shape {tuple(log_w.shape)}, expected "
-            f"[{dataset_td.shape[0]}, 1] ({_FILE})"
+            f"[{dataset_td.shape[0]}, 1]"
         )
     if not torch.isfinite(log_w).all():
         bad = int((~torch.isfinite(log_w)).sum())
         raise ValueError(
             f"precompute_expert_log_weights: {bad} non-finite log-weights (χ² SMODICE gives "
-            f"-inf where η = 0; DOI needs the KL divergence) ({_FILE})"
+            f"-inf where η = 0; DOI needs the KL divergence)"
         )
     if write:
         dataset_td.set(key, log_w.to(dataset_td.device) if dataset_td.device else log_w)
