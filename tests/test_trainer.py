@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import random
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -13,12 +16,17 @@ from torchrl.modules import OneHotCategorical, ProbabilisticActor
 from torchrl.record.loggers.csv import CSVLogger
 
 from doi_torchrl import tabular as tb
+from doi_torchrl.io import ReadBackError
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.smodice import SMODICELoss
 from doi_torchrl.objectives.state_discriminator import StateDiscriminatorLoss
 from doi_torchrl.trainers import (
     DOITrainer,
+    SkillWeightedSampler,
+    extract_policy,
+    logged_scalars,
     precompute_expert_log_weights,
+    train_loss,
     train_smodice,
     train_state_discriminator,
 )
@@ -95,9 +103,14 @@ def test_resume_repeats_an_uninterrupted_run_exactly(problem, tmp_path):
     first = _trainer(problem, seed=0, tmp_path=tmp_path / "run")
     first.train(4, progress=False)  # saves at the end of train()
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["checkpoint.pt"]
-    torch.manual_seed(1234)  # disturb the global RNG: the checkpoint must restore it
+    after_save = (random.random(), np.random.rand(), torch.rand(2))  # noqa: NPY002
+    # disturb every global RNG: the checkpoint must restore them
+    torch.manual_seed(1234), np.random.seed(1234), random.seed(1234)  # noqa: NPY002
     resumed = _trainer(problem, seed=7, tmp_path=tmp_path / "run")  # other init and sampler seed
     assert resumed.load_checkpoint()
+    after_load = (random.random(), np.random.rand(), torch.rand(2))  # noqa: NPY002
+    assert after_load[:2] == after_save[:2] and torch.equal(after_load[2], after_save[2])
+    resumed.load_checkpoint()  # the draws above must not shift the resumed run
     assert resumed.iteration == 4
     resumed.train(8, progress=False)
 
@@ -118,6 +131,76 @@ def test_history_logger_and_per_skill_scalars(problem, tmp_path):
     scalars = tmp_path / "doi" / "scalars" / "train"
     for name in ("multiplier/0", "multiplier/2", "kl_estimate/1", "loss_value", "eta_l1"):
         assert (scalars / f"{name}.csv").is_file(), name
+
+
+class WithoutSplitScalars(DOILoss):
+    """A DOILoss whose output holds the per-skill metadata only as ``[Z]`` tensors."""
+
+    def compute(self, tensordict, terms=("value", "discriminator", "multiplier", "actor")):
+        out = super().compute(tensordict, terms)
+        return out.exclude(*[k for k in out.keys() if "/" in k])
+
+
+def test_per_skill_scalars_come_from_the_z_tensors(problem, tmp_path):
+    """History and logged per-skill scalars are the same whether or not the loss also writes
+    ``multiplier/<z>``-style scalars."""
+    runs = {}
+    for name, split in (("split", True), ("tensors", False)):
+        loss = _loss_with_actor(problem, 0)
+        if not split:
+            loss.__class__ = WithoutSplitScalars
+            probe = loss.compute(problem.td[:4], ("value",))
+            assert "multiplier" in probe.keys() and "multiplier/0" not in probe.keys()
+        logger = CSVLogger(name, log_dir=str(tmp_path))
+        trainer = DOITrainer(
+            loss,
+            MinibatchSampler(problem.td, 16, 0),
+            lrs={"value": 0.05, "discriminator": 0.05, "multiplier": 0.05, "actor": 0.05},
+            logger=logger,
+            log_every=2,
+            device="cpu",
+        )
+        runs[name] = trainer.train(5, progress=False)
+        assert not [k for k in runs[name] if "/" in k]  # no split keys in the history
+    assert runs["tensors"] == runs["split"]
+    assert runs["tensors"]["iteration"] == [2, 4, 5]
+    for name in ("multiplier/0", "multiplier/2", "kl_estimate/0", "kl_estimate/2"):
+        split, tensors = (tmp_path / run / "scalars" / "train" / f"{name}.csv" for run in runs)
+        assert tensors.read_text() == split.read_text() != "", name
+        rows = [line.split(",") for line in tensors.read_text().splitlines()]
+        z = int(name[-1])
+        assert [int(r[0]) for r in rows] == [2, 4, 5]
+        key = name.split("/")[0]
+        assert [float(r[1]) for r in rows] == [row[z] for row in runs["tensors"][key]]
+
+
+def test_logged_scalars_split_z_tensors_and_keep_scalars():
+    metrics = {
+        "loss_value": torch.tensor(1.5),
+        "multiplier": torch.tensor([0.25, 0.5, 0.75]),
+        "batch_map": torch.zeros(2, 3),  # neither a scalar nor per skill: not logged
+    }
+    assert logged_scalars(metrics) == {
+        "loss_value": 1.5,
+        "multiplier/0": 0.25,
+        "multiplier/1": 0.5,
+        "multiplier/2": 0.75,
+    }
+
+
+def test_corrupt_or_foreign_checkpoint_is_refused_with_its_path(problem, tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(problem, seed=0, tmp_path=run)
+    assert not trainer.load_checkpoint()  # nothing saved yet: a fresh start
+    trainer.train(1, progress=False)
+    path = run / "checkpoint.pt"
+    path.write_bytes(path.read_bytes()[:100])  # truncated, as by a full disk
+    with pytest.raises(ReadBackError, match=re.escape(f"DOI checkpoint {str(path)!r} cannot be")):
+        _trainer(problem, seed=0, tmp_path=run).load_checkpoint()
+    torch.save({"loss": {}, "iteration": 3}, path)
+    with pytest.raises(ReadBackError, match=r"lacks \['optimizers', 'history', 'rng'"):
+        _trainer(problem, seed=0, tmp_path=run).load_checkpoint()
+    assert path.is_file()  # refused, not deleted
 
 
 def test_replay_buffer_sampler_simultaneous_mode_and_fixed_multiplier(problem):
@@ -188,5 +271,54 @@ def test_state_discriminator_pretraining_learns_the_log_ratio():
     disc = TensorDictModule(nn.Linear(1, 1), ["x"], ["logit"])
     loss = StateDiscriminatorLoss(disc, gradient_penalty=0.0)
     hist = train_state_discriminator(loss, Pairs(), 300, lr=0.05, progress=False, device="cpu")
+    assert hist["step"] == [0, 100, 200, 299]  # every log_every steps from 0, and the last
     assert hist["accuracy"][-1] > 0.8
     assert float(disc.module.weight.detach()) > 0.5  # the logit grows toward the expert mean
+
+
+def test_train_loss_refuses_a_non_finite_loss_naming_entry_and_step():
+    class Diverges(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = nn.Parameter(torch.ones(()))
+            self.calls = 0
+
+        def forward(self, td):
+            self.calls += 1
+            scale = float("inf") if self.calls == 3 else 1.0
+            return TensorDict({"loss_value": self.w * scale, "extra": self.w.detach()}, [])
+
+    class Empty:
+        def sample(self):
+            return TensorDict({}, [])
+
+    with pytest.raises(FloatingPointError, match="train_loss: loss_value is inf at step 2"):
+        train_loss(Diverges(), Empty(), 5, progress=False, device="cpu")
+
+
+def test_extract_policy_logs_and_fits_the_weighted_skills(problem, tmp_path):
+    """Weight-proportional BC puts each skill's policy on the actions its weights favour."""
+    s, a = problem.mdp.num_states, problem.mdp.num_actions
+    torch.manual_seed(0)
+    actor = ProbabilisticActor(
+        TensorDictModule(TableActor(s, 2, a), ["observation", "skill"], ["logits"]),
+        in_keys=["logits"],
+        out_keys=["action"],
+        distribution_class=OneHotCategorical,
+    )
+    td = problem.td
+    action = td["action_index"]
+    # skill 0 only on action 0, skill 1 only on the other actions
+    log_w = torch.stack([(action == 0).float(), (action != 0).float()], -1).log()
+    sampler = SkillWeightedSampler(td, log_w, 32, keys=["observation", "action"], seed=0)
+    logger = CSVLogger("bc", log_dir=str(tmp_path))
+    hist = extract_policy(actor, sampler, 120, lr=0.1, progress=False, logger=logger, log_every=50)
+    assert hist["step"] == [0, 50, 100, 119] and list(hist) == ["step", "loss_actor"]
+    assert hist["loss_actor"][-1] < hist["loss_actor"][0]
+    logged = tmp_path / "bc" / "scalars" / "extraction"
+    assert sorted(p.name for p in logged.iterdir()) == ["loss_actor.csv"]
+    with torch.no_grad():
+        obs = td["observation"][:1].expand(2, -1)
+        logits = actor.module[0](TensorDict({"observation": obs, "skill": torch.eye(2)}, [2]))
+        best = logits["logits"].argmax(-1)
+    assert best[0] == 0 and best[1] != 0
