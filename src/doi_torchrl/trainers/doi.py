@@ -273,9 +273,7 @@ class DOITrainer:
         what = "DOI checkpoint"
         state = load_torch(path, what=what, map_location="cpu", weights_only=False)
         state = state if isinstance(state, Mapping) else {}
-        missing = [
-            k for k in ("loss", "optimizers", "iteration", "history", "rng") if k not in state
-        ]
+        missing = [k for k in _CHECKPOINT_KEYS if k not in state]
         missing += [f"rng/{k}" for k in ("global", "generators") if k not in state.get("rng", {})]
         if missing:
             raise ReadBackError(
