@@ -211,13 +211,15 @@ def test_expert_dataset_has_no_action(tmp_path):
 
 
 def test_set_new_key_persists(tmp_path):
-    ds = make_dataset().save(tmp_path / "ds")
+    make_dataset().save(tmp_path / "ds")
+    ds = OfflineDataset.load(tmp_path / "ds", writable=True)
     weight = torch.linspace(-3, 1, len(ds))
     ds.set(EXPERT_LOG_WEIGHT, weight)  # [N] stored as [N, 1]
     assert ds.td[EXPERT_LOG_WEIGHT].shape == (len(ds), 1)
     assert ds.is_memmap()
-    reloaded = OfflineDataset.load(tmp_path / "ds")
+    reloaded = OfflineDataset.load(tmp_path / "ds", writable=True)
     torch.testing.assert_close(reloaded.td[EXPERT_LOG_WEIGHT], weight.unsqueeze(-1))
+    assert reloaded.card.entries[EXPERT_LOG_WEIGHT] == {"dtype": "float32", "shape": [1]}
     reloaded.set(EXPERT_LOG_WEIGHT, torch.zeros(len(ds), 1))  # in place into the memmap file
     torch.testing.assert_close(
         OfflineDataset.load(tmp_path / "ds").td[EXPERT_LOG_WEIGHT], torch.zeros(len(ds), 1)
@@ -226,6 +228,21 @@ def test_set_new_key_persists(tmp_path):
         ds.set(EXPERT_LOG_WEIGHT, torch.full((len(ds), 1), float("nan")))
     with pytest.raises(DatasetError, match=r"shape \[51, \.\.\.\]"):
         ds.set(EXPERT_LOG_WEIGHT, torch.zeros(3, 1))
+
+
+def test_loaded_dataset_is_read_only(tmp_path):
+    """A user's dataset is never written by loading it: in-place changes stay in memory."""
+    make_dataset().save(tmp_path / "ds")
+    before = {p: p.read_bytes() for p in sorted((tmp_path / "ds").rglob("*")) if p.is_file()}
+    ds = OfflineDataset.load(tmp_path / "ds")
+    ds.td["observation"].zero_()  # copy-on-write: this process only
+    assert float(ds.td["observation"].abs().sum()) == 0.0
+    with pytest.raises(DatasetError, match="read-only.*writable=True") as err:
+        ds.set(EXPERT_LOG_WEIGHT, torch.zeros(len(ds), 1))
+    assert str(tmp_path / "ds") in str(err.value)
+    del ds
+    after = {p: p.read_bytes() for p in sorted((tmp_path / "ds").rglob("*")) if p.is_file()}
+    assert after == before
 
 
 def test_set_in_memory_dataset():
@@ -447,11 +464,13 @@ def test_sampler_reads_the_memmap_without_copy(tmp_path):
     stored = sampler.storage_td["observation"]
     assert isinstance(stored, MemoryMappedTensor)
     assert stored.data_ptr() == ds.td["observation"].data_ptr()
-    ds.td["observation"].fill_(7.0)  # written to the file; the sampler sees it
+    ds.td["observation"].fill_(7.0)  # copy-on-write pages of this process; the sampler sees them
     batch = sampler.sample()
     assert (batch["observation"] == 7.0).all()
     assert set(batch.keys()) == {"observation", "next", "index", "initial"}
-    assert OfflineDataset.load(tmp_path / "ds", validate=False).td["observation"][0, 0] == 7.0
+    assert (
+        OfflineDataset.load(tmp_path / "ds", validate=False).td["observation"][0, 0] != 7.0
+    )  # the file is unchanged
 
 
 def test_sampler_without_replacement_covers_epoch():
@@ -522,3 +541,123 @@ def test_error_is_value_error_with_attributes():
     err = DatasetError("wrong shape", key="x", expected=[1], found=[2], path="/p")
     assert isinstance(err, ValueError)
     assert re.search(r"key 'x'.*expected \[1\], found \[2\].*/p", str(err))
+
+
+# ------------------------------------------------------- damaged files, as a user meets them
+
+
+def _tree_bytes(path: Path) -> dict[Path, bytes]:
+    return {p: p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("missing", [3, 4 * 5 * 20])
+def test_truncated_memmap_is_refused_and_left_unchanged(tmp_path, missing):
+    """A copy a few bytes short (or many rows short) names the file and both sizes."""
+    make_dataset().save(tmp_path / "ds")
+    file = tmp_path / "ds" / "observation.memmap"
+    full = file.stat().st_size
+    file.write_bytes(file.read_bytes()[:-missing])
+    before = _tree_bytes(tmp_path / "ds")
+    err = _expect_load_error(
+        tmp_path / "ds", str(file), f"expected {full} bytes", f"found {full - missing} bytes"
+    )
+    assert err.key == "observation"
+    assert _tree_bytes(tmp_path / "ds") == before  # not grown back with zeros
+    assert file.stat().st_size == full - missing
+
+
+def test_garbage_metadata_names_the_file(tmp_path):
+    make_dataset().save(tmp_path / "ds")
+    card = tmp_path / "ds" / "metadata.json"
+    card.write_bytes(bytes(range(128, 256)) * 4)
+    _expect_load_error(tmp_path / "ds", str(card), "not UTF-8")
+    card.write_text("{not json")
+    _expect_load_error(tmp_path / "ds", str(card), "not valid JSON")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "expected"),
+    [
+        ("num_transitions", "51", "expected int, found str '51'"),
+        ("num_episodes", True, "expected int, found bool True"),
+        ("sources", {"name": "x"}, "expected list of objects, found dict"),
+        ("observation_keys", "pos", "expected list of str, found str 'pos'"),
+        ("episode_length", 10.5, "expected int or null, found float 10.5"),
+        ("extra", [], "expected object, found list []"),
+    ],
+)
+def test_wrong_field_types_name_field_and_file(tmp_path, field, value, expected):
+    make_dataset().save(tmp_path / "ds")
+    card = tmp_path / "ds" / "metadata.json"
+    data = json.loads(card.read_text())
+    data[field] = value
+    card.write_text(json.dumps(data))
+    err = _expect_load_error(tmp_path / "ds", str(card), repr(field), expected)
+    assert err.key == field
+
+
+def test_wrong_source_entry_type_is_named(tmp_path):
+    make_dataset().save(tmp_path / "ds")
+    card = tmp_path / "ds" / "metadata.json"
+    data = json.loads(card.read_text())
+    data["sources"][1]["transitions"] = "21"
+    card.write_text(json.dumps(data))
+    _expect_load_error(tmp_path / "ds", str(card), "'sources[1].transitions'", "str '21'")
+
+
+def _rewrite_entry(path: Path, key: str, value: torch.Tensor) -> None:
+    """Replace one memmap file and its meta.json entry (what a hand-edited copy looks like)."""
+    meta_file = path / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    meta[key]["dtype"] = str(value.dtype)
+    meta[key]["shape"] = list(value.shape)
+    meta_file.write_text(json.dumps(meta))
+    (path / f"{key}.memmap").write_bytes(value.numpy().tobytes())
+
+
+def test_dtype_and_action_width_checked_against_the_card(tmp_path):
+    ds = make_dataset().save(tmp_path / "ds")
+    assert ds.card.action_dim == 2
+    assert ds.card.entries["observation"] == {"dtype": "float32", "shape": [5]}
+    assert ds.card.entries["next/terminated"] == {"dtype": "bool", "shape": [1]}
+    obs64 = ds.td["observation"].to(torch.float64)
+    action_short = ds.td["action"][:, :1].clone()
+    del ds
+    _rewrite_entry(tmp_path / "ds", "observation", obs64)
+    err = _expect_load_error(
+        tmp_path / "ds", "'observation'", "float32 shape [51, 5]", "dtype torch.float64"
+    )
+    assert err.key == "observation"
+    make_dataset().save(tmp_path / "ds2")
+    _rewrite_entry(tmp_path / "ds2", "action", action_short)
+    err = _expect_load_error(tmp_path / "ds2", "'action'", "float32 shape [51, 2]", "[51, 1]")
+    assert err.key == "action"
+
+
+def test_save_overwrite_keeps_a_users_files(tmp_path):
+    make_dataset().save(tmp_path / "ds")
+    (tmp_path / "ds" / "NOTES.txt").write_text("my notes")
+    before = _tree_bytes(tmp_path / "ds")
+    with pytest.raises(FileExistsError, match="NOTES.txt"):
+        make_dataset(seed=1).save(tmp_path / "ds", overwrite=True)
+    assert _tree_bytes(tmp_path / "ds") == before
+
+
+def test_save_removes_staging_of_a_killed_save(tmp_path):
+    import subprocess
+    import sys
+
+    stale = tmp_path / ".ds.tmp-999999-deadbeef"  # a pid that is not running
+    stale.mkdir()
+    (stale / "observation.memmap").write_bytes(b"\0" * 64)
+    live = tmp_path / f".ds.tmp-{os.getpid()}-cafe0000"  # this process: removed as well
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        running = tmp_path / f".ds.tmp-{child.pid}-0badcafe"  # another live process: kept
+        running.mkdir()
+        live.mkdir()
+        make_dataset().save(tmp_path / "ds")
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ds", running.name])
+    finally:
+        child.kill()
+        child.wait()

@@ -1,4 +1,5 @@
-"""Offline datasets for DOI (DESIGN §3): layout, card, validation, sampling, normalisation.
+"""Offline datasets for DOI: layout, card, validation, sampling, normalisation
+(docs/algorithm.md, "Data layout").
 
 Public names:
 

@@ -1,4 +1,5 @@
-"""The dataset card: ``metadata.json`` saved beside the memory-mapped data (DESIGN §3).
+"""The dataset card: ``metadata.json`` saved beside the memory-mapped data
+(docs/algorithm.md, "Data layout").
 
 Fields (``format_version`` 1):
 
@@ -12,6 +13,11 @@ Fields (``format_version`` 1):
   key (int64) indexes this list.
 - ``seed``, ``versions`` (package versions at creation), ``normalization`` (per observation key
   ``{"mean": [...], "std": [...]}`` over the root states, std floored), ``extra`` (free-form).
+- ``entries`` (optional): per data key (nested keys joined with ``"/"``) its ``dtype`` and its
+  feature ``shape`` (all but the batch dimension), recorded at creation; the loader refuses
+  data whose dtype or shape differs. ``action_dim`` (optional): the width of ``action``.
+
+Every field is type-checked when a card is read; a wrong type names the field and the file.
 """
 
 from __future__ import annotations
@@ -63,6 +69,8 @@ class DatasetCard:
     versions: dict[str, str] = field(default_factory=dict)
     normalization: dict[str, dict[str, list[float]]] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    action_dim: int | None = None
+    entries: dict[str, dict[str, Any]] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
 
     @property
@@ -74,9 +82,17 @@ class DatasetCard:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, path: Any = None) -> DatasetCard:
-        """Parse a card, refusing unknown format versions and missing or ill-typed fields."""
+        """Parse a card, refusing unknown format versions and missing or ill-typed fields.
+
+        ``path`` is the card's file (or the dataset directory), named in every refusal.
+        """
         if not isinstance(data, dict):
-            raise DatasetError("metadata is not a JSON object", path=path)
+            raise DatasetError(
+                f"{METADATA_FILE} does not hold a JSON object",
+                expected="object",
+                found=type(data).__name__,
+                path=path,
+            )
         version = data.get("format_version")
         if version != FORMAT_VERSION:
             raise DatasetError(
@@ -87,24 +103,48 @@ class DatasetCard:
                 path=path,
             )
         for name in ("num_transitions", "num_episodes"):
-            if not isinstance(data.get(name), int):
+            if name not in data:
                 raise DatasetError(
-                    "metadata field missing or not an integer",
-                    key=name,
-                    expected="int",
-                    found=repr(data.get(name)),
-                    path=path,
+                    f"{METADATA_FILE} field missing", key=name, expected="int", path=path
                 )
+        for name, check, expected in _FIELD_TYPES:
+            if name in data and not check(data[name]):
+                _wrong_type(name, expected, data[name], path)
         kind = data.get("kind", "offline")
         if kind not in KINDS:
             raise DatasetError(
                 "unknown dataset kind", key="kind", expected=KINDS, found=kind, path=path
             )
-        try:
-            sources = [Source(**s) for s in data.get("sources", [])]
-        except TypeError as err:
-            msg = f"malformed sources entry ({err})"
-            raise DatasetError(msg, key="sources", path=path) from err
+        sources = []
+        for i, entry in enumerate(data.get("sources", [])):
+            if not isinstance(entry, dict):
+                _wrong_type(f"sources[{i}]", "object", entry, path)
+            for name, check, expected in _SOURCE_TYPES:
+                if (name in entry or name == "name") and not check(entry.get(name)):
+                    _wrong_type(f"sources[{i}].{name}", expected, entry.get(name), path)
+            unknown = sorted(set(entry) - {n for n, _, _ in _SOURCE_TYPES})
+            if unknown:
+                raise DatasetError(
+                    f"unknown field in {METADATA_FILE}",
+                    key=f"sources[{i}].{unknown[0]}",
+                    expected=[n for n, _, _ in _SOURCE_TYPES],
+                    found=unknown,
+                    path=path,
+                )
+            sources.append(Source(**entry))
+        for key, stats in data.get("normalization", {}).items():
+            for part in ("mean", "std"):
+                value = stats.get(part) if isinstance(stats, dict) else None
+                if not _is_number_array(value):
+                    _wrong_type(f"normalization.{key}.{part}", "list of numbers", value, path)
+        for key, entry in data.get("entries", {}).items():
+            ok = (
+                isinstance(entry, dict)
+                and isinstance(entry.get("dtype"), str)
+                and _is_list(entry.get("shape"), _is_int)
+            )
+            if not ok:
+                _wrong_type(f"entries.{key}", '{"dtype": str, "shape": [int, ...]}', entry, path)
         known = set(cls.__dataclass_fields__)
         kwargs = {k: v for k, v in data.items() if k in known and k != "sources"}
         return cls(**kwargs, sources=sources)
@@ -115,15 +155,82 @@ class DatasetCard:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> DatasetCard:
+        """Read ``<path>/metadata.json``; anything unreadable or ill-typed names the file."""
         target = Path(path) / METADATA_FILE
         if not target.is_file():
             raise DatasetError(f"no {METADATA_FILE} found", path=path)
         try:
-            with open(target) as f:
-                data = json.load(f)
+            text = target.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise DatasetError(
+                f"{METADATA_FILE} is not UTF-8 text (byte {err.start}: {err.reason})", path=target
+            ) from err
+        except OSError as err:
+            raise DatasetError(f"{METADATA_FILE} cannot be read ({err})", path=target) from err
+        try:
+            data = json.loads(text)
         except json.JSONDecodeError as err:
-            raise DatasetError(f"{METADATA_FILE} is not valid JSON ({err})", path=path) from err
-        return cls.from_dict(data, path=path)
+            raise DatasetError(f"{METADATA_FILE} is not valid JSON ({err})", path=target) from err
+        return cls.from_dict(data, path=target)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _is_list(x: Any, item: Any) -> bool:
+    return isinstance(x, list) and all(item(v) for v in x)
+
+
+def _is_number_array(x: Any) -> bool:
+    """A number or a (nested) list of numbers."""
+    return _is_number(x) or (isinstance(x, list) and all(_is_number_array(v) for v in x))
+
+
+def _optional(check: Any) -> Any:
+    return lambda x: x is None or check(x)
+
+
+def _dict_of(check: Any) -> Any:
+    return lambda x: isinstance(x, dict) and all(check(v) for v in x.values())
+
+
+_FIELD_TYPES = (
+    ("num_transitions", _is_int, "int"),
+    ("num_episodes", _is_int, "int"),
+    ("kind", lambda x: isinstance(x, str), "str"),
+    ("episode_length", _optional(_is_int), "int or null"),
+    ("observation_keys", lambda x: _is_list(x, lambda v: isinstance(v, str)), "list of str"),
+    ("sources", lambda x: isinstance(x, list), "list of objects"),
+    ("seed", _optional(_is_int), "int or null"),
+    ("versions", _dict_of(lambda v: isinstance(v, str)), "object of str"),
+    ("normalization", _dict_of(lambda v: isinstance(v, dict)), "object of {mean, std}"),
+    ("extra", lambda x: isinstance(x, dict), "object"),
+    ("action_dim", _optional(_is_int), "int or null"),
+    ("entries", _dict_of(lambda v: isinstance(v, dict)), "object of {dtype, shape}"),
+)
+_SOURCE_TYPES = (
+    ("name", lambda x: isinstance(x, str), "str"),
+    ("params", lambda x: isinstance(x, dict), "object"),
+    ("fraction", _optional(_is_number), "number or null"),
+    ("transitions", _optional(_is_int), "int or null"),
+)
+
+
+def _wrong_type(name: str, expected: str, value: Any, path: Any) -> None:
+    text = repr(value)
+    text = text if len(text) <= 60 else text[:57] + "..."
+    raise DatasetError(
+        f"{METADATA_FILE} field has the wrong type",
+        key=name,
+        expected=expected,
+        found=f"{type(value).__name__} {text}",
+        path=path,
+    )
 
 
 def package_versions() -> dict[str, str]:

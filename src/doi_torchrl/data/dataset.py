@@ -1,4 +1,4 @@
-"""The offline dataset type (DESIGN §3): :class:`OfflineDataset`.
+"""The offline dataset type (docs/algorithm.md, "Data layout"): :class:`OfflineDataset`.
 
 A dataset is a TensorDict of N transitions in the layout of :mod:`doi_torchrl.data.layout`
 plus a :class:`~doi_torchrl.data.card.DatasetCard`. On disk it is one directory::
@@ -8,8 +8,11 @@ plus a :class:`~doi_torchrl.data.card.DatasetCard`. On disk it is one directory:
 
 so ``TensorDict.load_memmap(path)`` also reads it. :meth:`OfflineDataset.save` writes into a
 temporary directory beside the target and renames it into place: an interrupted save leaves
-any previous dataset at ``path`` intact. :meth:`OfflineDataset.load` validates everything and
-refuses bad data with a :class:`~doi_torchrl.data.DatasetError` before any training starts.
+any previous dataset at ``path`` intact, and the next save to the same ``path`` removes the
+staging folder a killed save left behind. :meth:`OfflineDataset.load` opens the files
+read-only (copy-on-write: nothing the process does reaches them), refuses a file whose size
+differs from what its shape and dtype need, validates everything and refuses bad data with a
+:class:`~doi_torchrl.data.DatasetError` before any training starts.
 
 Expert datasets (``kind = "expert"`` in the card, ``expert=True`` when building) hold states
 only: no ``action``, and the reward is optional.
@@ -18,6 +21,7 @@ only: no ``action``, and the reward is optional.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 from collections.abc import Iterable, Mapping, Sequence
@@ -29,16 +33,19 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from .atomic import replace_dir, staging_dir
+from doi_torchrl.io import remove_stale_staging, replace_dir, staging_dir
+
 from .card import METADATA_FILE, DatasetCard, Source, package_versions
 from .errors import DatasetError
 from .layout import (
+    ACTION,
     IS_INIT,
     OBSERVATION,
     SOURCE,
     _has,
     _shape,
     canonicalize,
+    card_entries,
     observation_keys,
     validate_tensordict,
 )
@@ -57,6 +64,69 @@ def _write_card(card: DatasetCard, prefix: Path) -> None:
     card.save(prefix)
 
 
+#: The files a dataset directory holds (anything else is refused by ``save(overwrite=True)``).
+_DATA_FILES = ("meta.json", METADATA_FILE)
+
+
+def _foreign_files(path: Path) -> list[Path]:
+    """Files under ``path`` that are not part of a saved dataset (a user's notes, ...)."""
+    return sorted(
+        p
+        for p in path.rglob("*")
+        if not p.is_dir() and p.suffix != ".memmap" and p.name not in _DATA_FILES
+    )
+
+
+def _check_memmap_sizes(path: Path, prefix: Path | None = None) -> None:
+    """Refuse a ``.memmap`` file whose size differs from its shape and dtype in ``meta.json``.
+
+    Runs before anything is mapped: a short file would otherwise be grown (with zeros, on
+    disk) by a writable mapping, and a long one would hide a damaged copy.
+    """
+    prefix = path if prefix is None else prefix
+    meta_file = prefix / "meta.json"
+    if not meta_file.is_file():
+        raise DatasetError(f"no meta.json in {prefix}", path=path)
+    try:
+        meta = json.loads(meta_file.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{meta_file} is not valid JSON ({err})", path=path) from err
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{meta_file} does not hold a JSON object", path=path)
+    for key, entry in meta.items():
+        if not isinstance(entry, dict):
+            continue
+        if entry.get("type") is not None:
+            if (prefix / key).is_dir():
+                _check_memmap_sizes(path, prefix / key)
+            continue
+        dtype, shape = entry.get("dtype"), entry.get("shape")
+        file = prefix / f"{key}.memmap"
+        if dtype is None or shape is None or not file.is_file():
+            continue  # the loader's own refusal names what is missing
+        try:
+            itemsize = getattr(torch, str(dtype).removeprefix("torch.")).itemsize
+            expected = int(np.prod(shape, dtype=np.int64)) * itemsize
+        except (AttributeError, TypeError, ValueError) as err:
+            raise DatasetError(
+                f"meta.json entry of {key!r} has an unknown dtype or shape",
+                key=key,
+                expected="a torch dtype and a list of ints",
+                found=f"dtype {dtype!r}, shape {shape!r}",
+                path=path,
+            ) from err
+        found = file.stat().st_size
+        if found != expected:
+            raise DatasetError(
+                f"memory-mapped file {os.fspath(file)!r} has the wrong size (truncated or "
+                "damaged copy?)",
+                key=key,
+                expected=f"{expected} bytes (shape {list(shape)} {dtype})",
+                found=f"{found} bytes",
+                path=path,
+            )
+
+
 def _as_tensor(value: Any) -> Any:
     if isinstance(value, Mapping):
         return {k: _as_tensor(v) for k, v in value.items()}
@@ -65,12 +135,18 @@ def _as_tensor(value: Any) -> Any:
     return torch.as_tensor(value)
 
 
+def _action_dim(td: TensorDictBase) -> int | None:
+    if not _has(td, ACTION) or td.get(ACTION).ndim != 2:
+        return None
+    return int(td.get(ACTION).shape[1])
+
+
 class OfflineDataset:
     """N transitions (or expert states) with their dataset card.
 
     Build one with :meth:`from_tensordict`, :meth:`from_numpy` or :meth:`from_replay_buffer`,
-    or read one with :meth:`load`. ``dataset.td`` is the TensorDict (memory-mapped once loaded
-    from disk; in-place writes to its leaves then reach the files), ``len(dataset)`` its row
+    or read one with :meth:`load`. ``dataset.td`` is the TensorDict (memory-mapped read-only
+    once loaded from disk: in-place writes to its leaves stay in memory), ``len(dataset)`` its row
     count, ``dataset.normalization`` the per-key ``(mean, std)`` observation statistics and
     ``dataset.sampler(B)`` a :class:`~doi_torchrl.data.sampling.TransitionSampler`.
     """
@@ -87,6 +163,7 @@ class OfflineDataset:
         self.card = card
         self.path = None if path is None else Path(path)
         self._initial_indices: torch.Tensor | None = None
+        self._writable = path is None
         if validate:
             self.validate()
 
@@ -151,6 +228,8 @@ class OfflineDataset:
             seed=seed,
             versions=package_versions(),
             extra=dict(extra or {}),
+            entries=card_entries(td),
+            action_dim=_action_dim(td),
         )
         dataset = cls(td, card, validate=False)
         # Validate the structure before computing statistics over it (clear errors first).
@@ -221,11 +300,15 @@ class OfflineDataset:
         *,
         expert: bool | None = None,
         validate: bool = True,
+        writable: bool = False,
     ) -> OfflineDataset:
         """Map the dataset at ``path`` (no copy into memory) and validate it.
 
-        ``expert`` (optional) asserts the card's kind. Raises :class:`DatasetError` for a
-        missing directory or card, unreadable data, or any layout violation.
+        The files are mapped read-only (copy-on-write): in-place changes to ``td`` stay in this
+        process and never reach the files. ``writable=True`` maps them shared instead, for
+        :meth:`set` to add or rewrite entries on disk. ``expert`` (optional) asserts the
+        card's kind. Raises :class:`DatasetError` for a missing directory or card, a memory-
+        mapped file of the wrong size, unreadable data, or any layout violation.
         """
         path = Path(path)
         if not path.is_dir():
@@ -239,14 +322,17 @@ class OfflineDataset:
                 found=card.kind,
                 path=path,
             )
+        _check_memmap_sizes(path)
         try:
-            td = TensorDict.load_memmap(path)
+            td = TensorDict.load_memmap(path, mode="r+" if writable else "r")
         except Exception as err:  # tensordict raises various errors for broken directories
             raise DatasetError(f"cannot read the memory-mapped data ({err})", path=path) from err
         if not isinstance(td, TensorDictBase):
             raise DatasetError("data is not a TensorDict", path=path)
         td.lock_()
-        return cls(td, card, path=path, validate=validate)
+        dataset = cls(td, card, path=path, validate=validate)
+        dataset._writable = writable
+        return dataset
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> OfflineDataset:
@@ -254,8 +340,10 @@ class OfflineDataset:
 
         The data and card are written into a temporary directory beside ``path`` which is then
         renamed to ``path``; on any error it is removed and an existing dataset at ``path``
-        stays as it was. An existing ``path`` is refused unless ``overwrite=True``, and even
-        then only if it is empty or holds a dataset (a ``metadata.json``). (Between the two
+        stays as it was (staging folders of killed saves to ``path`` are removed first). An
+        existing ``path`` is refused unless ``overwrite=True``, and even then only if it is
+        empty or holds a dataset and nothing else (a ``metadata.json``, ``meta.json`` and
+        ``.memmap`` files: a file of the user's in it is never deleted). (Between the two
         renames that replace an old dataset, ``path`` is briefly missing: a crash exactly
         there leaves the old dataset under ``.<name>.old-*`` beside it.)
         """
@@ -265,7 +353,15 @@ class OfflineDataset:
                 raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
             if not path.is_dir() or (any(path.iterdir()) and not (path / METADATA_FILE).is_file()):
                 raise FileExistsError(f"{path} exists and is not a dataset; refusing to replace")
+            foreign = _foreign_files(path)
+            if foreign:
+                raise FileExistsError(
+                    f"{path} holds files that are not part of a dataset ({os.fspath(foreign[0])}"
+                    f"{f' and {len(foreign) - 1} more' if len(foreign) > 1 else ''}); refusing "
+                    "to replace it: move them away first"
+                )
         path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_staging(path)
         tmp = staging_dir(path)
         try:
             _write_data(self._td, tmp)
@@ -279,12 +375,20 @@ class OfflineDataset:
     def set(self, key: NestedKey, value: torch.Tensor | np.ndarray) -> None:
         """Add or overwrite a per-transition entry (e.g. ``"expert_log_weight"`` [N, 1]).
 
-        ``value`` must have N rows and be finite. For a dataset loaded from disk the entry is
-        written into the memory-mapped directory (an existing entry of the same shape and dtype
-        in place, a new one as a new file) so it persists. Per-transition scalars given as
+        ``value`` must have N rows and be finite. A dataset loaded from disk must have been
+        loaded with ``writable=True``: the entry is then written into the memory-mapped
+        directory (an existing entry of the same shape and dtype in place, a new one as a new
+        file, the card updated) so it persists. Per-transition scalars given as
         ``[N]`` are stored as ``[N, 1]``. Setting an observation key refreshes the card's
         normalisation statistics.
         """
+        if not self._writable:
+            raise DatasetError(
+                "dataset loaded read-only; load it with writable=True to add or change entries "
+                "in its files, or save() it to a new path",
+                key=key,
+                path=self.path,
+            )
         value = _as_tensor(value)
         n = len(self)
         if value.ndim == 0 or value.shape[0] != n:
@@ -323,12 +427,14 @@ class OfflineDataset:
             td.memmap_(prefix=self.path)  # writes the new file; existing files are kept
             td.lock_()
         self._initial_indices = None
+        if self.card.entries:
+            self.card.entries = card_entries(td)
         if key in observation_keys(self.card) or (
             isinstance(key, tuple) and len(key) == 1 and key[0] in observation_keys(self.card)
         ):
             self._refresh_normalization()
-            if self.path is not None:
-                _write_card(self.card, self.path)
+        if self.path is not None:
+            _write_card(self.card, self.path)
 
     def _refresh_normalization(self, min_std: float = DEFAULT_MIN_STD) -> None:
         stats = compute_normalization(self._td, observation_keys(self.card), min_std=min_std)
@@ -429,4 +535,6 @@ class OfflineDataset:
 
     def with_card(self, **changes: Any) -> OfflineDataset:
         """A dataset over the same data with card fields replaced (validated)."""
-        return type(self)(self._td, dataclasses.replace(self.card, **changes), path=self.path)
+        out = type(self)(self._td, dataclasses.replace(self.card, **changes), path=self.path)
+        out._writable = self._writable
+        return out

@@ -8,7 +8,8 @@ __all__ = ["DatasetError"]
 
 
 class DatasetError(ValueError):
-    """A dataset (or a pair of datasets) does not have the layout of DESIGN §3.
+    """A dataset (or a pair of datasets) does not have the layout of
+    docs/algorithm.md, "Data layout".
 
     The message names the offending key, what was expected, what was found and the dataset's
     path (``"<in-memory>"`` for a dataset not yet saved). The same pieces are kept as attributes

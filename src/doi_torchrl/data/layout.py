@@ -1,4 +1,5 @@
-"""The transition layout of DESIGN §3, its canonicalisation and its validation.
+"""The transition layout (docs/algorithm.md, "Data layout"), its canonicalisation and its
+validation.
 
 Keys (N transitions, batch size ``[N]``):
 
@@ -46,6 +47,7 @@ __all__ = [
     "DONE",
     "EPISODE",
     "EXPERT_LOG_WEIGHT",
+    "ACTION",
     "FLAG_KEYS",
     "IS_INIT",
     "OBSERVATION",
@@ -55,6 +57,7 @@ __all__ = [
     "TERMINATED",
     "TRUNCATED",
     "canonicalize",
+    "card_entries",
     "observation_keys",
     "validate_pair",
     "validate_tensordict",
@@ -77,6 +80,61 @@ STEP_COUNT = "step_count"
 def observation_keys(card: DatasetCard) -> list[str]:
     """All state keys: ``"observation"`` then the card's feature keys (each also under next)."""
     return [OBSERVATION, *[k for k in card.observation_keys if k != OBSERVATION]]
+
+
+def _entry_name(key: NestedKey) -> str:
+    return key if isinstance(key, str) else "/".join(key)
+
+
+def _entry_key(name: str) -> NestedKey:
+    parts = tuple(name.split("/"))
+    return parts[0] if len(parts) == 1 else parts
+
+
+def _dtype_name(dtype: torch.dtype) -> str:
+    return str(dtype).removeprefix("torch.")
+
+
+def card_entries(td: TensorDictBase) -> dict[str, dict[str, Any]]:
+    """The card's ``entries``: per leaf (nested keys joined by ``"/"``) dtype and feature shape."""
+    return {
+        _entry_name(key): {"dtype": _dtype_name(value.dtype), "shape": list(value.shape[1:])}
+        for key, value in td.items(include_nested=True, leaves_only=True)
+        if isinstance(value, torch.Tensor)
+    }
+
+
+def _check_card_entries(
+    td: TensorDictBase, card: DatasetCard, path: Any, *, missing: bool = False
+) -> None:
+    """Refuse data whose dtypes or feature shapes differ from those the card recorded
+    (``missing=True``: also entries the card records that the data lacks)."""
+    n = td.shape[0]
+    for name, entry in card.entries.items():
+        key = _entry_key(name)
+        shape = [n, *entry["shape"]]
+        expected = f"{entry['dtype']} shape {shape} (recorded in the card)"
+        if not missing and not _has(td, key):
+            continue
+        value = _require(td, key, path, expected)
+        if _dtype_name(value.dtype) != entry["dtype"] or list(value.shape) != shape:
+            raise DatasetError(
+                "data differs from its card's entries",
+                key=key,
+                expected=expected,
+                found=_shape(value),
+                path=path,
+            )
+    if card.action_dim is not None and _has(td, ACTION):
+        action = td.get(ACTION)
+        if list(action.shape) != [n, card.action_dim]:
+            raise DatasetError(
+                "action width differs from the card's action_dim",
+                key=ACTION,
+                expected=f"shape [{n}, {card.action_dim}]",
+                found=_shape(action),
+                path=path,
+            )
 
 
 def _shape(t: torch.Tensor) -> str:
@@ -235,7 +293,8 @@ def validate_tensordict(
     contiguous episodes and ``is_init`` bool ``[N, 1]`` set exactly on their first rows;
     ``source`` int64 in ``[0, len(sources))`` and per-source counts equal to the card's;
     ``expert_log_weight`` ``[N, 1]`` float; no NaN/inf in any floating entry; the card's
-    ``num_transitions``, ``num_episodes`` and normalisation shapes match the data.
+    ``num_transitions``, ``num_episodes`` and normalisation shapes match the data, and so do
+    the dtypes and feature shapes of its ``entries`` and its ``action_dim`` (when recorded).
     """
     if td.batch_dims != 1:
         raise DatasetError(
@@ -258,6 +317,7 @@ def validate_tensordict(
             found=card.num_transitions,
             path=path,
         )
+    _check_card_entries(td, card, path)
     # --- states -------------------------------------------------------------------------
     obs_keys = observation_keys(card)
     for key in obs_keys:
@@ -442,6 +502,7 @@ def validate_tensordict(
                     found=found,
                     path=path,
                 )
+    _check_card_entries(td, card, path, missing=True)
 
 
 def validate_pair(
@@ -453,7 +514,7 @@ def validate_pair(
 
     ``expert`` and ``offline`` are :class:`~doi_torchrl.data.OfflineDataset` instances or
     TensorDicts. Feature shapes (all but the batch dimension) and dtypes must agree, so one
-    discriminator can read both (DESIGN §1 step 0, §3).
+    discriminator can read both (docs/algorithm.md, "Data layout").
     """
     sides = []
     for data in (expert, offline):

@@ -8,7 +8,8 @@ card (``dataset.normalization``).
 :class:`ObservationNormalizer` is a ``TensorDictModuleBase`` with the statistics as registered
 buffers, so it is saved in the ``state_dict`` of any policy or network it is part of. Its
 statistics may come from a *different* dataset than the one it normalises: the recipe
-standardises the expert discriminator's inputs with the expert data's statistics (DESIGN §4b).
+standardises the expert discriminator's inputs with the expert data's statistics
+(docs/algorithm.md, "Pitfalls").
 """
 
 from __future__ import annotations
