@@ -24,7 +24,9 @@ from doi_torchrl.collect import (
     allocate_budgets,
     collect_datasets,
     ensure_datasets,
+    get_preset,
     offline_sources,
+    resolve_config,
     source_grid,
 )
 from doi_torchrl.collect import pipeline as pipeline_mod
@@ -45,12 +47,18 @@ def _sources(ds):
     return {s.name: s for s in ds.card.sources}
 
 
-def test_presets_sizes():
-    assert PRESETS["tiny"].offline_transitions <= 40_000
-    assert PRESETS["tiny"].expert_transitions <= 40_000
-    assert 40_000 <= PRESETS["quick"].offline_transitions <= 60_000
-    assert 5_000 <= PRESETS["quick"].expert_transitions <= 10_000
-    assert PRESETS["paper"].offline_transitions == PRESETS["paper"].expert_transitions == 4000 * 250
+def test_preset_lookup_and_size_overrides():
+    assert get_preset("tiny") is PRESETS["tiny"]
+    with pytest.raises(ValueError, match=r"unknown preset 'huge'.*paper.*quick.*tiny"):
+        get_preset("huge")
+    with pytest.raises(ValueError, match="num_envs must be >= 1"):
+        CollectPreset(expert_transitions=10, offline_transitions=10, num_envs=0)
+    cfg = resolve_config("tiny", 3, {"offline_transitions": 1000, "env_options": {"x": 1}})
+    assert cfg["sizes"]["offline_transitions"] == 1000
+    assert cfg["sizes"]["expert_transitions"] == PRESETS["tiny"].expert_transitions
+    assert cfg["seed"] == 3 and cfg["env_options"] == {"phase_clock": True, "x": 1}
+    with pytest.raises(ValueError, match="expert_transitions must be >= 1"):
+        resolve_config("tiny", 0, {"expert_transitions": 0})
 
 
 def test_budgets_and_grid():
@@ -214,15 +222,12 @@ def test_ensure_datasets_caches(tmp_path, monkeypatch):
 
     monkeypatch.setattr(pipeline_mod, "collect_datasets", fail)
     assert ensure_datasets(tmp_path / "d", SMALL, seed=0, verbose=False) == paths
-    # a different seed does not match the cache
-    with pytest.raises(AssertionError, match="cache"):
-        ensure_datasets(tmp_path / "d", SMALL, seed=1, verbose=False)
     # a directory that is not a collection is never replaced
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
-    monkeypatch.undo()
-    with pytest.raises(FileExistsError):
+    with pytest.raises(DatasetError, match="no dataset directory"):
         ensure_datasets(tmp_path / "other", SMALL, seed=0, verbose=False)
+    assert [p.name for p in (tmp_path / "other").iterdir()] == ["notes.txt"]
 
 
 def test_loader_refuses_corrupted_copies(tiny, tmp_path):

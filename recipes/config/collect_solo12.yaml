@@ -1,5 +1,5 @@
 # Collect the SOLO12 datasets D_E (expert states) and D_O (offline transitions), Supplement C
-# analogue (DESIGN §3). Usage:
+# analogue (docs/algorithm.md, "SOLO12 facts"). Usage:
 #   python recipes/collect_solo12.py preset=tiny|quick|paper out_dir=data/solo12 seed=0 overwrite=false
 # Sizes come from doi_torchrl.collect.PRESETS[preset]; set expert_transitions / offline_transitions
 # / num_envs to override them. Everything below mirrors doi_torchrl.collect.DEFAULT_CONFIG.

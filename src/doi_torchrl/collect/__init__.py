@@ -1,4 +1,5 @@
-"""doi_torchrl.collect: the SOLO12 offline datasets of Supplement C (DESIGN §3).
+"""doi_torchrl.collect: the SOLO12 offline datasets of Supplement C
+(docs/algorithm.md, "SOLO12 facts").
 
 - :func:`collect_datasets` ``(out_dir, preset="quick", seed=0, overwrite=False,
   progress=True) -> (expert_path, offline_path)``: collect D_E (the reference gait's states,
@@ -6,8 +7,10 @@
   family, 1/160 expert) on the batched :class:`~doi_torchrl.envs.Solo12Env`, write them as
   :class:`~doi_torchrl.data.OfflineDataset` directories with dataset cards, plots and a
   per-source table.
-- :func:`ensure_datasets` ``(data_dir, preset, seed)``: the cached datasets if valid and made
-  with the same configuration, else collect.
+- :func:`ensure_datasets` ``(data_dir, preset, seed, cache=False)``: the datasets in
+  ``data_dir`` if valid and made with the same configuration; an absent or empty folder is
+  collected into; anything else is refused with the reason, never replaced (a project-made
+  cache folder, ``cache=True``, is refreshed after saying why).
 - :data:`PRESETS` (``tiny``, ``quick``, ``paper``) of :class:`CollectPreset` sizes.
 - :func:`offline_sources`, :func:`expert_sources`, :class:`SourceSpec`,
   :func:`allocate_budgets`: the composition; :func:`collect_transitions`: the batched loop;
@@ -18,6 +21,7 @@ command line.
 """
 
 from .pipeline import (
+    CACHE_MARKER,
     COLLECTION_FILE,
     DEFAULT_CONFIG,
     collect_datasets,
@@ -36,6 +40,7 @@ from .sources import (
 from .summary import format_table, plot_summary, source_table
 
 __all__ = [
+    "CACHE_MARKER",
     "COLLECTION_FILE",
     "DEFAULT_CONFIG",
     "PRESETS",

@@ -4,12 +4,19 @@
 :class:`~doi_torchrl.data.OfflineDataset` directory with its ``metadata.json`` card),
 ``out_dir/expert.png`` and ``out_dir/offline.png`` (summary plots) and
 ``out_dir/collection.json`` (config, seed, per-source tables, timings). Everything is written
-into a hidden temporary directory beside ``out_dir`` and renamed into place at the end, so an
-interrupted run leaves no ``out_dir`` that loads as valid. An existing ``out_dir`` is refused
-unless ``overwrite=True``.
+into a hidden staging directory beside ``out_dir`` (``.<name>.tmp-<pid>-<token>``; the next
+collection into ``out_dir`` removes those a killed run left) and moved into place at the end,
+so an interrupted run leaves no ``out_dir`` that loads as valid. An existing non-empty
+``out_dir`` is refused unless ``overwrite=True``; even then only the entries a collection
+writes are replaced, and any other file in ``out_dir`` is left as it is.
 
-:func:`ensure_datasets` returns the datasets cached in ``data_dir`` when they load, validate and
-were made with the same preset, seed and configuration; otherwise it (re)collects them.
+:func:`ensure_datasets` returns the datasets in ``data_dir`` when they load, validate and were
+made with the same preset, seed and configuration. A ``data_dir`` that is absent or empty is
+collected into. Anything else is refused with the reason (the loader's message, or the
+configuration fields that differ), never replaced, except in a cache folder the project created
+itself (``cache=True``, marked by :data:`CACHE_MARKER`), which is refreshed after saying why.
+Jobs that share a ``data_dir`` wait for one another (an OS lock on the folder) instead of
+collecting it twice.
 
 The env options the data was collected with (``phase_clock`` by default, so ``"observation"``
 ends with the gait-phase clock) are stored in each card's ``extra["env_options"]``: build the
@@ -18,6 +25,7 @@ evaluation env with them so that its observation matches the data's.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
@@ -31,7 +39,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from doi_torchrl.data.atomic import replace_dir, staging_dir
+from doi_torchrl.io import (
+    DirLock,
+    atomic_write_text,
+    remove_stale_staging,
+    replace_dir,
+    staging_dir,
+)
 
 from .presets import CollectPreset, get_preset
 from .rollout import GAIT_PARAMS, CollectResult, collect_transitions
@@ -39,6 +53,7 @@ from .sources import SourceSpec, expert_sources, family_members, offline_sources
 from .summary import format_table, plot_summary, source_table
 
 __all__ = [
+    "CACHE_MARKER",
     "COLLECTION_FILE",
     "DEFAULT_CONFIG",
     "collect_datasets",
@@ -47,6 +62,12 @@ __all__ = [
 ]
 
 COLLECTION_FILE = "collection.json"
+#: Written into a data cache folder the project creates: only such a folder may be refreshed.
+CACHE_MARKER = ".doi_torchrl_cache"
+#: What a collection writes into ``out_dir`` (nothing else there is ever touched).
+_OUTPUTS = ("expert", "offline", "expert.png", "offline.png", COLLECTION_FILE)
+#: Files of the project's own that may sit in a ``data_dir`` without making it non-empty.
+_BOOKKEEPING = (DirLock.FILE, CACHE_MARKER)
 
 #: The default collection configuration (the Hydra config mirrors it). ``composition`` holds the
 #: keyword arguments of :func:`~doi_torchrl.collect.sources.offline_sources` plus ``styles``;
@@ -249,14 +270,40 @@ def _save(
     ds.save(path)
 
 
+def _is_empty(folder: Path) -> bool:
+    """No entries besides the project's lock and cache marker (and stale staging of them)."""
+    return not folder.exists() or all(p.name in _BOOKKEEPING for p in folder.iterdir())
+
+
 def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
     if out_dir.exists():
         if not out_dir.is_dir():
             raise FileExistsError(f"{out_dir} exists and is not a directory")
-        if any(out_dir.iterdir()) and not overwrite:
+        if not _is_empty(out_dir) and not overwrite:
             raise FileExistsError(
                 f"{out_dir} exists; pass overwrite=True (recipe: overwrite=true) to replace it"
             )
+
+
+def _move_into(staged: Path, out_dir: Path) -> None:
+    """Move the collection's entries from ``staged`` into ``out_dir``; nothing else is touched.
+
+    ``collection.json`` is removed first and moved last, so a crash in between leaves a folder
+    without it, which :func:`ensure_datasets` does not take for a complete collection.
+    """
+    if not out_dir.exists():
+        os.rename(staged, out_dir)
+        return
+    (out_dir / COLLECTION_FILE).unlink(missing_ok=True)
+    for name in _OUTPUTS:
+        src, dst = staged / name, out_dir / name
+        if not src.exists():
+            continue
+        if src.is_dir():
+            replace_dir(src, dst)
+        else:
+            os.replace(src, dst)
+    shutil.rmtree(staged, ignore_errors=True)
 
 
 def collect_datasets(
@@ -275,7 +322,7 @@ def collect_datasets(
 
     Args:
         out_dir: target directory (created; refused if it exists and is not empty, unless
-            ``overwrite``).
+            ``overwrite``, which replaces only the entries a collection writes).
         preset: ``"tiny"``, ``"quick"``, ``"paper"`` (:data:`~doi_torchrl.collect.PRESETS`)
             or a :class:`~doi_torchrl.collect.CollectPreset`.
         seed: fixes every tensor of both datasets (same seed -> identical data).
@@ -303,6 +350,7 @@ def collect_datasets(
     exp_sources = expert_sources(expert_params)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(out_dir)
     tmp = staging_dir(out_dir)
     tmp.mkdir()
     summary: dict[str, Any] = {
@@ -369,29 +417,89 @@ def collect_datasets(
             del result
         with open(tmp / COLLECTION_FILE, "w") as f:
             json.dump(_plain(summary), f, indent=2)
-        # Swap into place only now that everything is complete.
-        if out_dir.exists():
-            _check_out_dir(out_dir, overwrite)
-        replace_dir(tmp, out_dir)
+        # Move into place only now that everything is complete.
+        _check_out_dir(out_dir, overwrite)
+        _move_into(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir / "expert", out_dir / "offline"
 
 
-def _cached(data_dir: Path, cfg: dict[str, Any]) -> bool:
-    from doi_torchrl.data import DatasetError, OfflineDataset
+def _flatten(x: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(x, Mapping) and x:
+        out: dict[str, Any] = {}
+        for k, v in x.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: x}
+
+
+def _config_differences(want: Mapping[str, Any], found: Mapping[str, Any]) -> list[str]:
+    """``"<field>: expected <a>, found <b>"`` for each configuration field that differs."""
+    a = _flatten({k: v for k, v in _plain(want).items() if k != "num_threads"})
+    b = _flatten({k: v for k, v in _plain(found).items() if k != "num_threads"})
+    missing = object()
+    return [
+        f"{key}: expected {a.get(key, 'nothing')!r}, found {b.get(key, 'nothing')!r}"
+        for key in sorted(set(a) | set(b))
+        if a.get(key, missing) != b.get(key, missing)
+    ]
+
+
+def _mismatch(data_dir: Path, cfg: dict[str, Any]) -> str | None:
+    """Why the datasets in ``data_dir`` are not the collection ``cfg`` (``None``: they are).
+
+    A dataset that does not load raises its :class:`~doi_torchrl.data.DatasetError`.
+    """
+    from doi_torchrl.data import OfflineDataset
 
     want = _config_hash(cfg)
+    for name, expert in (("expert", True), ("offline", False)):
+        ds = OfflineDataset.load(data_dir / name, expert=expert)
+        record = ds.card.extra.get("collection")
+        if not isinstance(record, Mapping) or not isinstance(record.get("config"), Mapping):
+            return f"{name}: its card has no collection record (not made by doi_torchrl.collect)"
+        if record.get("config_hash") != want:
+            diffs = _config_differences(cfg, record["config"]) or [
+                f"config_hash: expected {want!r}, found {record.get('config_hash')!r}"
+            ]
+            return f"{name} was collected with another configuration: " + "; ".join(diffs)
+    return None
+
+
+def _refusal(data_dir: Path, reason: str, cache: bool) -> Exception:
+    from doi_torchrl.data import DatasetError
+
+    if cache:
+        advice = (
+            f"it holds no {CACHE_MARKER} file, so it was not created as a cache by doi_torchrl "
+            "and is never replaced: move it away or name another folder"
+        )
+    else:
+        advice = (
+            "a data_dir you name is read, never replaced: pass the matching preset/seed, "
+            "fix or move the data, or name another folder"
+        )
+    return DatasetError(f"cannot use the datasets in data_dir ({reason}); {advice}", path=data_dir)
+
+
+def _check_existing(data_dir: Path, cfg: dict[str, Any], cache: bool) -> str | None:
+    """``None`` if ``data_dir`` holds the collection ``cfg``; otherwise why it does not, for a
+    cache folder of the project's; any other folder raises the refusal."""
+    from doi_torchrl.data import DatasetError
+
     try:
-        for name, expert in (("expert", True), ("offline", False)):
-            ds = OfflineDataset.load(data_dir / name, expert=expert)
-            got = ds.card.extra.get("collection", {}).get("config_hash")
-            if got != want:
-                return False
-    except (DatasetError, FileNotFoundError, OSError):
-        return False
-    return True
+        reason = _mismatch(data_dir, cfg)
+        if reason is None and not (data_dir / COLLECTION_FILE).is_file():
+            reason = f"no {COLLECTION_FILE}: an interrupted collection"
+    except DatasetError as err:
+        reason = f"the data does not load: {err}"
+    if reason is None:
+        return None
+    if cache and (data_dir / CACHE_MARKER).is_file():
+        return reason
+    raise _refusal(data_dir, reason, cache)
 
 
 def ensure_datasets(
@@ -403,30 +511,61 @@ def ensure_datasets(
     config: Mapping[str, Any] | None = None,
     device: Any = None,
     verbose: bool = True,
+    cache: bool = False,
 ) -> tuple[Path, Path]:
-    """``(expert_path, offline_path)`` in ``data_dir``, collected only if needed.
+    """``(expert_path, offline_path)`` in ``data_dir``, collected only if it is absent or empty.
 
-    Returns the cached datasets when both load and validate and their cards' config hash
-    (preset sizes, seed, composition, env options) matches; otherwise collects them. A
-    non-empty ``data_dir`` that is not a collection (no ``collection.json``) is never replaced.
+    Existing datasets are used when both load and validate and their cards' configuration
+    (preset sizes, seed, composition, env options) matches. Otherwise the call stops with a
+    :class:`~doi_torchrl.data.DatasetError` that says why (the loader's own message, or each
+    differing field: expected vs found) and leaves ``data_dir`` as it is. Only with
+    ``cache=True`` and a folder this function created as a cache (it holds
+    :data:`CACHE_MARKER`) is a mismatch refreshed instead, after printing why.
+
+    Concurrent calls on the same ``data_dir`` take turns (an OS lock, ``<data_dir>/.lock``):
+    the first one collects, the others then find its datasets.
     """
     data_dir = Path(data_dir)
     cfg = resolve_config(preset, seed, config)
-    if _cached(data_dir, cfg):
+    if not _is_empty(data_dir) and not cache:
+        # A folder of the user's: read it, never write into it (it may be read-only). Wait for
+        # a collection into it that is still running (its lock file is there).
+        lock = DirLock(data_dir, what="data dir")
+        if (data_dir / DirLock.FILE).is_file():
+            with contextlib.suppress(OSError):
+                lock.acquire(wait=True)
+        try:
+            _check_existing(data_dir, cfg, cache=False)
+        finally:
+            lock.release()
         if verbose:
-            print(f"using cached datasets in {data_dir} (preset {cfg['preset']}, seed {seed})")
+            print(f"using the datasets in {data_dir} (preset {cfg['preset']}, seed {seed})")
         return data_dir / "expert", data_dir / "offline"
-    if data_dir.exists() and any(data_dir.iterdir()) and not (data_dir / COLLECTION_FILE).exists():
-        raise FileExistsError(
-            f"{data_dir} is not empty and holds no {COLLECTION_FILE}; refusing to replace it"
+    with DirLock(data_dir, what="data cache").acquire(wait=True):
+        if cache and _is_empty(data_dir):
+            atomic_write_text(
+                "This folder is a data cache created by doi_torchrl: it may be refreshed.\n",
+                data_dir / CACHE_MARKER,
+            )
+        reason = None if _is_empty(data_dir) else _check_existing(data_dir, cfg, cache)
+        if not _is_empty(data_dir) and reason is None:
+            if verbose:
+                print(f"using cached datasets in {data_dir} (preset {cfg['preset']}, seed {seed})")
+            return data_dir / "expert", data_dir / "offline"
+        if verbose:
+            why = f": {reason}" if reason else ""
+            print(
+                f"{'refreshing' if reason else 'collecting'} the datasets in {data_dir} "
+                f"(preset {cfg['preset']}, seed {seed}){why}",
+                flush=True,
+            )
+        return collect_datasets(
+            data_dir,
+            preset,
+            seed,
+            overwrite=True,
+            progress=progress,
+            config=config,
+            device=device,
+            verbose=verbose,
         )
-    return collect_datasets(
-        data_dir,
-        preset,
-        seed,
-        overwrite=True,
-        progress=progress,
-        config=config,
-        device=device,
-        verbose=verbose,
-    )

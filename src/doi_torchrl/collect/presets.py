@@ -38,9 +38,9 @@ class CollectPreset:
         return dataclasses.asdict(self)
 
 
-#: The three presets of the issue: ``tiny`` for tests (≤ 40k transitions per dataset, well
-#: under a minute), ``quick`` for the CPU default of the main recipe (DESIGN §4b's prototype
-#: size: 40-60k offline, 5-10k expert), ``paper`` for Supplement C's 1 M transitions each.
+#: The three presets: ``tiny`` for tests (≤ 40k transitions per dataset, well under a
+#: minute), ``quick`` for the CPU default of the main recipe (40-60k offline, 5-10k expert),
+#: ``paper`` for Supplement C's 1 M transitions each.
 PRESETS: dict[str, CollectPreset] = {
     "tiny": CollectPreset(
         expert_transitions=2_500,

@@ -36,11 +36,14 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
 
+from doi_torchrl.data.layout import FLAG_KEYS
+
 from .sources import SourceSpec, allocate_budgets
 
 __all__ = ["CollectResult", "collect_transitions", "source_grid"]
 
-DONE_KEYS = ("done", "terminated", "truncated")
+#: The leaf names of the layout's flags (under ``"next"``).
+DONE_KEYS = tuple(key[-1] for key in FLAG_KEYS)
 
 
 def source_grid(budgets: Sequence[int], num_envs: int) -> torch.Tensor:
@@ -259,8 +262,9 @@ def collect_transitions(
         else:
             cut = torch.ones(num_envs, dtype=torch.bool, device=device)
         cut = cut.unsqueeze(-1)
-        # A fall on the time-limit step itself is recorded as the time limit (truncated), as
-        # the dataset format requires (DESIGN §3: no ``terminated`` at the time limit).
+        # A fall on the time-limit step itself is recorded as the time limit (truncated): the
+        # dataset format has no ``terminated`` at the time limit (docs/algorithm.md, "Data
+        # layout").
         at_limit = nxt.get("step_count") >= episode_length
         terminated = nxt.get("terminated") & ~at_limit
         truncated = nxt.get("truncated") | at_limit | (cut & ~terminated)

@@ -1,4 +1,5 @@
-"""Behaviour sources of the SOLO12 datasets (the Supplement C analogue, DESIGN §3).
+"""Behaviour sources of the SOLO12 datasets (the Supplement C analogue,
+docs/algorithm.md, "SOLO12 facts").
 
 Supplement C built D_O from DOMiNO checkpoints of decreasing randomness (1/2 from checkpoint 0,
 1/4 from 50, 1/8 from 100, the rest from late checkpoints' diverse skills). Those checkpoints
@@ -13,9 +14,9 @@ are not public; our scripted stand-ins, one :class:`SourceSpec` each:
 * ``expert`` (1/160): the reference gait, so D_O covers the expert (Assumption 2.1); rounded to
   whole episodes.
 
-Warm starts (DESIGN §4b). Every ``random`` and ``noisy_*`` episode first runs a clean gait — a
-family member drawn uniformly per episode — for a warm-up of ``U{0, ..., warmup_max}`` steps,
-then the noise or the random actions take over. The *whole* episode, warm-up included, is
+Warm starts (docs/algorithm.md, "Pitfalls"). Every ``random`` and ``noisy_*`` episode first runs
+a clean gait — a family member drawn uniformly per episode — for a warm-up of
+``U{0, ..., warmup_max}`` steps, then the noise or the random actions take over. The *whole* episode, warm-up included, is
 recorded under the random/noisy source (the card reports each source's warm-up transitions).
 So random and noisy segments start from varied gait states (phases, heights, speeds) instead of
 all from the reset stance, where a skill's early-episode weight would otherwise sit largely on

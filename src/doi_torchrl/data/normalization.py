@@ -1,5 +1,6 @@
 """Observation-normalisation statistics and a module that applies them.
 
+:func:`mean_std` is the in-memory statistic of one tensor (what the training pipeline uses);
 :func:`compute_normalization` computes per-key mean and std (floored at ``min_std``) over a
 dataset's root states in chunks (float64 accumulation, Chan's parallel variance update). The
 statistics of an :class:`~doi_torchrl.data.OfflineDataset` are computed once and stored in its
@@ -29,10 +30,23 @@ if TYPE_CHECKING:
 
     from .dataset import OfflineDataset
 
-__all__ = ["DEFAULT_MIN_STD", "ObservationNormalizer", "compute_normalization"]
+__all__ = ["DEFAULT_MIN_STD", "ObservationNormalizer", "compute_normalization", "mean_std"]
 
 DEFAULT_MIN_STD = 1e-6
 Stats = Mapping[NestedKey, tuple[torch.Tensor, torch.Tensor]]
+
+
+def mean_std(
+    x: torch.Tensor, min_std: float = DEFAULT_MIN_STD
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature mean and population std (floored at ``min_std``) over the rows of ``x``.
+
+    The in-memory statistic the training pipeline standardises with (one pass of torch's own
+    reductions in ``x``'s dtype). :func:`compute_normalization` computes the same quantity in
+    chunks with float64 accumulation for the dataset card; the two agree to about one float32
+    ulp, not bit for bit, so a pipeline that must reproduce earlier results keeps this one.
+    """
+    return x.mean(0), x.std(0, unbiased=False).clamp_min(min_std)
 
 
 def compute_normalization(

@@ -25,6 +25,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 from tqdm.auto import tqdm
 
+from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.objectives.functional import (
     DIVERGENCES,
     bellman_residual,
@@ -258,7 +259,7 @@ def dataset_log_weights(
     loss: SMODICELoss,
     td: TensorDictBase,
     *,
-    chunk_size: int = 65536,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
     device: torch.device | str | None = None,
     transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
 ) -> torch.Tensor:

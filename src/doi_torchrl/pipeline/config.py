@@ -13,7 +13,7 @@ import torch
 
 from doi_torchrl.models import make_actor
 from doi_torchrl.objectives.doi import DOILoss
-from doi_torchrl.pipeline.data import SoloData, load_solo12_data
+from doi_torchrl.pipeline.data import SoloData, default_data_dir, load_solo12_data
 from doi_torchrl.pipeline.expert import ExpertRatios, train_expert_ratios
 from doi_torchrl.pipeline.skills import build_doi_loss
 
@@ -29,7 +29,7 @@ __all__ = [
 
 def data_dir_from_config(cfg: Any) -> Path:
     """``cfg.data_dir`` or the shared cache ``outputs/data/solo12-<data preset>-s<data_seed>``."""
-    return Path(cfg.data_dir or f"outputs/data/solo12-{cfg.preset.data_preset}-s{cfg.data_seed}")
+    return Path(cfg.data_dir or default_data_dir(cfg.preset.data_preset, cfg.data_seed))
 
 
 def expert_stage(

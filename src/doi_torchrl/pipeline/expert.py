@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
+from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
@@ -136,7 +137,7 @@ def train_expert_ratios(
     with torch.no_grad():
         disc = disc.to(device)
         logits = torch.cat(
-            [disc(c.to(device))["logit"].cpu() for c in td.select(*feats).split(65536)]
+            [disc(c.to(device))["logit"].cpu() for c in td.select(*feats).split(DEFAULT_CHUNK_SIZE)]
         )
     reward = logits.clamp(-REWARD_CLIP, REWARD_CLIP)
     td.set("smodice_reward", reward)

@@ -14,11 +14,12 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.metrics import eta_l1_distance, kl_estimate, weight_diagnostics
 from doi_torchrl.models import make_skill_discriminator, make_value_network
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.functional import normalize_log_weights
-from doi_torchrl.pipeline.data import SoloData
+from doi_torchrl.pipeline.data import DOI_KEYS, SoloData
 from doi_torchrl.pipeline.expert import source_mass
 
 __all__ = ["build_doi_loss", "dataset_skill_log_weights", "skill_weight_report"]
@@ -59,18 +60,9 @@ def build_doi_loss(
     )
 
 
-DOI_KEYS = (
-    "observation",
-    ("next", "observation"),
-    ("next", "terminated"),
-    "skill_features",
-    "expert_log_weight",
-)
-
-
 @torch.no_grad()
 def dataset_skill_log_weights(
-    loss: DOILoss, td: TensorDictBase, *, device: Any = "cpu", chunk_size: int = 65536
+    loss: DOILoss, td: TensorDictBase, *, device: Any = "cpu", chunk_size: int = DEFAULT_CHUNK_SIZE
 ) -> torch.Tensor:
     """log η_z ``[N, Z]`` over the whole of D_O, each column normalised with one logsumexp
     (``mean(exp(.)) == 1`` per skill)."""

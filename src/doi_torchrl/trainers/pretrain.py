@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
+from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.trainers.doi import default_device
 
 __all__ = [
@@ -120,7 +121,7 @@ def precompute_expert_log_weights(
     dataset_td: TensorDictBase,
     *,
     transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
-    chunk_size: int = 65536,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
     device: torch.device | str | None = None,
     key: str = "expert_log_weight",
     write: bool = True,
