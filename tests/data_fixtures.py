@@ -1,4 +1,4 @@
-"""Small synthetic datasets in the layout of DESIGN §3, for tests of any package.
+"""Small synthetic datasets in the layout of docs/algorithm.md, "Data layout", for tests.
 
 ``make_transitions(...)`` returns a TensorDict; ``make_dataset(...)`` wraps it in an
 :class:`~doi_torchrl.data.OfflineDataset`. Episodes alternate between full length (ending
