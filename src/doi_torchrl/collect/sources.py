@@ -17,7 +17,8 @@ are not public; our scripted stand-ins, one :class:`SourceSpec` each:
 Warm starts (docs/algorithm.md, "Pitfalls"). Every ``random`` and ``noisy_*`` episode first runs
 a clean gait — a family member drawn uniformly per episode — for a warm-up of
 ``U{0, ..., warmup_max}`` steps, then the noise or the random actions take over. The *whole*
-episode, warm-up included, is recorded under the random/noisy source (the card reports each source's warm-up transitions).
+episode, warm-up included, is recorded under the random/noisy source (the card reports each
+source's warm-up transitions).
 So random and noisy segments start from varied gait states (phases, heights, speeds) instead of
 all from the reset stance, where a skill's early-episode weight would otherwise sit largely on
 random actions. The noisy sources perturb that same family member after the warm-up.
