@@ -10,6 +10,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.device import resolve_device
 from doi_torchrl.trainers.loop import optimize, train_loop
 
@@ -108,7 +109,7 @@ def precompute_expert_log_weights(
     dataset_td: TensorDictBase,
     *,
     transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
-    chunk_size: int = 65536,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
     device: torch.device | str | None = None,
     key: str = "expert_log_weight",
     write: bool = True,
