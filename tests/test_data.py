@@ -650,14 +650,14 @@ def test_save_removes_staging_of_a_killed_save(tmp_path):
     stale = tmp_path / ".ds.tmp-999999-deadbeef"  # a pid that is not running
     stale.mkdir()
     (stale / "observation.memmap").write_bytes(b"\0" * 64)
-    live = tmp_path / f".ds.tmp-{os.getpid()}-cafe0000"  # this process: removed as well
+    live = tmp_path / f".ds.tmp-{os.getpid()}-cafe0000"  # this process: may be writing it, kept
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         running = tmp_path / f".ds.tmp-{child.pid}-0badcafe"  # another live process: kept
         running.mkdir()
         live.mkdir()
         make_dataset().save(tmp_path / "ds")
-        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ds", running.name])
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["ds", live.name, running.name])
     finally:
         child.kill()
         child.wait()
