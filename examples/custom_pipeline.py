@@ -72,7 +72,7 @@ for step in range(1500):
     for opt in optimizers:
         opt.step()
     if step % 300 == 0:
-        lam = " ".join(f"{out[f'multiplier/{z}']:.2f}" for z in range(Z))
+        lam = " ".join(f"{x:.2f}" for x in out["multiplier"].tolist())
         print(f"step {step:4d}  φ {out['kl_estimate'].numpy().round(2)}  λ {lam}")
 
 eta = loss.skill_weights(data)

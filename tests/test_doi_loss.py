@@ -1,4 +1,5 @@
-"""DOILoss: keys and shapes of DESIGN §2, reward eq. 14, φ_z, gradient isolation, batching."""
+"""DOILoss: keys and shapes (docs/algorithm.md, "Loss API"), reward eq. 14, φ_z, gradient isolation,
+batching."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from torch import nn
 from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor
 
 from doi_torchrl.objectives.doi import DOILoss
-from doi_torchrl.objectives.functional import log_mean_exp
+from doi_torchrl.objectives.functional import EXPERT_LOG_WEIGHT_FLOOR, LOG_Q_FLOOR, log_mean_exp
 
 B, D, A, Z = 32, 5, 3, 4
 
@@ -69,9 +70,7 @@ def test_outputs_keys_and_shapes():
     for k in ("loss_value", "loss_discriminator", "loss_multiplier", "loss_actor"):
         assert out[k].shape == () and torch.isfinite(out[k])
     assert out["kl_estimate"].shape == (Z,) and out["multiplier"].shape == (Z,)
-    for z in range(Z):
-        assert out[f"kl_estimate/{z}"] == out["kl_estimate"][z]
-        assert out[f"multiplier/{z}"] == out["multiplier"][z]
+    assert not [k for k in out.keys() if "/" in k]  # per-skill values stay [Z] tensors
     meta = [k for k in out.keys() if not k.startswith("loss_")]
     assert all(not out[k].requires_grad for k in meta)
     assert set(loss.out_keys) <= set(out.keys())
@@ -87,6 +86,7 @@ def test_reward_eta_and_kl_estimate_follow_the_equations():
         vn = loss.value_network(td["next"].select("observation").clone())["state_value"]
         logits = loss.discriminator_loss.discriminator(td.select("proj").clone())["logits"]
     log_q = torch.log_softmax(logits, -1).clamp_min(math.log(1e-3))
+    assert LOG_Q_FLOOR == math.log(1e-3) and EXPERT_LOG_WEIGHT_FLOOR == -20.0
     lam = torch.tensor([0.0, 0.3, 0.7, 1.0])
     r = (1 - lam) * 10.0 * (math.log(Z) + log_q) / Z + lam * td["expert_log_weight"]
     torch.testing.assert_close(reward, r)
@@ -161,6 +161,21 @@ def test_one_value_forward_for_all_skills_and_states():
     loss.value_network.module.register_forward_hook(lambda m, i, o: calls.append(o.shape))
     loss(make_batch())
     assert calls == [torch.Size([3 * B, Z])]
+    calls.clear()
+    loss.log_weights(make_batch().exclude("initial"))  # s and s' only
+    assert calls == [torch.Size([2 * B, Z])]
+
+
+def test_weights_need_no_initial_sub_batch():
+    loss = make_loss(actor=False, diversity_scale=10.0)
+    td = make_batch()
+    bare = td.exclude("initial")
+    e, _, log_eta_e, _ = loss._residual(td)
+    torch.testing.assert_close(loss.log_weights(bare), e.detach())
+    torch.testing.assert_close(loss.skill_weights(bare), loss.skill_weights(td))
+    torch.testing.assert_close(loss.kl_estimates(bare), loss(td)["kl_estimate"])
+    with pytest.raises(KeyError, match="initial"):
+        loss(bare)  # the dual itself needs s0
 
 
 def test_sampled_actor_loss_is_unbiased_for_all_skills_loss():

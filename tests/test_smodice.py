@@ -162,7 +162,7 @@ def test_dataset_log_weights_chunked_equals_one_shot():
 
 
 def test_set_keys_remaps_reward_and_default_key():
-    assert SMODICELoss.default_keys().reward == ("next", "reward")
+    assert SMODICELoss.default_keys().reward == "reward"  # a leaf, read under "next"
     mdp, counts, d_e = _multimodal_problem()
     reward = smodice_reward(d_e, empirical_distribution(counts))
     td = transitions_tensordict(mdp, counts, reward=reward)
@@ -179,11 +179,33 @@ def test_set_keys_remaps_reward_and_default_key():
     td2.set(("next", "smodice_reward"), td2.get(("next", "reward")))
     td2.set(("next", "reward"), torch.randn_like(td2.get(("next", "reward"))))
     assert not torch.allclose(loss(td2)["loss_value"], reference)
-    loss.set_keys(reward=("next", "smodice_reward"))
-    assert ("next", "smodice_reward") in loss.in_keys
+    loss.set_keys(reward="smodice_reward")
+    assert ("next", "smodice_reward") in loss.in_keys and ("next", "reward") not in loss.in_keys
     torch.testing.assert_close(loss(td2)["loss_value"], reference)
     with pytest.raises(KeyError, match="smodice_reward"):
         loss(td)
+    # A full path under "next" (the earlier convention) still works, with a DeprecationWarning.
+    old_style = SMODICELoss(net, gamma=mdp.gamma)
+    with pytest.warns(DeprecationWarning, match="leaf names"):
+        old_style.set_keys(reward=("next", "smodice_reward"))
+    assert old_style.tensor_keys.reward == "smodice_reward"
+    torch.testing.assert_close(old_style(td2)["loss_value"], reference)
+
+
+def test_log_weights_need_no_initial_sub_batch():
+    mdp, counts, d_e = _multimodal_problem()
+    reward = smodice_reward(d_e, empirical_distribution(counts))
+    td = transitions_tensordict(mdp, counts, reward=reward)
+    torch.manual_seed(3)
+    net = tabular_value(mdp.num_states)
+    torch.nn.init.normal_(net.module.weight)
+    loss = SMODICELoss(net, gamma=mdp.gamma)
+    bare = td.exclude("initial")
+    torch.testing.assert_close(loss.log_weights(bare), loss.residual(td)[0].detach())
+    torch.testing.assert_close(loss.importance_weights(bare), loss.importance_weights(td))
+    torch.testing.assert_close(
+        dataset_log_weights(loss, bare, chunk_size=7), dataset_log_weights(loss, td, chunk_size=7)
+    )
 
 
 def test_bad_input_fails_early():

@@ -136,9 +136,15 @@ def test_replay_buffer_sampler_simultaneous_mode_and_fixed_multiplier(problem):
 def test_non_finite_loss_is_reported(problem):
     td = problem.td.clone()
     td["expert_log_weight"][0] = float("nan")
+    # the loss refuses the batch itself, naming the key ...
     trainer = DOITrainer(
         tabular_doi_loss(problem, 3, 0, epsilon=1.0), MinibatchSampler(td, 30, 0), device="cpu"
     )
+    with pytest.raises(ValueError, match=r"'expert_log_weight' has \d+ non-finite rows of 30"):
+        trainer.train(1, progress=False)
+    # ... and with that check off, the trainer still stops at the non-finite loss
+    loss = tabular_doi_loss(problem, 3, 0, epsilon=1.0, check_finite=False)
+    trainer = DOITrainer(loss, MinibatchSampler(td, 30, 0), device="cpu")
     with pytest.raises(FloatingPointError, match="loss_value"):
         trainer.train(1, progress=False)
 

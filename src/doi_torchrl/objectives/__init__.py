@@ -1,4 +1,11 @@
-"""TorchRL losses for SMODICE and Diverse Offline Imitation (DESIGN §2)."""
+"""TorchRL losses for SMODICE and Diverse Offline Imitation (docs/algorithm.md, "Loss API").
+
+All six follow TorchRL's loss conventions: leaf key names in ``tensor_keys`` (remap with
+``set_keys``; the ``"next"``/``"initial"``/``"expert"``/``"offline"`` sub-batches are applied in
+code), cached ``in_keys``/``out_keys``, and ``forward`` under ``@dispatch``. Each refuses
+non-finite or out-of-range hyper-parameters in its constructor and non-finite batch entries at
+each call (``check_finite=False`` skips the batch check; :mod:`doi_torchrl.objectives.checks`).
+"""
 
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.kl_constraint import KLConstraintLoss

@@ -8,10 +8,12 @@ Per skill z (uniform prior over |Z| skills), with λ_z = σ(μ_z) and α = ``div
 
   q̄ is the ensemble-mean skill discriminator, IG its information gain (``info_gain_coef`` c_IG),
   log η_Ẽ the SMODICE expert ratio (whole-dataset normalised, key ``"expert_log_weight"``).
-  **Bounds** (DESIGN §1 pitfalls): ``log q̄`` is floored at ``log_q_floor`` (default
-  ``log 1e-3``) so the diversity reward cannot reach −∞ where q̄ → 0 (which makes the dual
-  ill-conditioned and φ_z jumpy once the skills separate), and ``log η_Ẽ`` is floored at
-  ``expert_log_weight_floor`` (default −20; it also enters φ_z clipped).
+  **Bounds** (docs/algorithm.md, "Pitfalls"): ``log q̄`` is floored at ``log_q_floor``
+  (default :data:`~doi_torchrl.objectives.functional.LOG_Q_FLOOR` = ``log 1e-3``) so the
+  diversity reward cannot reach −∞ where q̄ → 0 (which makes the dual ill-conditioned and φ_z
+  jumpy once the skills separate), and ``log η_Ẽ`` is floored at ``expert_log_weight_floor``
+  (default :data:`~doi_torchrl.objectives.functional.EXPERT_LOG_WEIGHT_FLOOR` = −20; it also
+  enters φ_z clipped).
 * value (Phase 1, eq. 11): one network ``V(s) -> [B, Z]`` and the KL dual per skill column,
   ``loss_value = Σ_z (1−γ) E_{μ0}[V_z(s0)] + log E_{D_O} exp(e_z)`` with
   ``e_z = R_z + γ (1 − terminated) V_z(s') − V_z(s)``.
@@ -44,26 +46,40 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
 from doi_torchrl.metrics.weights import eta_l1_distance
-from doi_torchrl.objectives.functional import bellman_residual, dual_loss, log_mean_exp
+from doi_torchrl.objectives.checks import (
+    check_finite_batch,
+    finite_float,
+    per_skill_values,
+    positive_int,
+    warn_epsilon_beyond_batch,
+)
+from doi_torchrl.objectives.functional import (
+    EXPERT_LOG_WEIGHT_FLOOR,
+    LOG_Q_FLOOR,
+    bellman_residual,
+    dual_loss,
+    log_mean_exp,
+    state_values,
+)
 from doi_torchrl.objectives.kl_constraint import KLConstraintLoss
 from doi_torchrl.objectives.skill_discriminator import SkillDiscriminatorLoss
 
 __all__ = ["TERMS", "DOILoss"]
 
-_FILE = "doi_torchrl/objectives/doi.py"
 _ACTOR_SKILL_MODES = ("sample", "all")
 #: The loss terms, in the order of Algorithm 1's phases (the actor only reads η_z).
 TERMS = ("value", "discriminator", "multiplier", "actor")
 
 
-def _prefixed(prefix: str, key: NestedKey) -> tuple[str, ...]:
-    return (prefix, key) if isinstance(key, str) else (prefix, *key)
+def _prefixed(prefix: NestedKey, key: NestedKey) -> tuple[str, ...]:
+    head = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+    return (*head, *((key,) if isinstance(key, str) else key))
 
 
 class DOILoss(LossModule):
@@ -76,16 +92,27 @@ class DOILoss(LossModule):
             keys plus ``"skill"`` (one-hot float ``[B, Z]``, written by this loss).
         skill_discriminator: ``TensorDictModule`` (or a list of ``ensemble_size`` modules)
             writing ``"logits"`` ``[B, Z]`` from its own ``in_keys`` (the projection Π).
-        num_skills: |Z|.
-        epsilon: the KL budget ε (float or ``[Z]``).
-        gamma: discount γ of the dual.
-        diversity_scale: α in the reward (1.0 = the paper; ≈10 breaks the symmetric collapse).
-        ensemble_size: members of the skill-discriminator ensemble (DISDAIN), each freshly
+
+    Keyword Args:
+        num_skills: |Z|, an integer ≥ 1.
+        epsilon: the KL budget ε (float or ``[Z]``), finite and ≥ 0. At the first forward a
+            ``UserWarning`` says so when ε > log B for the batch size B: with η_z
+            self-normalised over B rows, ``p_z = η_z / B`` is a distribution on them and
+            ``mean[η_z log η_z] = KL(p_z ‖ uniform) = log B − H(p_z) ≤ log B`` (all weight on
+            one row), so a larger budget is only reached by a skill collapsed onto one row and
+            the constraint effectively never binds.
+        gamma: discount γ of the dual, in [0, 1).
+        diversity_scale: α ≥ 0 in the reward (1.0 = the paper; ≈10 breaks the symmetric
+            collapse).
+        ensemble_size: members (≥ 1) of the skill-discriminator ensemble (DISDAIN), each freshly
             initialised.
-        info_gain_coef: weight c_IG of DISDAIN's information gain in the diversity reward.
+        info_gain_coef: weight c_IG (finite) of DISDAIN's information gain in the diversity
+            reward.
         fixed_multiplier: λ itself (float or ``[Z]`` in [0, 1], Supplement D; 1.0 = SMODICE†).
-        log_q_floor: floor on ``log q̄(z|s)`` in the reward (default ``log 1e-3``).
-        expert_log_weight_floor: floor on ``log η_Ẽ`` in the reward and in φ_z (default −20).
+        log_q_floor: floor on ``log q̄(z|s)`` in the reward (default
+            :data:`~doi_torchrl.objectives.functional.LOG_Q_FLOOR`, ``log 1e-3``).
+        expert_log_weight_floor: floor on ``log η_Ẽ`` in the reward and in φ_z (default
+            :data:`~doi_torchrl.objectives.functional.EXPERT_LOG_WEIGHT_FLOOR`, −20).
         actor_skills: ``"sample"`` (default) draws one skill per transition, cost independent of
             |Z|; ``"all"`` evaluates π for every skill (exact, cost linear in |Z|). The sampled
             estimator: with ``w̄ = mean_z η_z(s, a)`` and ``z̃ ~ p(z|s, a) = η_z / Σ_z' η_z'``,
@@ -93,23 +120,63 @@ class DOILoss(LossModule):
             ``loss_actor = −mean_B w̄ · log π(a|s, z̃)`` is unbiased for Lemma 3.2's objective.
             Draws use ``generator`` (a ``torch.Generator`` on the batch's device) or the global
             RNG when ``None``.
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
+            ``ValueError`` naming the key and the number of rows; ``-inf`` is allowed in
+            ``expert_log_weight``, where the floor applies). On by default; ``False`` (or
+            setting the ``check_finite`` attribute) skips the check in a tuned loop.
 
-    Batch (1-D, size B): the value network's in_keys at the root, under ``"next"`` and under
-    ``"initial"`` (s0 ~ μ0); ``("next", "terminated")`` ``[B, 1]``; ``"expert_log_weight"``
-    ``[B, 1]``; the discriminator's in_keys; with an actor its observation keys and ``"action"``
-    (Tanh-bounded policies need actions clamped to ``|a| ≤ 1 − 1e-6``).
+    Batch (1-D, size B; leaf names in :attr:`tensor_keys`, remap with :meth:`set_keys`): the
+    value network's in_keys at the root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0);
+    ``("next", terminated)`` ``[B, 1]``; ``expert_log_weight`` ``[B, 1]``; the discriminator's
+    in_keys; with an actor its observation keys and ``action`` (Tanh-bounded policies need
+    actions clamped to ``|a| ≤ 1 − 1e-6``). :meth:`log_weights`, :meth:`skill_weights` and
+    :meth:`kl_estimates` need no ``"initial"`` sub-batch (they only read s and s').
 
     Out: ``loss_value``, ``loss_discriminator``, ``loss_multiplier``, ``loss_actor`` (with an
     actor); metadata ``kl_estimate`` ``[Z]`` (φ_z from the current V, before any step),
-    ``multiplier`` ``[Z]`` (λ), the same per skill as scalars ``"kl_estimate/<z>"`` and
-    ``"multiplier/<z>"`` (TorchRL's logging drops ndim > 0 tensors), ``eta_l1`` (mean pairwise
-    ``E|η_zi − η_zj|`` on the batch), ``diversity_reward``, ``value_initial``,
-    ``discriminator_entropy`` and ``discriminator_accuracy``.
+    ``multiplier`` ``[Z]`` (λ), ``eta_l1`` (mean pairwise ``E|η_zi − η_zj|`` on the batch),
+    ``diversity_reward``, ``value_initial``, ``discriminator_entropy`` and
+    ``discriminator_accuracy``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from doi_torchrl.objectives import DOILoss
+        >>> _ = torch.manual_seed(0)
+        >>> b, d, z = 8, 4, 3
+        >>> value = TensorDictModule(torch.nn.Linear(d, z), ["observation"], ["state_value"])
+        >>> disc = TensorDictModule(torch.nn.Linear(d, z), ["observation"], ["logits"])
+        >>> loss = DOILoss(value, None, disc, num_skills=z, epsilon=1.0, gamma=0.9)
+        >>> batch = TensorDict(
+        ...     {
+        ...         "observation": torch.randn(b, d),
+        ...         "expert_log_weight": torch.randn(b, 1),
+        ...         "next": {
+        ...             "observation": torch.randn(b, d),
+        ...             "terminated": torch.zeros(b, 1, dtype=torch.bool),
+        ...         },
+        ...         "initial": {"observation": torch.randn(b, d)},
+        ...     },
+        ...     [b],
+        ... )
+        >>> out = loss(batch)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_discriminator', 'loss_multiplier', 'loss_value']
+        >>> out["kl_estimate"].shape, out["multiplier"].shape  # one entry per skill
+        (torch.Size([3]), torch.Size([3]))
+        >>> eta = loss.skill_weights(batch.exclude("initial"))  # s, s' suffice
+        >>> eta.shape, torch.allclose(eta.mean(0), torch.ones(z))
+        (torch.Size([8, 3]), True)
+        >>> DOILoss(value, None, disc, num_skills=z, epsilon=float("nan"))
+        Traceback (most recent call last):
+        ...
+        ValueError: DOILoss: epsilon must be finite, got [nan, nan, nan]
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable keys.
+        """Configurable keys (leaf names; ``terminated`` is read under ``"next"``).
 
         Attributes:
             value: the value network's output, ``[B, Z]``. Defaults to ``"state_value"``.
@@ -118,7 +185,7 @@ class DOILoss(LossModule):
             action: the dataset action. Defaults to ``"action"``.
             terminated: under ``"next"``, ``[B, 1]``. Defaults to ``"terminated"``.
             expert_log_weight: log η_Ẽ, ``[B, 1]``. Defaults to ``"expert_log_weight"``.
-            initial: the sub-tensordict of initial states. Defaults to ``"initial"``.
+            initial: the sub-batch of initial states s0 ~ μ0. Defaults to ``"initial"``.
         """
 
         value: NestedKey = "state_value"
@@ -152,32 +219,50 @@ class DOILoss(LossModule):
         ensemble_size: int = 1,
         info_gain_coef: float = 0.0,
         fixed_multiplier: float | Sequence[float] | torch.Tensor | None = None,
-        log_q_floor: float = math.log(1e-3),
-        expert_log_weight_floor: float = -20.0,
+        log_q_floor: float = LOG_Q_FLOOR,
+        expert_log_weight_floor: float = EXPERT_LOG_WEIGHT_FLOOR,
         actor_skills: str = "sample",
         generator: torch.Generator | None = None,
+        check_finite: bool = True,
     ) -> None:
-        super().__init__()
-        if not 0.0 <= gamma < 1.0:
-            raise ValueError(f"DOILoss: gamma must lie in [0, 1), got {gamma}")
+        who = type(self).__name__
+        gamma = finite_float(who, "gamma", gamma, low=0.0, high=1.0, high_open=True)
         if actor_skills not in _ACTOR_SKILL_MODES:
             raise ValueError(
-                f"DOILoss: actor_skills must be one of {_ACTOR_SKILL_MODES}, got {actor_skills!r}"
+                f"{who}: actor_skills must be one of {_ACTOR_SKILL_MODES}, got {actor_skills!r}"
             )
+        num_skills = positive_int(who, "num_skills", num_skills)
+        ensemble_size = positive_int(who, "ensemble_size", ensemble_size)
+        per_skill_values(who, "epsilon", epsilon, num_skills, low=0.0)
+        if fixed_multiplier is not None:
+            per_skill_values(
+                who, "fixed_multiplier", fixed_multiplier, num_skills, low=0.0, high=1.0
+            )
+        diversity_scale = finite_float(who, "diversity_scale", diversity_scale, low=0.0)
+        info_gain_coef = finite_float(who, "info_gain_coef", info_gain_coef)
+        log_q_floor = finite_float(who, "log_q_floor", log_q_floor)
+        expert_log_weight_floor = finite_float(
+            who, "expert_log_weight_floor", expert_log_weight_floor
+        )
         if info_gain_coef and ensemble_size == 1:
             warnings.warn(
-                "DOILoss: info_gain_coef > 0 with ensemble_size=1 has no effect (the information "
+                f"{who}: info_gain_coef > 0 with ensemble_size=1 has no effect (the information "
                 "gain of a single discriminator is 0)",
                 stacklevel=2,
             )
-        self.num_skills = int(num_skills)
-        self.gamma = float(gamma)
-        self.diversity_scale = float(diversity_scale)
-        self.info_gain_coef = float(info_gain_coef)
-        self.log_q_floor = float(log_q_floor)
-        self.expert_log_weight_floor = float(expert_log_weight_floor)
+        self._in_keys = None
+        self._out_keys = None
+        super().__init__()
+        self.num_skills = num_skills
+        self.gamma = gamma
+        self.diversity_scale = diversity_scale
+        self.info_gain_coef = info_gain_coef
+        self.log_q_floor = log_q_floor
+        self.expert_log_weight_floor = expert_log_weight_floor
         self.actor_skills = actor_skills
         self.generator = generator
+        self.check_finite = bool(check_finite)
+        self._epsilon_checked = False
 
         self.convert_to_functional(value_network, "value_network")
         if actor_network is not None:
@@ -186,53 +271,74 @@ class DOILoss(LossModule):
             self.__dict__["actor_network"] = None
             self.actor_network_params = None
         self.discriminator_loss = SkillDiscriminatorLoss(
-            skill_discriminator, num_skills=num_skills, ensemble_size=ensemble_size
+            skill_discriminator,
+            num_skills=num_skills,
+            ensemble_size=ensemble_size,
+            check_finite=check_finite,
         )
         self.constraint_loss = KLConstraintLoss(
-            num_skills, epsilon, fixed_multiplier=fixed_multiplier
+            num_skills, epsilon, fixed_multiplier=fixed_multiplier, check_finite=check_finite
         )
 
     # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if "logits" in kwargs:
-            self.discriminator_loss.set_keys(logits=kwargs["logits"])
+            self.discriminator_loss.set_keys(logits=self.tensor_keys.logits)
+        self._set_in_keys()
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
+    def _ratio_keys(self, with_initial: bool) -> list[NestedKey]:
+        """The keys V, q, log η_Ẽ and the residual read (without ``"initial"`` if asked)."""
         v_keys = list(self.value_network.in_keys)
-        keys: list[NestedKey] = [
+        subs = ["next", self.tensor_keys.initial] if with_initial else ["next"]
+        keys = [
             *v_keys,
-            *[_prefixed("next", k) for k in v_keys],
-            *[_prefixed(self.tensor_keys.initial, k) for k in v_keys],
+            *[_prefixed(sub, k) for sub in subs for k in v_keys],
             _prefixed("next", self.tensor_keys.terminated),
             self.tensor_keys.expert_log_weight,
             *self.discriminator_loss.discriminator.in_keys,
         ]
+        return list(dict.fromkeys(keys))
+
+    def _actor_keys(self) -> list[NestedKey]:
+        return [*self._actor_obs_keys(), self.tensor_keys.action]
+
+    def _set_in_keys(self) -> None:
+        keys = self._ratio_keys(with_initial=True)
         if self.actor_network is not None:
-            keys += [*self._actor_obs_keys(), self.tensor_keys.action]
-        out: list[NestedKey] = []
-        for k in keys:
-            if k not in out:
-                out.append(k)
-        return out
+            keys += self._actor_keys()
+        self._in_keys = list(dict.fromkeys(keys))
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
 
     @in_keys.setter
-    def in_keys(self, values) -> None:  # pragma: no cover - LossModule API symmetry
-        pass
+    def in_keys(self, values) -> None:
+        self._in_keys = values
 
     @property
     def out_keys(self) -> list[str]:
-        keys = ["loss_value", "loss_discriminator", "loss_multiplier"]
-        if self.actor_network is not None:
-            keys.append("loss_actor")
-        return keys + ["kl_estimate", "multiplier"]
+        if self._out_keys is None:
+            keys = ["loss_value", "loss_discriminator", "loss_multiplier"]
+            if self.actor_network is not None:
+                keys.append("loss_actor")
+            self._out_keys = keys + ["kl_estimate", "multiplier"]
+        return self._out_keys
 
     @out_keys.setter
-    def out_keys(self, values) -> None:  # pragma: no cover - LossModule API symmetry
-        pass
+    def out_keys(self, values) -> None:
+        self._out_keys = values
 
     def _actor_obs_keys(self) -> list[NestedKey]:
         return [k for k in self.actor_network.in_keys if k != self.tensor_keys.skill]
+
+    def _check_batch(self, td: TensorDictBase, keys: list[NestedKey]) -> None:
+        if self.check_finite:
+            check_finite_batch(
+                type(self).__name__, td, keys, log_keys=[self.tensor_keys.expert_log_weight]
+            )
 
     # ------------------------------------------------------------ properties
     @property
@@ -266,7 +372,7 @@ class DOILoss(LossModule):
         value = td.get(key, None)
         if value is None:
             raise KeyError(
-                f"DOILoss: batch is missing key {key!r} ({what}) ({_FILE}); "
+                f"{type(self).__name__}: batch is missing key {key!r} ({what}); "
                 f"present: {sorted(map(str, td.keys(True, True)))}"
             )
         return value
@@ -274,38 +380,10 @@ class DOILoss(LossModule):
     def _check_column(self, value: torch.Tensor, key: NestedKey, batch: int) -> torch.Tensor:
         if value.shape != (batch, 1):
             raise ValueError(
-                f"DOILoss: key {key!r} has shape {tuple(value.shape)}, expected [{batch}, 1] "
-                f"({_FILE})"
+                f"{type(self).__name__}: key {key!r} has shape {tuple(value.shape)}, expected "
+                f"[{batch}, 1]"
             )
         return value
-
-    def _values(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """V(s), V(s'), V(s0), each ``[B, Z]``, from ONE forward pass of the value network."""
-        keys = list(self.value_network.in_keys)
-        initial_key = self.tensor_keys.initial
-        nxt = self._require(td, "next", "the next-state sub-tensordict")
-        init = self._require(td, initial_key, "the initial-state sub-tensordict s0 ~ μ0")
-        parts = []
-        for name, sub in (("root", td), ("next", nxt), (initial_key, init)):
-            missing = [k for k in keys if sub.get(k, None) is None]
-            if missing:
-                raise KeyError(
-                    f"DOILoss: the value network's in_keys {missing} are missing under {name!r} "
-                    f"({_FILE})"
-                )
-            parts.append(sub.select(*keys))
-        batch = td.batch_size[0]
-        stacked = torch.cat(parts, 0)
-        with self.value_network_params.to_module(self.value_network, preserve_module_state=False):
-            out = self.value_network(stacked)
-        value = out.get(self.tensor_keys.value)
-        if value.shape != (3 * batch, self.num_skills):
-            raise ValueError(
-                f"DOILoss: the value network's {self.tensor_keys.value!r} has shape "
-                f"{tuple(value.shape[1:])} per row, expected [{self.num_skills}] (one value per "
-                f"skill) ({_FILE})"
-            )
-        return value[:batch], value[batch : 2 * batch], value[2 * batch :]
 
     def _expert_log_weight(self, td: TensorDictBase) -> torch.Tensor:
         key = self.tensor_keys.expert_log_weight
@@ -322,14 +400,29 @@ class DOILoss(LossModule):
             div = div + self.info_gain_coef * SkillDiscriminatorLoss.information_gain(lp)
         return self.diversity_scale * div / self.num_skills
 
-    def _residual(self, td: TensorDictBase, member_log_probs: torch.Tensor | None = None):
-        """Bellman residuals e_z ``[B, Z]`` (grad to V only), V(s0), log η_Ẽ and the reward."""
+    def _residual(
+        self,
+        td: TensorDictBase,
+        member_log_probs: torch.Tensor | None = None,
+        *,
+        with_initial: bool = True,
+    ):
+        """Bellman residuals e_z ``[B, Z]`` (grad to V only), V(s0) (``None`` without
+        ``with_initial``), log η_Ẽ and the reward."""
+        who = type(self).__name__
         if td.ndim != 1:
-            raise ValueError(
-                f"DOILoss expects a 1-D batch, got batch_size {tuple(td.batch_size)} ({_FILE})"
-            )
+            raise ValueError(f"{who} expects a 1-D batch, got batch_size {tuple(td.batch_size)}")
         batch = td.batch_size[0]
-        v, v_next, v0 = self._values(td)
+        subs = ("next", self.tensor_keys.initial) if with_initial else ("next",)
+        v, v_next, *v0 = state_values(
+            self.value_network,
+            self.value_network_params,
+            td,
+            subs,
+            value_key=self.tensor_keys.value,
+            num_values=self.num_skills,
+            who=who,
+        )
         if member_log_probs is None:
             with torch.no_grad():
                 member_log_probs = self.discriminator_loss.member_log_probs(td)
@@ -341,12 +434,16 @@ class DOILoss(LossModule):
             self._require(td, term_key, "termination flags"), term_key, batch
         )
         e = bellman_residual(reward, v, v_next, terminated, self.gamma)
-        return e, v0, log_eta_e, reward
+        return e, (v0[0] if v0 else None), log_eta_e, reward
 
     def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Unnormalised log η_z = e_z ``[B, Z]`` (no gradient); normalise over the dataset."""
+        """Unnormalised log η_z = e_z ``[B, Z]`` (no gradient); normalise over the dataset.
+
+        Reads s and s' only (no ``"initial"`` sub-batch needed).
+        """
+        self._check_batch(tensordict, self._ratio_keys(with_initial=False))
         with torch.no_grad():
-            return self._residual(tensordict)[0]
+            return self._residual(tensordict, with_initial=False)[0]
 
     def skill_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
         """η_z ``[B, Z]``, each column self-normalised over ``tensordict`` (mean 1)."""
@@ -355,8 +452,9 @@ class DOILoss(LossModule):
 
     def kl_estimates(self, tensordict: TensorDictBase) -> torch.Tensor:
         """φ_z = mean[η_z (log η_z − log η_Ẽ)] ``[Z]`` over ``tensordict`` (Lemma 3.4)."""
+        self._check_batch(tensordict, self._ratio_keys(with_initial=False))
         with torch.no_grad():
-            e, _, log_eta_e, _ = self._residual(tensordict)
+            e, _, log_eta_e, _ = self._residual(tensordict, with_initial=False)
             return self._kl_from_residual(e, log_eta_e)[2]
 
     @staticmethod
@@ -377,10 +475,10 @@ class DOILoss(LossModule):
 
     def actor_loss(self, tensordict: TensorDictBase, eta: torch.Tensor) -> torch.Tensor:
         """``−E_{p(z)} E_B[η_z log π(a|s, z)]`` (Lemma 3.2); see ``actor_skills``."""
-        keys = [*self._actor_obs_keys(), self.tensor_keys.action]
+        keys = self._actor_keys()
         missing = [k for k in keys if tensordict.get(k, None) is None]
         if missing:
-            raise KeyError(f"DOILoss: batch is missing the actor's keys {missing} ({_FILE})")
+            raise KeyError(f"{type(self).__name__}: batch is missing the actor's keys {missing}")
         actor_td = tensordict.select(*keys)
         eta = eta.detach()
         z_count = self.num_skills
@@ -402,8 +500,18 @@ class DOILoss(LossModule):
         return -(eta.transpose(0, 1) * log_prob).mean()
 
     # --------------------------------------------------------------- forward
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.compute(tensordict)
+        """All ``loss_*`` terms and the metadata (see the class docstring)."""
+        out = self.compute(tensordict)
+        self._clear_weakrefs(
+            tensordict,
+            out,
+            "value_network_params",
+            "actor_network_params",
+            self.discriminator_loss.discriminator_params,
+        )
+        return out
 
     def compute(self, tensordict: TensorDictBase, terms: Sequence[str] = TERMS) -> TensorDictBase:
         """Like ``forward`` but only the ``loss_<term>`` entries named in ``terms``.
@@ -414,7 +522,18 @@ class DOILoss(LossModule):
         """
         unknown = set(terms) - set(TERMS)
         if unknown:
-            raise ValueError(f"DOILoss.compute: unknown terms {sorted(unknown)}; use {TERMS}")
+            raise ValueError(
+                f"{type(self).__name__}.compute: unknown terms {sorted(unknown)}; use {TERMS}"
+            )
+        with_actor = self.actor_network is not None and "actor" in terms
+        keys = self._ratio_keys(with_initial=True)
+        self._check_batch(tensordict, keys + self._actor_keys() if with_actor else keys)
+        if not self._epsilon_checked:
+            self._epsilon_checked = True
+            if not self.constraint_loss.is_fixed and tensordict.ndim == 1:
+                warn_epsilon_beyond_batch(
+                    type(self).__name__, self.epsilon, tensordict.batch_size[0]
+                )
         with torch.set_grad_enabled(torch.is_grad_enabled() and "discriminator" in terms):
             member_lp = self.discriminator_loss.member_log_probs(tensordict)
         with torch.set_grad_enabled(torch.is_grad_enabled() and "value" in terms):
@@ -427,19 +546,15 @@ class DOILoss(LossModule):
             out["loss_discriminator"] = self.discriminator_loss.weighted_loss(member_lp, eta)
         if "multiplier" in terms:
             out["loss_multiplier"] = self.constraint_loss.multiplier_loss(phi)
-        if self.actor_network is not None and "actor" in terms:
+        if with_actor:
             out["loss_actor"] = self.actor_loss(tensordict, eta)
-        lam = self.multiplier
         with torch.no_grad():
             out.update(
                 kl_estimate=phi,
-                multiplier=lam,
+                multiplier=self.multiplier,
                 eta_l1=eta_l1_distance(eta),
                 diversity_reward=self._diversity_reward(member_lp).mean(),
                 value_initial=v0.detach().mean(),
                 **SkillDiscriminatorLoss.diagnostics(member_lp, eta),
             )
-            for z in range(self.num_skills):
-                out[f"kl_estimate/{z}"] = phi[z]
-                out[f"multiplier/{z}"] = lam[z]
         return TensorDict(out, [])

@@ -1,7 +1,10 @@
 """Stateless numerics shared by the DICE-family losses.
 
 Every log-mean-exp goes through :func:`log_mean_exp` (a ``logsumexp``), never a raw ``exp``;
-importance weights are produced from log-weights by self-normalisation.
+importance weights are produced from log-weights by self-normalisation. :func:`state_values` is
+the one value pass of :class:`~doi_torchrl.objectives.SMODICELoss` and
+:class:`~doi_torchrl.objectives.DOILoss`; :data:`EXPERT_LOG_WEIGHT_FLOOR` and
+:data:`LOG_Q_FLOOR` are DOI's two reward floors (docs/algorithm.md, "Pitfalls").
 
 Notation (paper §3, eq. 11-12): for a transition (s, a, s') with reward R and a value function V,
 the Bellman residual is ``e = R + γ (1 - terminated) V(s') - V(s)``. The KL dual (eq. 11) is
@@ -12,21 +15,34 @@ the Bellman residual is ``e = R + γ (1 - terminated) V(s') - V(s)``. The KL dua
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import torch
+from tensordict import TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
 
 __all__ = [
     "DIVERGENCES",
+    "EXPERT_LOG_WEIGHT_FLOOR",
+    "LOG_Q_FLOOR",
     "bellman_residual",
     "chi2_conjugate",
     "dual_loss",
     "log_mean_exp",
     "normalize_log_weights",
     "self_normalized_weights",
+    "state_values",
 ]
 
 DIVERGENCES = ("kl", "chi2")
+
+#: Floor on log η_Ẽ (the SMODICE expert log-ratio) wherever DOI reads it: in the reward (eq. 14)
+#: and in φ_z. ``exp(-20) ≈ 2e-9``: rows the expert never visits stay finite.
+EXPERT_LOG_WEIGHT_FLOOR = -20.0
+#: Floor on log q̄(z|s) in DOI's diversity reward (``log 1e-3``): the reward cannot reach −∞ where
+#: the skill discriminator gives q̄ → 0 (docs/algorithm.md, "Pitfalls").
+LOG_Q_FLOOR = math.log(1e-3)
 
 
 def log_mean_exp(
@@ -49,7 +65,7 @@ def bellman_residual(
 ) -> torch.Tensor:
     """``e = R + γ (1 - terminated) V(s') - V(s)`` (the exponent of eq. 11 and 12).
 
-    ``terminated`` transitions enter an absorbing state of value 0 (no bootstrap). All inputs
+    ``terminated`` transitions bootstrap to value 0 (no absorbing state is added). All inputs
     broadcast; with per-skill values ``[B, Z]`` and a per-transition reward ``[B, 1]`` the result
     is ``[B, Z]``. The gradient flows through both ``V(s)`` and ``V(s')`` (the exact dual needs it).
     """
@@ -118,3 +134,56 @@ def normalize_log_weights(chunks: Iterable[torch.Tensor]) -> list[torch.Tensor]:
     return [
         c - total.reshape((1,) * (c.ndim - 1) + (-1,)) if c.ndim > 1 else c - total for c in chunks
     ]
+
+
+def state_values(
+    value_network: TensorDictModule,
+    params: TensorDictParams,
+    tensordict: TensorDictBase,
+    sub_batches: Sequence[NestedKey],
+    *,
+    value_key: NestedKey,
+    num_values: int,
+    who: str,
+) -> tuple[torch.Tensor, ...]:
+    """V on the root of ``tensordict`` and on each named sub-batch, from ONE forward pass.
+
+    The value network's in_keys are selected at the root and under each of ``sub_batches``
+    (e.g. ``("next", "initial")`` for V(s), V(s'), V(s0)), concatenated to ``[(1 + K)·B]`` and
+    passed once through ``value_network`` with ``params`` (gradient flows to them); the user's
+    tensordict is not written to. Returns ``1 + K`` tensors ``[B, num_values]``. Raises naming
+    ``who`` and the key when the batch is not flat ``[B]``, a sub-batch or an in_key is missing,
+    a sub-batch has another batch size, or the network writes another shape at ``value_key``.
+    """
+    if tensordict.batch_dims != 1:
+        raise ValueError(
+            f"{who}: expected a flat batch [B], got batch size {list(tensordict.batch_size)}"
+        )
+    keys = list(value_network.in_keys)
+    parts = []
+    for name in (None, *sub_batches):
+        sub = tensordict if name is None else tensordict.get(name, None)
+        where = "at the root" if name is None else f"under {name!r}"
+        if sub is None:
+            raise KeyError(
+                f"{who}: batch is missing the sub-batch {name!r}; present: "
+                f"{sorted(map(str, tensordict.keys()))}"
+            )
+        missing = [k for k in keys if sub.get(k, None) is None]
+        if missing:
+            raise KeyError(f"{who}: the value network's in_keys {missing} are missing {where}")
+        if sub.batch_size != tensordict.batch_size:
+            raise ValueError(
+                f"{who}: sub-batch {name!r} has batch size {list(sub.batch_size)}, the root "
+                f"{list(tensordict.batch_size)} (sample it with the same size)"
+            )
+        parts.append(sub.select(*keys))
+    b = tensordict.shape[0]
+    with params.to_module(value_network, preserve_module_state=False):
+        value = value_network(torch.cat(parts, 0)).get(value_key)
+    if value.shape != (len(parts) * b, num_values):
+        raise ValueError(
+            f"{who}: the value network's {value_key!r} has shape {list(value.shape[1:])} per row, "
+            f"expected [{num_values}]"
+        )
+    return tuple(value[i * b : (i + 1) * b] for i in range(len(parts)))

@@ -22,39 +22,48 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
+from doi_torchrl.objectives.checks import check_finite_batch, per_skill_values, positive_int
+
 __all__ = ["KLConstraintLoss"]
-
-_FILE = "doi_torchrl/objectives/kl_constraint.py"
-
-
-def _per_skill(value: float | Sequence[float] | torch.Tensor, num_skills: int, name: str):
-    t = torch.as_tensor(value, dtype=torch.get_default_dtype())
-    if t.ndim == 0:
-        t = t.expand(num_skills).clone()
-    if t.shape != (num_skills,):
-        raise ValueError(
-            f"KLConstraintLoss: {name} must be a float or have shape [{num_skills}], "
-            f"got {tuple(t.shape)} ({_FILE})"
-        )
-    return t
 
 
 class KLConstraintLoss(LossModule):
     """Multiplier loss ``Σ_z σ(μ_z)(ε − φ_z)`` of Lemma 3.4 with bounded multipliers λ = σ(μ).
 
     Args:
-        num_skills: |Z|.
-        epsilon: the KL budget ε (a float, or one value per skill), ≥ 0.
+        num_skills: |Z|, an integer ≥ 1.
+        epsilon: the KL budget ε (a float, or one value per skill), finite and ≥ 0.
+
+    Keyword Args:
         fixed_multiplier: if given, λ itself (float or ``[Z]`` in [0, 1], Supplement D); no
             parameter is created and ``loss_multiplier`` is 0 with no gradient.
+        check_finite: refuse a non-finite ``kl_estimate`` (a ``ValueError`` naming the key and
+            the number of entries). On by default; ``False`` (or the ``check_finite``
+            attribute) skips the check.
 
     Keys (``set_keys``): ``kl_estimate`` (φ, ``[Z]``; detached here).
     Out: ``loss_multiplier``; metadata ``multiplier`` (λ, ``[Z]``) and ``constraint_violation``
     (φ − ε, ``[Z]``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from doi_torchrl.objectives import KLConstraintLoss
+        >>> loss = KLConstraintLoss(3, epsilon=0.5)
+        >>> out = loss(TensorDict({"kl_estimate": torch.tensor([0.1, 0.5, 2.0])}, []))
+        >>> out["multiplier"]
+        tensor([0.5000, 0.5000, 0.5000])
+        >>> round(out["loss_multiplier"].item(), 4)  # 0.5 * (0.4 + 0.0 - 1.5)
+        -0.55
+        >>> KLConstraintLoss(3, epsilon=float("nan"))
+        Traceback (most recent call last):
+        ...
+        ValueError: KLConstraintLoss: epsilon must be finite, got [nan, nan, nan]
     """
 
     @dataclass
@@ -69,7 +78,6 @@ class KLConstraintLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_multiplier", "multiplier", "constraint_violation"]
 
     def __init__(
         self,
@@ -77,24 +85,26 @@ class KLConstraintLoss(LossModule):
         epsilon: float | Sequence[float] | torch.Tensor,
         *,
         fixed_multiplier: float | Sequence[float] | torch.Tensor | None = None,
+        check_finite: bool = True,
     ) -> None:
+        who = type(self).__name__
+        num_skills = positive_int(who, "num_skills", num_skills)
+        eps = per_skill_values(who, "epsilon", epsilon, num_skills, low=0.0)
+        lam = None
+        if fixed_multiplier is not None:
+            lam = per_skill_values(
+                who, "fixed_multiplier", fixed_multiplier, num_skills, low=0.0, high=1.0
+            )
+        self._in_keys = None
+        self._out_keys = None
         super().__init__()
-        if num_skills < 1:
-            raise ValueError(f"KLConstraintLoss: num_skills must be >= 1, got {num_skills}")
-        self.num_skills = int(num_skills)
-        eps = _per_skill(epsilon, num_skills, "epsilon")
-        if (eps < 0).any():
-            raise ValueError(f"KLConstraintLoss: epsilon must be >= 0, got {eps.tolist()}")
+        self.num_skills = num_skills
+        self.check_finite = bool(check_finite)
         self.register_buffer("epsilon", eps)
-        if fixed_multiplier is None:
+        if lam is None:
             self.mu = nn.Parameter(torch.zeros(num_skills))
             self.register_buffer("fixed", None)
         else:
-            lam = _per_skill(fixed_multiplier, num_skills, "fixed_multiplier")
-            if ((lam < 0) | (lam > 1)).any():
-                raise ValueError(
-                    f"KLConstraintLoss: fixed_multiplier must lie in [0, 1], got {lam.tolist()}"
-                )
             self.register_parameter("mu", None)
             self.register_buffer("fixed", lam)
 
@@ -110,37 +120,58 @@ class KLConstraintLoss(LossModule):
             return self.fixed
         return torch.sigmoid(self.mu)
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        return [self.tensor_keys.kl_estimate]
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:  # pragma: no cover - LossModule API symmetry
-        pass
+    # ------------------------------------------------------------------ keys
+    def _set_in_keys(self) -> None:
+        self._in_keys = [self.tensor_keys.kl_estimate]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        self._set_in_keys()
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[str]:
+        if self._out_keys is None:
+            self._out_keys = ["loss_multiplier", "multiplier", "constraint_violation"]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self._out_keys = values
+
+    # ------------------------------------------------------------------ loss
     def multiplier_loss(self, kl_estimate: torch.Tensor) -> torch.Tensor:
         """``Σ_z σ(μ_z)(ε − φ_z)`` with φ detached; a constant 0 in fixed mode."""
         if kl_estimate.shape != (self.num_skills,):
             raise ValueError(
-                f"KLConstraintLoss: {self.tensor_keys.kl_estimate!r} has shape "
-                f"{tuple(kl_estimate.shape)}, expected [{self.num_skills}] ({_FILE})"
+                f"{type(self).__name__}: {self.tensor_keys.kl_estimate!r} has shape "
+                f"{tuple(kl_estimate.shape)}, expected [{self.num_skills}]"
             )
         if self.fixed is not None:
             return torch.zeros((), device=kl_estimate.device, dtype=kl_estimate.dtype)
         phi = kl_estimate.detach()
         return (torch.sigmoid(self.mu) * (self.epsilon - phi)).sum()
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        phi = tensordict.get(self.tensor_keys.kl_estimate, None)
+        key = self.tensor_keys.kl_estimate
+        phi = tensordict.get(key, None)
         if phi is None:
             raise KeyError(
-                f"KLConstraintLoss: input is missing key {self.tensor_keys.kl_estimate!r} "
-                f"(φ_z, shape [{self.num_skills}]) ({_FILE})"
+                f"{type(self).__name__}: input is missing key {key!r} "
+                f"(φ_z, shape [{self.num_skills}])"
             )
-        return TensorDict(
+        if self.check_finite:
+            check_finite_batch(type(self).__name__, tensordict, [key])
+        out = TensorDict(
             {
                 "loss_multiplier": self.multiplier_loss(phi),
                 "multiplier": self.multiplier.detach(),
@@ -148,3 +179,5 @@ class KLConstraintLoss(LossModule):
             },
             [],
         )
+        self._clear_weakrefs(tensordict, out)
+        return out

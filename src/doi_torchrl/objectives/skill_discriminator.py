@@ -23,15 +23,15 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _vmap_func
 
-__all__ = ["SkillDiscriminatorLoss", "fresh_copies"]
+from doi_torchrl.objectives.checks import check_finite_batch, positive_int
 
-_FILE = "doi_torchrl/objectives/skill_discriminator.py"
+__all__ = ["SkillDiscriminatorLoss", "fresh_copies"]
 
 
 def fresh_copies(module: nn.Module, num: int) -> list[nn.Module]:
@@ -84,19 +84,43 @@ class SkillDiscriminatorLoss(LossModule):
 
     Args:
         discriminator: a ``TensorDictModule`` writing ``"logits"`` ``[B, Z]`` from its own
-            ``in_keys`` (the projection Π of §4), or a list of ``ensemble_size`` such modules
+            ``in_keys`` (the projection Π of paper §4), or a list of ``ensemble_size`` such modules
             (each keeps its own init).
-        num_skills: |Z|.
-        ensemble_size: number of members K. With a single module and ``K > 1`` the other
+
+    Keyword Args:
+        num_skills: |Z|, an integer ≥ 1.
+        ensemble_size: number of members K ≥ 1. With a single module and ``K > 1`` the other
             members are fresh re-initialisations (:func:`fresh_copies`), never copies of one init
             (identical members would make the DISDAIN bonus 0). All members run in one vmapped
             call with stacked parameters; with a list the parameters are new tensors (the
             listed modules are not updated in place), with a single member they are the
             module's own parameters.
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
+            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
+            the ``check_finite`` attribute) skips the check in a tuned loop.
 
     Keys (``set_keys``): ``logits`` (the discriminator's output), ``skill_weights`` (``[B, Z]``).
     Out: ``loss_discriminator``; metadata ``discriminator_entropy`` (mean entropy of q̄) and
     ``discriminator_accuracy`` (weighted share of rows whose argmax q̄ is the weighted skill).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from doi_torchrl.objectives import SkillDiscriminatorLoss
+        >>> _ = torch.manual_seed(0)
+        >>> disc = TensorDictModule(torch.nn.Linear(4, 3), ["features"], ["logits"])
+        >>> loss = SkillDiscriminatorLoss(disc, num_skills=3, ensemble_size=2)
+        >>> batch = TensorDict(
+        ...     {"features": torch.randn(8, 4), "skill_weights": torch.rand(8, 3)}, [8]
+        ... )
+        >>> out = loss(batch)
+        >>> sorted(out.keys())
+        ['discriminator_accuracy', 'discriminator_entropy', 'loss_discriminator']
+        >>> loss.member_log_probs(batch).shape  # [K, B, Z]
+        torch.Size([2, 8, 3])
+        >>> bool((loss.info_gain(batch) >= 0).all())
+        True
     """
 
     @dataclass
@@ -114,7 +138,6 @@ class SkillDiscriminatorLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    out_keys = ["loss_discriminator", "discriminator_entropy", "discriminator_accuracy"]
 
     discriminator: TensorDictModule
     discriminator_params: TensorDictParams
@@ -126,21 +149,21 @@ class SkillDiscriminatorLoss(LossModule):
         *,
         num_skills: int,
         ensemble_size: int = 1,
+        check_finite: bool = True,
     ) -> None:
+        who = type(self).__name__
+        num_skills = positive_int(who, "num_skills", num_skills)
+        ensemble_size = positive_int(who, "ensemble_size", ensemble_size)
+        self._in_keys = None
+        self._out_keys = None
         super().__init__()
-        if num_skills < 1:
-            raise ValueError(f"SkillDiscriminatorLoss: num_skills must be >= 1, got {num_skills}")
-        if ensemble_size < 1:
-            raise ValueError(
-                f"SkillDiscriminatorLoss: ensemble_size must be >= 1, got {ensemble_size}"
-            )
-        self.num_skills = int(num_skills)
-        self.ensemble_size = int(ensemble_size)
+        self.num_skills = num_skills
+        self.ensemble_size = ensemble_size
+        self.check_finite = bool(check_finite)
         if isinstance(discriminator, (list, tuple)):
             if len(discriminator) != ensemble_size:
                 raise ValueError(
-                    f"SkillDiscriminatorLoss: got {len(discriminator)} modules for "
-                    f"ensemble_size={ensemble_size}"
+                    f"{who}: got {len(discriminator)} modules for ensemble_size={ensemble_size}"
                 )
             members = list(discriminator)
         else:
@@ -166,16 +189,36 @@ class SkillDiscriminatorLoss(LossModule):
         else:
             self._vmap_discriminator = vmapped
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        return [*self.discriminator.in_keys, self.tensor_keys.skill_weights]
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:  # pragma: no cover - LossModule API symmetry
-        pass
+    # ------------------------------------------------------------------ keys
+    def _set_in_keys(self) -> None:
+        self._in_keys = [*self.discriminator.in_keys, self.tensor_keys.skill_weights]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        self._set_in_keys()
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[str]:
+        if self._out_keys is None:
+            self._out_keys = [
+                "loss_discriminator",
+                "discriminator_entropy",
+                "discriminator_accuracy",
+            ]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self._out_keys = values
 
     def member_log_probs(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log q_i(z|s)`` for every member, ``[K, B, Z]`` (one vmapped call, with gradient)."""
@@ -183,17 +226,16 @@ class SkillDiscriminatorLoss(LossModule):
         missing = [k for k in self.discriminator.in_keys if k not in td_in.keys(True)]
         if missing:
             raise KeyError(
-                f"SkillDiscriminatorLoss: batch is missing the discriminator's in_keys {missing} "
-                f"({_FILE}); present: {list(tensordict.keys(True, True))}"
+                f"{type(self).__name__}: batch is missing the discriminator's in_keys {missing}; "
+                f"present: {list(tensordict.keys(True, True))}"
             )
         out = self._vmap_discriminator(td_in, self.discriminator_params)
         logits = out.get(self.tensor_keys.logits)
         expected = (self.ensemble_size, *tensordict.batch_size, self.num_skills)
         if tuple(logits.shape) != expected:
             raise ValueError(
-                f"SkillDiscriminatorLoss: the discriminator's {self.tensor_keys.logits!r} has "
-                f"shape {tuple(logits.shape[1:])}, expected {expected[1:]} (batch, num_skills) "
-                f"({_FILE})"
+                f"{type(self).__name__}: the discriminator's {self.tensor_keys.logits!r} has "
+                f"shape {tuple(logits.shape[1:])}, expected {expected[1:]} (batch, num_skills)"
             )
         return torch.log_softmax(logits, dim=-1)
 
@@ -224,9 +266,9 @@ class SkillDiscriminatorLoss(LossModule):
         """``− mean_i mean_B Σ_z w_z log q_i(z|s)`` from precomputed member log-probs."""
         if weights.shape != member_log_probs.shape[1:]:
             raise ValueError(
-                f"SkillDiscriminatorLoss: {self.tensor_keys.skill_weights!r} has shape "
+                f"{type(self).__name__}: {self.tensor_keys.skill_weights!r} has shape "
                 f"{tuple(weights.shape)}, expected {tuple(member_log_probs.shape[1:])} "
-                f"(batch, num_skills) ({_FILE})"
+                "(batch, num_skills)"
             )
         weights = weights.detach()
         return -(weights.unsqueeze(0) * member_log_probs).sum(-1).mean()
@@ -243,13 +285,18 @@ class SkillDiscriminatorLoss(LossModule):
             accuracy = (w * hit).sum() / w.sum().clamp_min(1e-12)
         return {"discriminator_entropy": entropy, "discriminator_accuracy": accuracy}
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         weights = tensordict.get(self.tensor_keys.skill_weights, None)
         if weights is None:
             raise KeyError(
-                f"SkillDiscriminatorLoss: batch is missing key {self.tensor_keys.skill_weights!r} "
-                f"([B, {self.num_skills}] skill weights η_z) ({_FILE})"
+                f"{type(self).__name__}: batch is missing key "
+                f"{self.tensor_keys.skill_weights!r} ([B, {self.num_skills}] skill weights η_z)"
             )
+        if self.check_finite:
+            check_finite_batch(type(self).__name__, tensordict, self.in_keys)
         lp = self.member_log_probs(tensordict)
         loss = self.weighted_loss(lp, weights)
-        return TensorDict({"loss_discriminator": loss, **self.diagnostics(lp, weights)}, [])
+        out = TensorDict({"loss_discriminator": loss, **self.diagnostics(lp, weights)}, [])
+        self._clear_weakrefs(tensordict, out, "discriminator_params")
+        return out

@@ -15,6 +15,7 @@ reward term (:func:`dataset_log_weights`).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -25,6 +26,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 from tqdm.auto import tqdm
 
+from doi_torchrl.objectives.checks import check_finite_batch, finite_float
 from doi_torchrl.objectives.functional import (
     DIVERGENCES,
     bellman_residual,
@@ -32,22 +34,14 @@ from doi_torchrl.objectives.functional import (
     log_mean_exp,
     normalize_log_weights,
     self_normalized_weights,
+    state_values,
 )
 
 __all__ = ["SMODICELoss", "dataset_log_weights"]
 
 
-def _get(td: TensorDictBase, key: NestedKey, who: str) -> torch.Tensor:
-    if key not in td.keys(include_nested=True):
-        raise KeyError(f"{who}: key {key!r} missing from the input tensordict")
-    return td.get(key)
-
-
-def _check_column(x: torch.Tensor, key: NestedKey, batch: int, who: str) -> None:
-    if x.shape != (batch, 1):
-        raise ValueError(
-            f"{who}: {key!r} must have shape [B, 1] = [{batch}, 1], got {list(x.shape)}"
-        )
+def _next(key: NestedKey) -> tuple[str, ...]:
+    return ("next", key) if isinstance(key, str) else ("next", *key)
 
 
 class SMODICELoss(LossModule):
@@ -60,41 +54,83 @@ class SMODICELoss(LossModule):
 
     Keyword Args:
         divergence: ``"kl"`` (eq. 11; finite log-weights, what DOI needs) or ``"chi2"``.
-        gamma: the discount γ of the dual (a constructor argument because it is part of the
-            objective, not of a value estimator).
+        gamma: the discount γ of the dual, in [0, 1) (a constructor argument because it is part
+            of the objective, not of a value estimator).
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
+            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
+            setting the ``check_finite`` attribute) skips the check in a tuned loop.
 
-    Batch (keys are full paths, remap with :meth:`set_keys`): the value network's in_keys at the
-    root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0, same batch size);
-    ``reward = ("next", "reward")`` ``[B, 1]``, the SMODICE reward of the transition's *first*
-    state (``set_keys(reward=...)`` rather than overwriting a dataset's task reward);
-    ``terminated = ("next", "terminated")`` ``[B, 1]`` (terminated transitions bootstrap from an
-    absorbing state of value 0).
+    Batch (leaf names in :attr:`tensor_keys`, remap with :meth:`set_keys`; TorchRL's layout):
+    the value network's in_keys at the root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0,
+    same batch size); ``("next", reward)`` ``[B, 1]``, the SMODICE reward of the transition's
+    *first* state (``set_keys(reward=...)`` rather than overwriting a dataset's task reward);
+    ``("next", terminated)`` ``[B, 1]``. :meth:`log_weights` and :meth:`importance_weights`
+    need no ``"initial"`` sub-batch (they only read s and s').
 
     The gradient flows through V(s), V(s') and V(s0) (no stop-gradient: the exact dual needs it).
 
-    Note: with terminated transitions in the data the KL dual has no finite minimiser — raising
-    every V by c lowers it (``∂L/∂c = −γ · Σ_terminal η / N``) — so V drifts up while the weight
-    of terminated transitions decays; SMODICE's official code adds an absorbing state instead.
+    Terminal transitions bootstrap to value 0 (there is no absorbing state). Limitation: with
+    terminated transitions in D_O the KL dual has no exact minimiser — raising every V by c
+    lowers it (``∂L/∂c = −γ · Σ_terminal η / N``) — so V drifts up while the weight of terminated
+    transitions decays; weight decay on V bounds the drift (docs/algorithm.md, "Pitfalls").
 
     Output: ``loss_value`` and detached metadata ``log_partition`` (KL: ``log E exp(e)``;
     χ²: ``log E relu(e+1)``), ``weight_max`` (largest self-normalised η), ``effective_sample_size``
     (``(Σ η)² / Σ η²``, between 1 and B) and ``initial_value`` (``E V(s0)``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from doi_torchrl.objectives import SMODICELoss
+        >>> _ = torch.manual_seed(0)
+        >>> value = TensorDictModule(torch.nn.Linear(3, 1), ["observation"], ["state_value"])
+        >>> loss = SMODICELoss(value, gamma=0.9)
+        >>> loss.set_keys(reward="smodice_reward")
+        >>> b = 8
+        >>> batch = TensorDict(
+        ...     {
+        ...         "observation": torch.randn(b, 3),
+        ...         "next": {
+        ...             "observation": torch.randn(b, 3),
+        ...             "smodice_reward": torch.randn(b, 1),
+        ...             "terminated": torch.zeros(b, 1, dtype=torch.bool),
+        ...         },
+        ...         "initial": {"observation": torch.randn(b, 3)},
+        ...     },
+        ...     [b],
+        ... )
+        >>> out = loss(batch)
+        >>> sorted(out.keys()) == sorted(loss.out_keys)
+        True
+        >>> out["loss_value"].shape, bool(out["loss_value"].isfinite())
+        (torch.Size([]), True)
+        >>> w = loss.importance_weights(batch.exclude("initial"))  # s, s' suffice
+        >>> w.shape, round(w.mean().item(), 4)
+        (torch.Size([8, 1]), 1.0)
+        >>> batch["next", "smodice_reward"][2] = float("nan")
+        >>> try:
+        ...     loss(batch)
+        ... except ValueError as err:
+        ...     print(err)
+        SMODICELoss: batch key ('next', 'smodice_reward') has 1 non-finite rows of 8 (NaN/inf)
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys (full nested paths).
+        """Configurable tensordict keys (leaf names; ``reward`` and ``terminated`` are read
+        under ``"next"``).
 
         Attributes:
-            value: where the value network writes V, default ``"state_value"``.
-            reward: the SMODICE reward R_E, default ``("next", "reward")``.
-            terminated: default ``("next", "terminated")``.
-            initial: the sub-tensordict of initial states, default ``"initial"``.
+            value: where the value network writes V. Defaults to ``"state_value"``.
+            reward: the SMODICE reward R_E, under ``"next"``. Defaults to ``"reward"``.
+            terminated: under ``"next"``. Defaults to ``"terminated"``.
+            initial: the sub-batch of initial states s0 ~ μ0. Defaults to ``"initial"``.
         """
 
         value: NestedKey = "state_value"
-        reward: NestedKey = ("next", "reward")
-        terminated: NestedKey = ("next", "terminated")
+        reward: NestedKey = "reward"
+        terminated: NestedKey = "terminated"
         initial: NestedKey = "initial"
 
     tensor_keys: _AcceptedKeys
@@ -110,103 +146,109 @@ class SMODICELoss(LossModule):
         *,
         divergence: str = "kl",
         gamma: float = 0.99,
+        check_finite: bool = True,
     ) -> None:
+        who = type(self).__name__
         if divergence not in DIVERGENCES:
-            raise ValueError(f"SMODICELoss: divergence must be one of {DIVERGENCES}")
-        if not 0.0 < gamma < 1.0:
-            raise ValueError(f"SMODICELoss: gamma must lie in (0, 1), got {gamma}")
+            raise ValueError(f"{who}: divergence must be one of {DIVERGENCES}, got {divergence!r}")
+        gamma = finite_float(who, "gamma", gamma, low=0.0, high=1.0, high_open=True)
         self._in_keys = None
+        self._out_keys = None
         super().__init__()
         self.convert_to_functional(value_network, "value_network", create_target_params=False)
         self.divergence = divergence
-        self.gamma = float(gamma)
+        self.gamma = gamma
+        self.check_finite = bool(check_finite)
 
     # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._in_keys = None  # recomputed from the remapped keys
+        for name in ("reward", "terminated"):
+            key = getattr(self.tensor_keys, name)
+            if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
+                leaf = key[1] if len(key) == 2 else key[1:]
+                warnings.warn(
+                    f"{type(self).__name__}.set_keys({name}={key!r}): keys are leaf names read "
+                    f"under 'next'; use set_keys({name}={leaf!r})",
+                    DeprecationWarning,
+                    stacklevel=3,
+                )
+                setattr(self.tensor_keys, name, leaf)
+        self._set_in_keys()
+
+    def _ratio_keys(self, with_initial: bool) -> list[NestedKey]:
+        net_keys = list(self.value_network.in_keys)
+        subs = ["next", self.tensor_keys.initial] if with_initial else ["next"]
+        keys = [*net_keys, *(_prefix(sub, k) for sub in subs for k in net_keys)]
+        keys += [_next(self.tensor_keys.reward), _next(self.tensor_keys.terminated)]
+        return list(dict.fromkeys(keys))
 
     def _set_in_keys(self) -> None:
-        net_keys = list(self.value_network.in_keys)
-        init = self.tensor_keys.initial
-        init = (init,) if isinstance(init, str) else tuple(init)
-        keys = set(net_keys)
-        keys.update(("next", *((k,) if isinstance(k, str) else k)) for k in net_keys)
-        keys.update((*init, *((k,) if isinstance(k, str) else k)) for k in net_keys)
-        keys.add(self.tensor_keys.reward)
-        keys.add(self.tensor_keys.terminated)
-        self._in_keys = sorted(keys, key=str)
+        self._in_keys = sorted(self._ratio_keys(with_initial=True), key=str)
 
     @property
-    def in_keys(self):
+    def in_keys(self) -> list[NestedKey]:
         if self._in_keys is None:
             self._set_in_keys()
         return self._in_keys
 
     @in_keys.setter
-    def in_keys(self, values):
+    def in_keys(self, values) -> None:
         self._in_keys = values
 
     @property
-    def out_keys(self):
-        return [
-            "loss_value",
-            "log_partition",
-            "weight_max",
-            "effective_sample_size",
-            "initial_value",
-        ]
+    def out_keys(self) -> list[str]:
+        if self._out_keys is None:
+            self._out_keys = [
+                "loss_value",
+                "log_partition",
+                "weight_max",
+                "effective_sample_size",
+                "initial_value",
+            ]
+        return self._out_keys
 
     @out_keys.setter
-    def out_keys(self, values):
-        pass
+    def out_keys(self, values) -> None:
+        self._out_keys = values
 
     # ------------------------------------------------------------------ core
-    def _values(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``V(s), V(s'), V(s0)``, each ``[B, 1]``, from one forward pass on ``[3B]`` inputs."""
+    def _column(self, td: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        who = type(self).__name__
+        x = td.get(key, None)
+        if x is None:
+            raise KeyError(f"{who}: key {key!r} missing from the input tensordict")
+        b = td.shape[0]
+        if x.shape != (b, 1):
+            raise ValueError(
+                f"{who}: {key!r} must have shape [B, 1] = [{b}, 1], got {list(x.shape)}"
+            )
+        return x
+
+    def _residual(self, td: TensorDictBase, with_initial: bool):
+        """``(e [B, 1], V(s0) [B, 1] or None)`` with gradients."""
         who = type(self).__name__
         if td.batch_dims != 1:
             raise ValueError(f"{who}: expected a flat batch [B], got batch size {td.batch_size}")
-        b = td.shape[0]
-        keys = list(self.value_network.in_keys)
-        parts = []
-        for name, sub in (
-            ("root", td),
-            ("next", _get(td, "next", who)),
-            (self.tensor_keys.initial, _get(td, self.tensor_keys.initial, who)),
-        ):
-            missing = [k for k in keys if k not in sub.keys(include_nested=True)]
-            if missing:
-                raise KeyError(f"{who}: value network key(s) {missing} missing under {name!r}")
-            if sub.batch_size != td.batch_size:
-                raise ValueError(
-                    f"{who}: sub-tensordict {name!r} has batch {list(sub.batch_size)}, the root "
-                    f"{list(td.batch_size)} (sample it with the same size)"
-                )
-            parts.append(sub.select(*keys))
-        inputs = torch.cat(parts, 0)
-        with self.value_network_params.to_module(self.value_network):
-            out = self.value_network(inputs)
-        value = out.get(self.tensor_keys.value)
-        if value.shape != (3 * b, 1):
-            raise ValueError(
-                f"{who}: the value network must write {self.tensor_keys.value!r} [B, 1], got "
-                f"{list(value.shape[1:])} per row"
-            )
-        return value[:b], value[b : 2 * b], value[2 * b :]
+        if self.check_finite:
+            check_finite_batch(who, td, self._ratio_keys(with_initial))
+        reward = self._column(td, _next(self.tensor_keys.reward))
+        terminated = self._column(td, _next(self.tensor_keys.terminated))
+        subs = ("next", self.tensor_keys.initial) if with_initial else ("next",)
+        v, v_next, *v0 = state_values(
+            self.value_network,
+            self.value_network_params,
+            td,
+            subs,
+            value_key=self.tensor_keys.value,
+            num_values=1,
+            who=who,
+        )
+        e = bellman_residual(reward.to(v.dtype), v, v_next, terminated, self.gamma)
+        return e, (v0[0] if v0 else None)
 
     def residual(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """``(e [B, 1], V(s0) [B, 1])`` with gradients (the dual's two ingredients)."""
-        who = type(self).__name__
-        if td.batch_dims != 1:
-            raise ValueError(f"{who}: expected a flat batch [B], got batch size {td.batch_size}")
-        b = td.shape[0]
-        reward = _get(td, self.tensor_keys.reward, who)
-        terminated = _get(td, self.tensor_keys.terminated, who)
-        _check_column(reward, self.tensor_keys.reward, b, who)
-        _check_column(terminated, self.tensor_keys.terminated, b, who)
-        v, v_next, v0 = self._values(td)
-        e = bellman_residual(reward.to(v.dtype), v, v_next, terminated, self.gamma)
-        return e, v0
+        return self._residual(td, with_initial=True)
 
     def _log_weights_from_residual(self, e: torch.Tensor) -> torch.Tensor:
         if self.divergence == "kl":
@@ -239,19 +281,25 @@ class SMODICELoss(LossModule):
     def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Unnormalised ``log η`` ``[B, 1]`` (KL: ``e``; χ²: ``log relu(e+1)``, −inf where 0).
 
-        Constants: computed without gradient.
+        Reads s and s' only (no ``"initial"`` sub-batch needed). Constants: computed without
+        gradient.
         """
         with torch.no_grad():
-            e, _ = self.residual(tensordict)
+            e, _ = self._residual(tensordict, with_initial=False)
             return self._log_weights_from_residual(e)
 
     def importance_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
         """η ``[B, 1]`` without gradient: KL self-normalised over the batch (mean 1);
-        χ² ``relu(e + 1)`` (not renormalised)."""
+        χ² ``relu(e + 1)`` (not renormalised). No ``"initial"`` sub-batch needed."""
         log_w = self.log_weights(tensordict)
         if self.divergence == "kl":
             return self_normalized_weights(log_w)
         return torch.exp(log_w)
+
+
+def _prefix(prefix: NestedKey, key: NestedKey) -> tuple[str, ...]:
+    head = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+    return (*head, *((key,) if isinstance(key, str) else key))
 
 
 def dataset_log_weights(
@@ -268,8 +316,8 @@ def dataset_log_weights(
     ``device``, default the loss's parameter device, and passed through ``transform`` first, e.g.
     to write the SMODICE reward from a discriminator), then normalises with one logsumexp over
     all chunks (:func:`~doi_torchrl.objectives.functional.normalize_log_weights`), so that
-    ``mean(exp(log η)) == 1`` over the whole dataset. Every sub-batch (``"next"``, ``"initial"``)
-    of ``td`` must have the root's batch size ``[N]``.
+    ``mean(exp(log η)) == 1`` over the whole dataset. ``td`` needs s and s' (no ``"initial"``
+    sub-batch); ``"next"`` must have the root's batch size ``[N]``.
 
     With χ² the entries where ``relu(e+1) = 0`` are ``-inf``; DOI needs KL (finite log η).
     """

@@ -18,6 +18,8 @@ from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
+from doi_torchrl.objectives.checks import check_finite_batch, finite_float
+
 __all__ = ["StateDiscriminatorLoss", "interpolated_gradient_penalty"]
 
 
@@ -58,18 +60,47 @@ class StateDiscriminatorLoss(LossModule):
 
     Args:
         discriminator: a ``TensorDictModule`` writing ``"logit"`` ``[B, 1]`` from its in_keys
-            (typically projected features Π(s), DESIGN §1.3).
+            (typically projected features Π(s), docs/algorithm.md, "Data layout").
 
     Keyword Args:
-        gradient_penalty: coefficient of ``(‖∇ logit‖ − 1)²`` (10 as in SMODICE; 0 disables it).
+        gradient_penalty: coefficient of ``(‖∇ logit‖ − 1)²``, finite and ≥ 0 (10 as in
+            SMODICE; 0 disables it).
         generator: optional ``torch.Generator`` for the interpolation weights u ~ U(0, 1) (one
             per row), for reproducible penalties.
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
+            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
+            the ``check_finite`` attribute) skips the check in a tuned loop.
 
-    Batch: sub-tensordicts ``"expert"`` and ``"offline"`` (same B), each holding the
-    discriminator's in_keys. Output: ``loss_discriminator`` (BCE on both halves, each a mean,
-    plus ``gradient_penalty ·`` penalty) and detached metadata ``gradient_penalty`` (the
-    unscaled penalty, 0 when disabled), ``accuracy`` (over the 2B rows, threshold logit 0),
-    ``logit_expert`` / ``logit_offline`` (mean logits).
+    Batch: sub-tensordicts ``"expert"`` and ``"offline"`` (same B; names in
+    :attr:`tensor_keys`), each holding the discriminator's in_keys. Output:
+    ``loss_discriminator`` (BCE on both halves, each a mean, plus ``gradient_penalty ·``
+    penalty) and detached metadata ``gradient_penalty`` (the unscaled penalty, 0 when disabled),
+    ``accuracy`` (over the 2B rows, threshold logit 0), ``logit_expert`` / ``logit_offline``
+    (mean logits).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from doi_torchrl.objectives import StateDiscriminatorLoss
+        >>> _ = torch.manual_seed(0)
+        >>> net = torch.nn.Sequential(torch.nn.Linear(2, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+        >>> disc = TensorDictModule(net, ["features"], ["logit"])
+        >>> loss = StateDiscriminatorLoss(disc, gradient_penalty=10.0)
+        >>> batch = TensorDict(
+        ...     {
+        ...         "expert": {"features": torch.randn(6, 2) + 1.0},
+        ...         "offline": {"features": torch.randn(6, 2)},
+        ...     },
+        ...     [6],
+        ... )
+        >>> out = loss(batch)
+        >>> sorted(out.keys()) == sorted(loss.out_keys)
+        True
+        >>> bool(out["loss_discriminator"].isfinite()), 0.0 <= out["accuracy"].item() <= 1.0
+        (True, True)
+        >>> loss.log_ratio(batch["offline"]).shape  # ≈ log d_E(s) / d_O(s)
+        torch.Size([6, 1])
     """
 
     @dataclass
@@ -99,27 +130,35 @@ class StateDiscriminatorLoss(LossModule):
         *,
         gradient_penalty: float = 10.0,
         generator: torch.Generator | None = None,
+        check_finite: bool = True,
     ) -> None:
-        if gradient_penalty < 0:
-            raise ValueError(f"gradient_penalty must be >= 0, got {gradient_penalty}")
+        gradient_penalty = finite_float(
+            type(self).__name__, "gradient_penalty", gradient_penalty, low=0.0
+        )
         self._in_keys = None
+        self._out_keys = None
         super().__init__()
         self.convert_to_functional(discriminator, "discriminator", create_target_params=False)
-        self.gradient_penalty = float(gradient_penalty)
+        self.gradient_penalty = gradient_penalty
         self.generator = generator
+        self.check_finite = bool(check_finite)
+
+    # ------------------------------------------------------------------ keys
+    def _set_in_keys(self) -> None:
+        keys = []
+        for sub in (self.tensor_keys.expert, self.tensor_keys.offline):
+            sub = (sub,) if isinstance(sub, str) else tuple(sub)
+            for k in self.discriminator.in_keys:
+                keys.append((*sub, *((k,) if isinstance(k, str) else k)))
+        self._in_keys = keys
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._in_keys = None
+        self._set_in_keys()
 
     @property
     def in_keys(self):
         if self._in_keys is None:
-            keys = []
-            for sub in (self.tensor_keys.expert, self.tensor_keys.offline):
-                sub = (sub,) if isinstance(sub, str) else tuple(sub)
-                for k in self.discriminator.in_keys:
-                    keys.append((*sub, *((k,) if isinstance(k, str) else k)))
-            self._in_keys = keys
+            self._set_in_keys()
         return self._in_keys
 
     @in_keys.setter
@@ -128,17 +167,19 @@ class StateDiscriminatorLoss(LossModule):
 
     @property
     def out_keys(self):
-        return [
-            "loss_discriminator",
-            "gradient_penalty",
-            "accuracy",
-            "logit_expert",
-            "logit_offline",
-        ]
+        if self._out_keys is None:
+            self._out_keys = [
+                "loss_discriminator",
+                "gradient_penalty",
+                "accuracy",
+                "logit_expert",
+                "logit_offline",
+            ]
+        return self._out_keys
 
     @out_keys.setter
     def out_keys(self, values):
-        pass
+        self._out_keys = values
 
     def _split(self, td: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         who = type(self).__name__
@@ -182,7 +223,10 @@ class StateDiscriminatorLoss(LossModule):
             gen_device = self.generator.device if self.generator is not None else device
             mix = torch.rand(b, 1, generator=self.generator, device=gen_device).to(device)
         elif mix.shape != (b, 1):
-            raise ValueError(f"mix must be [B, 1] = [{b}, 1], got {list(mix.shape)}")
+            raise ValueError(
+                f"{type(self).__name__}.penalty: mix must be [B, 1] = [{b}, 1], "
+                f"got {list(mix.shape)}"
+            )
         with self.discriminator_params.to_module(self.discriminator):
             return interpolated_gradient_penalty(
                 self.discriminator, expert, offline, mix, self.tensor_keys.logit
@@ -191,6 +235,8 @@ class StateDiscriminatorLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         expert, offline = self._split(tensordict)
+        if self.check_finite:
+            check_finite_batch(type(self).__name__, tensordict, self.in_keys)
         b = expert.shape[0]
         with self.discriminator_params.to_module(self.discriminator):
             logits = self.discriminator(torch.cat([expert, offline], 0)).get(self.tensor_keys.logit)
@@ -230,6 +276,8 @@ class StateDiscriminatorLoss(LossModule):
         missing = [k for k in self.discriminator.in_keys if k not in tensordict.keys(True)]
         if missing:
             raise KeyError(f"{who}: discriminator key(s) {missing} missing from the tensordict")
+        if self.check_finite:
+            check_finite_batch(who, tensordict, self.discriminator.in_keys)
         with torch.no_grad(), self.discriminator_params.to_module(self.discriminator):
             out = self.discriminator(tensordict.select(*self.discriminator.in_keys))
         return out.get(self.tensor_keys.logit)

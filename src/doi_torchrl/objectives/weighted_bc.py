@@ -15,10 +15,13 @@ from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
+from doi_torchrl.objectives.checks import check_finite_batch
+
 __all__ = ["WeightedBCLoss", "clamp_to_support"]
 
 #: Relative margin kept from the bounds of a bounded distribution: with [-1, 1] actions are
-#: clamped to ``|a| ≤ 1 - 1e-6`` (DESIGN §3), where a Tanh-Gaussian's log-density is finite.
+#: clamped to ``|a| ≤ 1 - 1e-6``, where a Tanh-Gaussian's log-density is finite
+#: (docs/algorithm.md, "Pitfalls").
 BOUND_MARGIN = 1e-6
 
 
@@ -48,10 +51,43 @@ class WeightedBCLoss(LossModule):
             (:func:`clamp_to_support`, ``|a| ≤ 1 − 1e-6`` on [-1, 1]). A per-dimension
             log-probability (``[B, A]``) is summed over the last dimension.
 
+    Keyword Args:
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
+            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
+            the ``check_finite`` attribute) skips the check in a tuned loop.
+
     Batch: the actor's in_keys, ``action`` ``[B, A]`` and ``weight`` ``[B, 1]`` (remap with
     ``set_keys(weight=...)``). The weights are constants here (detached): the loss trains only
     the actor. Output: ``loss_actor`` and detached metadata ``log_prob`` (unweighted mean
     log-likelihood) and ``weighted_log_prob`` (``mean(w log π) / mean(w)``, 0 if all w = 0).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> from doi_torchrl.objectives import WeightedBCLoss
+        >>> _ = torch.manual_seed(0)
+        >>> net = torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor())
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(net, ["observation"], ["loc", "scale"]),
+        ...     in_keys=["loc", "scale"],
+        ...     distribution_class=TanhNormal,
+        ... )
+        >>> loss = WeightedBCLoss(actor)
+        >>> batch = TensorDict(
+        ...     {
+        ...         "observation": torch.randn(5, 3),
+        ...         "action": torch.tensor([[1.0, -1.0]]).expand(5, 2),  # at the bounds
+        ...         "weight": torch.rand(5, 1),
+        ...     },
+        ...     [5],
+        ... )
+        >>> out = loss(batch)
+        >>> sorted(out.keys())
+        ['log_prob', 'loss_actor', 'weighted_log_prob']
+        >>> bool(out["loss_actor"].isfinite())  # actions clamped inside the Tanh support
+        True
     """
 
     @dataclass
@@ -73,22 +109,33 @@ class WeightedBCLoss(LossModule):
     actor_network_params: TensorDictParams
     target_actor_network_params: TensorDictParams
 
-    def __init__(self, actor_network: ProbabilisticTensorDictSequential) -> None:
+    def __init__(
+        self, actor_network: ProbabilisticTensorDictSequential, *, check_finite: bool = True
+    ) -> None:
         if not hasattr(actor_network, "get_dist"):
-            raise TypeError("WeightedBCLoss needs a probabilistic actor with get_dist(td)")
+            raise TypeError(
+                f"{type(self).__name__} needs a probabilistic actor with get_dist(td), got "
+                f"{type(actor_network).__name__}"
+            )
         self._in_keys = None
+        self._out_keys = None
         super().__init__()
         self.convert_to_functional(actor_network, "actor_network", create_target_params=False)
+        self.check_finite = bool(check_finite)
+
+    # ------------------------------------------------------------------ keys
+    def _set_in_keys(self) -> None:
+        keys = set(self.actor_network.in_keys)
+        keys.update([self.tensor_keys.action, self.tensor_keys.weight])
+        self._in_keys = sorted(keys, key=str)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._in_keys = None
+        self._set_in_keys()
 
     @property
     def in_keys(self):
         if self._in_keys is None:
-            keys = set(self.actor_network.in_keys)
-            keys.update([self.tensor_keys.action, self.tensor_keys.weight])
-            self._in_keys = sorted(keys, key=str)
+            self._set_in_keys()
         return self._in_keys
 
     @in_keys.setter
@@ -97,18 +144,27 @@ class WeightedBCLoss(LossModule):
 
     @property
     def out_keys(self):
-        return ["loss_actor", "log_prob", "weighted_log_prob"]
+        if self._out_keys is None:
+            self._out_keys = ["loss_actor", "log_prob", "weighted_log_prob"]
+        return self._out_keys
 
     @out_keys.setter
     def out_keys(self, values):
-        pass
+        self._out_keys = values
 
     def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log π(a|s)`` ``[B, 1]`` of the batch's (clamped) actions, with gradient."""
+        return self._log_prob(tensordict, self.check_finite)
+
+    def _log_prob(self, tensordict: TensorDictBase, check_finite: bool) -> torch.Tensor:
         who = type(self).__name__
         for key in (self.tensor_keys.action, *self.actor_network.in_keys):
             if key not in tensordict.keys(include_nested=True):
                 raise KeyError(f"{who}: key {key!r} missing from the input tensordict")
+        if check_finite:
+            check_finite_batch(
+                who, tensordict, [*self.actor_network.in_keys, self.tensor_keys.action]
+            )
         action = tensordict.get(self.tensor_keys.action)
         td = tensordict.select(*self.actor_network.in_keys)
         with self.actor_network_params.to_module(self.actor_network):
@@ -127,8 +183,10 @@ class WeightedBCLoss(LossModule):
         who = type(self).__name__
         if self.tensor_keys.weight not in tensordict.keys(include_nested=True):
             raise KeyError(f"{who}: key {self.tensor_keys.weight!r} missing from the batch")
+        if self.check_finite:
+            check_finite_batch(who, tensordict, self.in_keys)
         weight = tensordict.get(self.tensor_keys.weight).detach()
-        lp = self.log_prob(tensordict)
+        lp = self._log_prob(tensordict, check_finite=False)
         if weight.shape != lp.shape:
             raise ValueError(
                 f"{who}: {self.tensor_keys.weight!r} must be [B, 1] = {list(lp.shape)}, "

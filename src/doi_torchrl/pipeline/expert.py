@@ -139,13 +139,18 @@ def train_expert_ratios(
             [disc(c.to(device))["logit"].cpu() for c in td.select(*feats).split(65536)]
         )
     reward = logits.clamp(-REWARD_CLIP, REWARD_CLIP)
-    td.set("smodice_reward", reward)
+    td.set(("next", "smodice_reward"), reward)  # R_E(s) of the transition's first state
 
     # --- SMODICE expert ratios (eq. 11-12 with R = R_E) ---
     value = make_value_network(data.obs_dim, 1, stats=data.observation_stats, hidden=hidden)
     smodice = SMODICELoss(value, divergence="kl", gamma=gamma)
     smodice.set_keys(reward="smodice_reward")
-    keys = ["observation", ("next", "observation"), ("next", "terminated"), "smodice_reward"]
+    keys = [
+        "observation",
+        ("next", "observation"),
+        ("next", "terminated"),
+        ("next", "smodice_reward"),
+    ]
     sampler = TransitionSampler(
         td,
         batch_size,
@@ -166,14 +171,8 @@ def train_expert_ratios(
         progress=progress,
     )
 
-    def with_initial(chunk):  # log η needs no s0; the loss's single V pass still reads one
-        chunk.set("initial", chunk.select("observation"))
-        return chunk
-
-    log_w = precompute_expert_log_weights(
-        smodice, td.select(*keys), transform=with_initial, device=device, write=False
-    )
-    td.del_("smodice_reward")
+    log_w = precompute_expert_log_weights(smodice, td.select(*keys), device=device, write=False)
+    td.del_(("next", "smodice_reward"))
     eta = log_w.exp()
     info = {
         "discriminator_accuracy": disc_hist.get("accuracy", [float("nan")])[-1],

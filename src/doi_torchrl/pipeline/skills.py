@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from doi_torchrl.metrics import eta_l1_distance, kl_estimate, weight_diagnostics
 from doi_torchrl.models import make_skill_discriminator, make_value_network
 from doi_torchrl.objectives.doi import DOILoss
-from doi_torchrl.objectives.functional import normalize_log_weights
+from doi_torchrl.objectives.functional import EXPERT_LOG_WEIGHT_FLOOR, normalize_log_weights
 from doi_torchrl.pipeline.data import SoloData
 from doi_torchrl.pipeline.expert import source_mass
 
@@ -77,9 +77,7 @@ def dataset_skill_log_weights(
     loss = loss.to(device)
     chunks = []
     for chunk in td.select(*DOI_KEYS).split(chunk_size):
-        chunk = chunk.to(device)
-        chunk.set("initial", chunk.select("observation"))  # one V pass reads s0 too; unused
-        chunks.append(loss.log_weights(chunk).cpu())
+        chunks.append(loss.log_weights(chunk.to(device)).cpu())
     return torch.cat(normalize_log_weights(chunks))
 
 
@@ -88,7 +86,7 @@ def skill_weight_report(
 ) -> dict[str, Any]:
     """Whole-dataset offline metrics: η ℓ1 distance, φ_z (Lemma 3.4), ESS, mass by source."""
     eta = log_eta.exp()
-    phi = kl_estimate(log_eta, log_eta_expert.clamp_min(-20.0))
+    phi = kl_estimate(log_eta, log_eta_expert.clamp_min(EXPERT_LOG_WEIGHT_FLOOR))
     report = {
         "eta_l1_distance": float(eta_l1_distance(eta)),
         "kl_estimate_dataset": [float(x) for x in phi],

@@ -191,13 +191,20 @@ class DOITrainer:
 
     @staticmethod
     def _scalars(out: TensorDictBase, losses: bool = True) -> dict[str, float]:
-        res = {}
+        """0-d entries as ``name``; per-skill ``[Z]`` entries (``kl_estimate``, ``multiplier``)
+        as ``name/<z>`` scalars, after the others."""
+        res, per_skill = {}, {}
         for key, value in out.items():
-            if not isinstance(key, str) or value.ndim != 0:
+            if not isinstance(key, str) or value.ndim > 1:
                 continue
             if not losses and key.startswith("loss_"):
                 continue
-            res[key] = float(value.detach())
+            if value.ndim == 0:
+                res[key] = float(value.detach())
+            else:
+                for z, v in enumerate(value.detach().tolist()):
+                    per_skill[f"{key}/{z}"] = v
+        res.update(per_skill)
         return res
 
     def _record(self, scalars: Mapping[str, float]) -> None:

@@ -1,0 +1,161 @@
+"""Input checks shared by the losses: hyper-parameters at construction, batches at each call.
+
+Every loss refuses a non-finite hyper-parameter (or one outside its range) in its constructor
+with a ``ValueError`` naming the argument and the value, and, unless it was built with
+``check_finite=False`` (or its ``check_finite`` attribute was set to ``False``), refuses a batch
+whose floating-point entries are not finite::
+
+    DOILoss: batch key ('next', 'observation') has 3 non-finite rows of 512 (NaN/inf)
+
+The batch check costs one ``isfinite`` per key the loss reads and one device synchronisation per
+call; a tuned loop whose data is known to be clean can switch it off (docs/algorithm.md,
+"Loss API").
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import warnings
+from collections.abc import Iterable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+__all__ = [
+    "check_finite_batch",
+    "finite_float",
+    "per_skill_values",
+    "positive_int",
+    "warn_epsilon_beyond_batch",
+]
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def finite_float(
+    who: str,
+    name: str,
+    value,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    high_open: bool = False,
+) -> float:
+    """``float(value)`` if it is a finite real in ``[low, high]`` (``[low, high)`` with
+    ``high_open``); otherwise a ``ValueError`` naming ``who``, ``name`` and the value."""
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    if low is None and high is None:
+        what = "a finite number"
+    else:
+        lo = "-inf" if low is None else f"{low:g}"
+        hi = "inf" if high is None else f"{high:g}"
+        what = f"a finite number in [{lo}, {hi}{')' if high_open or high is None else ']'}"
+    bad = not _is_number(value) or not math.isfinite(float(value))
+    if not bad:
+        v = float(value)
+        bad = (low is not None and v < low) or (
+            high is not None and (v >= high if high_open else v > high)
+        )
+    if bad:
+        raise ValueError(f"{who}: {name} must be {what}, got {value!r}")
+    return float(value)
+
+
+def positive_int(who: str, name: str, value) -> int:
+    """``int(value)`` if it is an integer ≥ 1 (an integral float such as ``3.0`` is accepted;
+    ``True``/``False`` are not); otherwise a ``ValueError`` naming the argument."""
+    ok = _is_number(value) and math.isfinite(float(value)) and float(value) == int(value)
+    if not ok or int(value) < 1:
+        raise ValueError(f"{who}: {name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def per_skill_values(
+    who: str, name: str, value, num_skills: int, *, low: float, high: float | None = None
+) -> torch.Tensor:
+    """A float or ``[num_skills]`` values as a ``[num_skills]`` tensor (default dtype), each
+    finite and in ``[low, high]``; otherwise a ``ValueError`` naming the argument."""
+    try:
+        t = torch.as_tensor(value, dtype=torch.get_default_dtype())
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(
+            f"{who}: {name} must be a float or [{num_skills}] floats, got {value!r}"
+        ) from err
+    if t.ndim == 0:
+        t = t.expand(num_skills).clone()
+    if t.shape != (num_skills,):
+        raise ValueError(
+            f"{who}: {name} must be a float or have shape [{num_skills}], got {tuple(t.shape)}"
+        )
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{who}: {name} must be finite, got {t.tolist()}")
+    if (t < low).any() or (high is not None and (t > high).any()):
+        rng = f">= {low:g}" if high is None else f"in [{low:g}, {high:g}]"
+        raise ValueError(f"{who}: {name} must lie {rng}, got {t.tolist()}")
+    return t
+
+
+def check_finite_batch(
+    who: str,
+    tensordict: TensorDictBase,
+    keys: Iterable[NestedKey],
+    *,
+    log_keys: Sequence[NestedKey] = (),
+) -> None:
+    """Raise a ``ValueError`` naming the first key of ``keys`` with a non-finite row.
+
+    Only floating-point tensors are checked (flags and indices are skipped); keys absent from
+    ``tensordict`` are skipped too (each loss reports a missing key with its own context). Keys
+    in ``log_keys`` hold log-weights, where ``-inf`` (weight 0) is allowed and only NaN/+inf are
+    refused. A row is a leading-dimension slice (``[B, ...]``; a 0-d tensor is one row). The
+    counts of all keys are read back together (one device synchronisation).
+    """
+    checked: list[tuple[NestedKey, int, bool]] = []
+    counts: list[torch.Tensor] = []
+    log_keys = {_as_tuple(k) for k in log_keys}
+    for key in keys:
+        x = tensordict.get(key, None)
+        if not isinstance(x, torch.Tensor) or not x.is_floating_point() or x.numel() == 0:
+            continue
+        is_log = _as_tuple(key) in log_keys
+        bad = (torch.isnan(x) | (x == math.inf)) if is_log else ~torch.isfinite(x)
+        rows = bad.reshape(x.shape[0], -1).any(-1) if x.ndim else bad.reshape(1)
+        counts.append(rows.sum())
+        checked.append((key, rows.shape[0], is_log))
+    if not counts:
+        return
+    for (key, total, is_log), n in zip(checked, torch.stack(counts).tolist(), strict=True):
+        if n:
+            what = "NaN/+inf" if is_log else "NaN/inf"
+            raise ValueError(
+                f"{who}: batch key {key!r} has {n} non-finite rows of {total} ({what})"
+            )
+
+
+def warn_epsilon_beyond_batch(who: str, epsilon: torch.Tensor, batch: int) -> None:
+    """Warn (``UserWarning``) when the KL budget ε exceeds ``log(batch)``.
+
+    With η_z self-normalised over N rows, ``p_z = η_z / N`` is a distribution on those rows and
+    the entropy part of the estimate, ``mean[η_z log η_z] = KL(p_z ‖ uniform) = log N − H(p_z)``,
+    is at most ``log N`` (all weight on one row). A budget above ``log N`` is only reached by a
+    skill that has collapsed onto a single row of the batch (or sits where η_Ẽ < 1), far beyond
+    what N samples can estimate: the constraint effectively never binds.
+    """
+    eps = float(epsilon.max())
+    if batch >= 1 and eps > math.log(batch):
+        warnings.warn(
+            f"{who}: epsilon={eps:g} exceeds log(batch size)=log({batch})={math.log(batch):.3f}, "
+            "the most a KL estimate over that many rows can reach without collapsing onto one "
+            "row; the KL constraint will effectively never bind",
+            UserWarning,
+            stacklevel=3,
+        )
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
