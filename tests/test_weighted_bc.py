@@ -3,12 +3,13 @@
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.modules import IndependentNormal, ProbabilisticActor
+from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal
 
 from doi_torchrl.models import make_actor
 from doi_torchrl.objectives import WeightedBCLoss
+from doi_torchrl.objectives.weighted_bc import BOUND_MARGIN
 
 
 class _FreeMean(nn.Module):
@@ -114,11 +115,27 @@ def test_set_keys_remaps_weight():
         loss(td)
 
 
-def test_tanh_actor_actions_at_the_bounds_stay_finite():
+def _tanh_actor(num_obs=3, num_act=2):
+    """A Tanh-Gaussian π(a|s) without TorchRL's own safe atanh (``safe_tanh=False``, as needed
+    under ``torch.compile``): its log-density at exactly ±1 is NaN unless the loss clamps."""
+    net = nn.Sequential(nn.Linear(num_obs, 2 * num_act), NormalParamExtractor())
+    return ProbabilisticActor(
+        TensorDictModule(net, ["observation"], ["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        out_keys=["action"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0, "safe_tanh": False},
+    )
+
+
+@pytest.mark.parametrize(
+    "make", [_tanh_actor, lambda: make_actor(3, 2, num_skills=2, hidden=(16,))]
+)
+def test_tanh_actor_actions_at_the_bounds_are_clamped(make):
     torch.manual_seed(0)
-    actor = make_actor(3, 2, num_skills=2, hidden=(16,))
+    actor = make()
     b = 32
-    action = torch.rand(b, 2) * 2 - 1
+    action = torch.rand(b, 2) * 1.8 - 0.9
     action[: b // 2] = torch.sign(action[: b // 2])  # exactly ±1, like clipped random actions
     td = TensorDict(
         {
@@ -134,8 +151,13 @@ def test_tanh_actor_actions_at_the_bounds_stay_finite():
     assert torch.isfinite(out["loss_actor"])
     out["loss_actor"].backward()
     assert all(torch.isfinite(p.grad).all() for p in loss.parameters())
-    # The clamp only touches actions at the bound: interior log-probs are unchanged.
     with loss.actor_network_params.to_module(loss.actor_network):
-        dist = loss.actor_network.get_dist(td.select("observation", "skill"))
-    interior = dist.log_prob(action)[b // 2 :]
-    torch.testing.assert_close(loss.log_prob(td).squeeze(-1)[b // 2 :], interior)
+        dist = loss.actor_network.get_dist(td.select(*actor.in_keys))
+    lp = loss.log_prob(td).squeeze(-1).detach()
+    # At the bounds: the log-density of the clamped action |a| = 1 − 1e-6, finite.
+    clamped = action[: b // 2] * (1 - BOUND_MARGIN)
+    expect = dist.log_prob(torch.cat([clamped, action[b // 2 :]])).detach()
+    assert torch.isfinite(lp).all()
+    torch.testing.assert_close(lp[: b // 2], expect[: b // 2])
+    # The clamp only touches actions at the bound: interior log-probs are unchanged.
+    torch.testing.assert_close(lp[b // 2 :], dist.log_prob(action).detach()[b // 2 :])
