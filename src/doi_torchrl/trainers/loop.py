@@ -76,8 +76,6 @@ def logged_scalars(metrics: Metrics) -> dict[str, float]:
 
 def _append_history(history: dict[str, list], metrics: Metrics) -> None:
     for name, value in metrics.items():
-        if "/" in name:  # a per-skill scalar: its [Z] tensor is kept instead
-            continue
         if value.ndim == 0:
             history.setdefault(name, []).append(float(value))
         elif value.ndim == 1:
