@@ -1,6 +1,7 @@
-"""Throughput of the SOLO12 dataset collection (issue target: 1 M transitions in <= 5 min).
+"""Throughput of the SOLO12 dataset collection (target: 1 M transitions in <= 5 min).
 
-Runs the offline composition (random / noisy / gait family / expert, DESIGN §3) through
+Runs the offline composition (random / noisy / gait family / expert;
+docs/algorithm.md, "Data layout") through
 :func:`doi_torchrl.collect.collect_transitions` on one batched ``Solo12Env`` and, in the same
 run, the bare env loop (``env.step`` + ``step_mdp`` + ``maybe_reset`` with zero actions, no
 recording) on the same number of envs and steps. Prints both rates, their ratio (the cost of

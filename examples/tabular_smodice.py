@@ -16,20 +16,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 from tqdm.auto import trange
 
+from doi_torchrl.device import resolve_device
 from doi_torchrl.objectives import SMODICELoss
+from doi_torchrl.plotting import pyplot, save_figure
 from doi_torchrl.tabular import (
     aggregate_occupancy,
     bellman_flow_violation,
@@ -64,7 +60,8 @@ def make_problem(name: str, seed: int):
 
 
 def save_plot(path: Path, d_o, d_e, exact, learned, title: str) -> None:
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
+    """Occupancies by state (offline, expert, exact, learned) and learned vs exact per pair."""
+    fig, (ax0, ax1) = pyplot().subplots(1, 2, figsize=(11, 4))
     s = np.arange(d_o.shape[0])
     width = 0.2
     for i, (label, d) in enumerate(
@@ -87,16 +84,7 @@ def save_plot(path: Path, d_o, d_e, exact, learned, title: str) -> None:
     ax1.set_ylabel("learned η·d_O(s, a)")
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)  # atomic
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    save_figure(fig, path, dpi=120)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -110,12 +98,12 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
 
     torch.manual_seed(args.seed)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = resolve_device("auto")
     if device.type == "cpu":
         torch.set_num_threads(1)  # a 10-state problem: extra threads only add overhead
     mdp, counts, d_e = make_problem(args.mdp, args.seed)
     d_o = empirical_distribution(counts)
-    reward = smodice_reward(d_e, d_o)  # R_E(s) = log d_E(s)/d_O(s), floor -20 where d_E = 0
+    reward = smodice_reward(d_e, d_o)  # R_E(s) = log d_E(s)/d_O(s), floored where d_E = 0
     td = transitions_tensordict(mdp, counts, reward=reward, device=device)
     exact = exact_dual(mdp, reward, d_o, args.divergence)
 

@@ -1,4 +1,6 @@
-"""Online evaluation of skill policies in the batched SOLO12 env (paper §6, DESIGN §5).
+"""Online evaluation of skill policies in the batched SOLO12 env.
+
+The protocol is the paper's Section 6 (docs/algorithm.md, "Evaluation protocol").
 
 One batched :class:`~doi_torchrl.envs.Solo12Env` runs every skill at once (``rollouts`` envs per
 skill); the expert reference gait runs in an env with the same seed, so both see the same initial
@@ -78,7 +80,8 @@ SF_KEYS = ("base_height", "base_linvel", "base_angvel")
 
 def sf_feature_values(td: TensorDictBase) -> torch.Tensor:
     """φ(s) = (base height, vertical velocity, roll rate, pitch rate), unstandardised ``[..., 4]``
-    (DESIGN §5); D_O's statistics of it standardise the evaluation's φ."""
+    (docs/algorithm.md, "Evaluation protocol"); D_O's statistics of it standardise the
+    evaluation's φ."""
     return torch.cat(
         [td["base_height"], td["base_linvel"][..., 2:3], td["base_angvel"][..., 0:2]], dim=-1
     ).float()

@@ -1,9 +1,9 @@
 """Network factories for the DOI pipeline (value, actor, discriminators, projections).
 
 Everything here is an ordinary ``TensorDictModule``: a user pipeline may replace any of them with
-its own networks as long as the keys and shapes of DESIGN §2 are kept. Observation
-standardisation lives *inside* each network (a :class:`Standardize` layer with registered
-buffers), so the statistics travel with every saved or exported policy.
+its own networks as long as the keys and shapes of docs/algorithm.md, "Loss API" are kept.
+Observation standardisation lives *inside* each network (a :class:`Standardize` layer with
+registered buffers), so the statistics travel with every saved or exported policy.
 
 Observation projection Π (paper §4): the discriminators read only some features.
 :class:`FeatureProjection` slices named keys into one feature vector (e.g. (v_x, v_y, ω_z) from

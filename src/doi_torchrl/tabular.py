@@ -19,6 +19,9 @@ The dual of ``max_d E_d[R] - D_f(d || d_O)`` subject to the flow constraints (eq
 with ``e(s, a) = R(s, a) + γ (1 - terminal(s, a)) V(next(s, a)) - V(s)``; the primal ratios
 (eq. 12) are ``η = exp(e) / E_{d_O}[exp(e)]`` (KL) or ``η = relu(e + 1)`` (χ²) and the optimal
 occupancy is ``d = η · d_O``.
+
+:func:`exact_dual` needs scipy, which the ``tabular`` extra installs
+(``pip install doi-torchrl[tabular]``); the rest of the module does not.
 """
 
 from __future__ import annotations
@@ -28,8 +31,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy import optimize
-from scipy.special import logsumexp
 from tensordict import TensorDict
 
 __all__ = [
@@ -342,6 +343,19 @@ def smodice_reward(
     return np.repeat(r[:, None], d_o.shape[1], axis=1)
 
 
+def _scipy():
+    """``(scipy.optimize, scipy.special.logsumexp)``, or an ``ImportError`` saying how to get them."""
+    try:
+        from scipy import optimize
+        from scipy.special import logsumexp
+    except ImportError as err:
+        raise ImportError(
+            "doi_torchrl.tabular.exact_dual needs scipy, which is not installed: "
+            "pip install doi-torchrl[tabular]  (or pip install 'scipy>=1.11')"
+        ) from err
+    return optimize, logsumexp
+
+
 def _newton_polish(fun, x: np.ndarray, hess, iters: int = 50) -> np.ndarray:
     """Damped (semi-smooth) Newton steps with a least-squares solve and backtracking."""
     f, g = fun(x)
@@ -378,6 +392,7 @@ def exact_dual(
     """
     if divergence not in ("kl", "chi2"):
         raise ValueError(f"divergence must be 'kl' or 'chi2', got {divergence!r}")
+    optimize, logsumexp = _scipy()
     shape = mdp.next_state.shape
     reward = np.asarray(reward, dtype=np.float64)
     d_o = np.asarray(offline_distribution, dtype=np.float64)

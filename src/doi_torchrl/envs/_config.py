@@ -4,8 +4,9 @@ Every option is a keyword of :class:`Solo12Config`; ``solo12.load("walk", **opti
 ``Solo12Env(num_envs, **options)`` and ``gymnasium.make("doi_torchrl/Solo12Walk-v0", **options)``
 all accept the same keywords.
 
-Defaults follow DESIGN §4 (facts measured on SOLO12 in MuJoCo): 200 Hz physics, 50 Hz control
-(decimation 4), 250-step episodes (5 s), forward command 1 m/s, position actuators with
+Defaults follow the SOLO12 facts measured in MuJoCo (docs/algorithm.md, "SOLO12 facts"):
+200 Hz physics, 50 Hz control (decimation 4), 250-step episodes (5 s), forward command 1 m/s,
+position actuators with
 ``kp=20, kd=0.5`` and joint armature ``1e-3`` (stiff enough for the scripted trot to reach 1 m/s),
 actions as offsets of ``action_scale = 1.5`` rad around the default stance (so that low and high
 gaits are expressible). :data:`HARDWARE_OPTIONS` gives the real robot's gains instead.
@@ -36,8 +37,9 @@ JOINT_NAMES: tuple[str, ...] = tuple(
 #: also the default frequency of the optional phase-clock observation.
 REFERENCE_GAIT_FREQUENCY: float = 3.5
 
-#: The real robot's / the lab's policies' actuator settings (DESIGN §4): softer PD gains, 2.5 N·m
-#: torque limit and 0.25 rad action offsets. The scripted trot does not reach 1 m/s with them.
+#: The real robot's / the lab's policies' actuator settings (docs/algorithm.md, "SOLO12 facts"):
+#: softer PD gains, 2.5 N·m torque limit and 0.25 rad action offsets. The scripted trot does not
+#: reach 1 m/s with them.
 HARDWARE_OPTIONS: dict[str, Any] = {
     "kp": 5.0,
     "kd": 0.1,

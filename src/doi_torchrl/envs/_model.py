@@ -5,7 +5,7 @@ No robot file is vendored or downloaded: the URDF and its STL meshes are found i
 ``site-packages/cmeel.prefix/share/example-robot-data/``) through :mod:`importlib.metadata`.
 The URDF's ``package://`` paths are rewritten to absolute paths, its mesh collisions dropped, and
 a dummy ``world`` link with a floating joint added (without it MuJoCo welds the base to the
-world). On top of the imported bodies the builder adds (DESIGN §4):
+world). On top of the imported bodies the builder adds (docs/algorithm.md, "SOLO12 facts"):
 
 - primitive collisions: a box for the base, spheres at the knees and feet (r = 0.016), 1.6-2.6x
   faster than the mesh collisions with similar gait behaviour; meshes stay as visuals;

@@ -1,11 +1,11 @@
 """Scripted SOLO12 gaits as TensorDict policies.
 
-:class:`TrotGait` is an open-loop diagonal trot (DESIGN §4): FL+HR and FR+HL alternate, duty
-factor 0.5; each foot follows, relative to its hip in the sagittal plane, a straight stance
-stroke of length ``stride`` backwards at depth ``base_height - foot_radius`` and a cycloid swing
-forward that lifts ``swing_height``; joint targets come from the two-link inverse kinematics
-(thigh and shank 0.16 m, front knees bent backward, hind knees forward, as the stance). The
-trot's nominal speed is ``stride / (duty / frequency)`` = 2·stride·frequency.
+:class:`TrotGait` is an open-loop diagonal trot (docs/algorithm.md, "SOLO12 facts"): FL+HR and
+FR+HL alternate, duty factor 0.5; each foot follows, relative to its hip in the sagittal plane,
+a straight stance stroke of length ``stride`` backwards at depth ``base_height - foot_radius``
+and a cycloid swing forward that lifts ``swing_height``; joint targets come from the two-link
+inverse kinematics (thigh and shank 0.16 m, front knees bent backward, hind knees forward, as the
+stance). The trot's nominal speed is ``stride / (duty / frequency)`` = 2·stride·frequency.
 
 A small closed-loop term keeps it straight: the left and right strides are scaled by
 ``1 ± clip(yaw_gain·yaw + yaw_rate_gain·ω_z, ±max_correction)`` (yaw from ``"heading"``,

@@ -1,4 +1,4 @@
-"""DOI evaluation metrics (DESIGN §5): pure tensor functions.
+"""DOI evaluation metrics, pure tensor functions (docs/algorithm.md, "Evaluation protocol").
 
 * offline diversity: :func:`eta_l1_distance` (mean pairwise ``E_{D_O}|η_zi − η_zj|``, Fig. 2b);
 * KL estimates and weight diagnostics: :func:`kl_estimate`, :func:`effective_sample_size`,

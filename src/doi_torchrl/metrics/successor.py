@@ -2,7 +2,7 @@
 
 ``ψ_z = (1 − γ) mean_rollouts Σ_t γ^t φ(s_t)``, one vector per skill; diversity is the mean
 pairwise ``‖ψ_zi − ψ_zj‖₂``. Features φ are e.g. base height, vertical velocity, roll and pitch
-rates standardised with D_O's statistics (DESIGN §5).
+rates standardised with D_O's statistics (docs/algorithm.md, "Evaluation protocol").
 """
 
 from __future__ import annotations
