@@ -10,7 +10,7 @@ Runs are grouped by ε (per preset, |Z| and α); error bars are mean ± std over
 ``--out`` (default ``<first dir>/plots``): ``fig2b_eta_l1.png``, ``fig3_online.png``,
 ``fig4_training.png``, ``skills_height_vs_return.png``, ``table.md`` and ``summary.json``.
 ``--wandb`` logs them to a W&B run (offline unless ``WANDB_MODE`` / ``WANDB_API_KEY`` say
-otherwise). The logic lives in :mod:`doi_torchrl.pipeline.sweep`.
+otherwise). The logic lives in :mod:`doi_torchrl.analysis`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from doi_torchrl.pipeline.sweep import SweepError, log_to_wandb, write_sweep_report
+from doi_torchrl.analysis import SweepError, log_to_wandb, write_sweep_report
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -36,7 +36,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the CLI on ``argv`` (default ``sys.argv[1:]``); returns the summary dict.
 
-    Raises :class:`~doi_torchrl.pipeline.sweep.SweepError` when no run is found or a run's file
+    Raises :class:`~doi_torchrl.analysis.SweepError` when no run is found or a run's file
     lacks a required key.
     """
     args = parse_args(argv)

@@ -1,4 +1,4 @@
-"""recipes/plot_sweep.py and doi_torchrl.pipeline.sweep on fake run folders (no recipe run)."""
+"""recipes/plot_sweep.py and doi_torchrl.analysis on fake run folders (no recipe run)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from doi_torchrl.pipeline.sweep import SweepError, _aligned, discover_runs, group_runs, load_run
+from doi_torchrl.analysis import SweepError, aligned_history, discover_runs, group_runs, load_run
 
 REPO = Path(__file__).resolve().parents[1]
 PNGS = ("fig2b_eta_l1", "fig3_online", "fig4_training", "skills_height_vs_return")
@@ -236,7 +236,7 @@ def test_training_curves_align_runs_on_other_grids(tmp_path):
     hb["iteration"] = [0.5 * t for t in hb["iteration"]]  # logged twice as often
     (b / "history.json").write_text(json.dumps(hb))
     runs = [load_run(a), load_run(b)]
-    grid, values = _aligned(runs, "kl_estimate", offset=1.0)
+    grid, values = aligned_history(runs, "kl_estimate", offset=1.0)
     np.testing.assert_array_equal(grid, [1, 2, 3, 4, 5, 6])
     assert values.shape == (6, 2 * Z)  # [T, runs × skills]
     expected_a = np.array(_history(1.0, 0)["kl_estimate"]) - 1.0

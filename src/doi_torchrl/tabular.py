@@ -344,7 +344,8 @@ def smodice_reward(
 
 
 def _scipy():
-    """``(scipy.optimize, scipy.special.logsumexp)``, or an ``ImportError`` saying how to get them."""
+    """``(scipy.optimize, scipy.special.logsumexp)``, or an ``ImportError`` saying how to get
+    them."""
     try:
         from scipy import optimize
         from scipy.special import logsumexp
