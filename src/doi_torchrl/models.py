@@ -23,12 +23,15 @@ from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhN
 
 __all__ = [
     "DeployablePolicy",
+    "ExportedPolicy",
     "FeatureProjection",
     "SkillConditionedPolicy",
     "Standardize",
     "make_actor",
     "make_skill_discriminator",
     "make_state_discriminator",
+    "check_observation",
+    "load_policy",
     "make_value_network",
     "mlp",
 ]
@@ -101,6 +104,7 @@ class _SkillActorNet(nn.Module):
         idx = torch.arange(obs_dim) if obs_indices is None else torch.as_tensor(obs_indices)
         if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= obs_dim:
             raise ValueError(f"obs_indices must select features of the {obs_dim}-dim observation")
+        self.obs_dim = int(obs_dim)
         self.register_buffer("obs_indices", idx.long())
         if stats is not None:
             stats = (torch.as_tensor(stats[0])[idx], torch.as_tensor(stats[1])[idx])
@@ -222,9 +226,35 @@ class SkillConditionedPolicy(TensorDictModuleBase):
         return self.actor(td)
 
 
+def check_observation(observation: torch.Tensor, obs_dim: int, what: str = "policy") -> None:
+    """Refuse an observation that is not a real ``[B, obs_dim]`` tensor (exported policies
+    cast any real dtype to float32), naming what was expected and what came."""
+    if not isinstance(observation, torch.Tensor):
+        raise TypeError(
+            f"{what}: expected observation [B, {obs_dim}] float32 tensor, "
+            f"got {type(observation).__name__}"
+        )
+    if observation.dim() != 2 or observation.shape[-1] != obs_dim:
+        raise ValueError(
+            f"{what}: expected observation [B, {obs_dim}] float32, got shape "
+            f"{list(observation.shape)} {str(observation.dtype).removeprefix('torch.')}"
+        )
+    if observation.dtype.is_complex:
+        raise TypeError(
+            f"{what}: expected observation [B, {obs_dim}] float32, got dtype {observation.dtype}"
+        )
+
+
 class DeployablePolicy(nn.Module):
     """A plain ``observation -> action`` module for export (``torch.export``): the actor's
-    deterministic action ``tanh(loc)`` for one fixed skill, normalisation included."""
+    deterministic action ``tanh(loc)`` for one fixed skill, normalisation included.
+
+    Input: ``observation [B, obs_dim]``. Inside the exported program the observation is cast
+    to float32 (a float64 observation is accepted, an exact copy for float32) and a NaN or inf
+    entry raises ``RuntimeError`` instead of producing NaN actions; eagerly, a wrongly shaped
+    observation is refused by :func:`check_observation` (exported programs refuse it through
+    torch's shape guards; :func:`load_policy` gives the clear message).
+    """
 
     def __init__(self, actor: ProbabilisticActor, skill: int, num_skills: int) -> None:
         super().__init__()
@@ -232,10 +262,54 @@ class DeployablePolicy(nn.Module):
         if not isinstance(net, _SkillActorNet):
             raise TypeError("DeployablePolicy expects an actor built by make_actor")
         self.net = net
+        self.obs_dim = net.obs_dim
+        self.skill_index = int(skill)
         onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
         self.register_buffer("skill", onehot)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        what = f"policy of skill {self.skill_index}"
+        check_observation(observation, self.obs_dim, what)  # static under export: no graph op
+        # an explicit copy, so that the cast is recorded in the exported program
+        observation = torch.ops.aten._to_copy(observation, dtype=torch.float32)
+        torch._assert_async(
+            torch.isfinite(observation).all(),
+            f"{what}: the observation holds NaN or inf; expected finite [B, {self.obs_dim}] "
+            "float32 values",
+        )
         skill = self.skill.expand(*observation.shape[:-1], self.skill.shape[-1])
         loc, _ = self.net(observation, skill)
         return torch.tanh(loc)
+
+
+class ExportedPolicy(nn.Module):
+    """An exported policy program (``torch.export``) behind :func:`check_observation`, so that a
+    wrongly shaped observation gets a clear message rather than torch's guard failure."""
+
+    def __init__(self, program: torch.export.ExportedProgram, path: str = "policy") -> None:
+        super().__init__()
+        self.module_ = program.module()
+        user = program.graph_signature.user_inputs
+        node = next(n for n in program.graph.nodes if n.op == "placeholder" and n.name == user[0])
+        self.obs_dim = int(node.meta["val"].shape[-1])
+        self.what = f"policy {path}"
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        check_observation(observation, self.obs_dim, self.what)
+        return self.module_(observation)
+
+
+def load_policy(path) -> ExportedPolicy:
+    """Load ``skill_<z>.pt2`` written by :func:`doi_torchrl.pipeline.export_policies`: the
+    program (also loadable with ``torch.export.load(path).module()``) with its input checked."""
+    import os
+
+    from doi_torchrl.io import ReadBackError
+
+    try:
+        program = torch.export.load(os.fspath(path))
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # a corrupt or truncated archive: name the file
+        raise ReadBackError(f"exported policy {os.fspath(path)!r} cannot be read: {err}") from err
+    return ExportedPolicy(program, os.fspath(path))

@@ -110,14 +110,18 @@ def export_policies(
     actor, num_skills: int, obs_dim: int, out_dir: str | os.PathLike, info: Mapping[str, Any]
 ) -> list[Path]:
     """Each skill's deterministic policy ``observation -> action`` as a ``torch.export`` program
-    (``skill_<z>.pt2``, load with ``torch.export.load(path).module()``), the observation
-    standardisation inside, plus ``policies.json`` describing the observation and action."""
+    (``skill_<z>.pt2``, load with ``torch.export.load(path).module()`` or, with clear messages
+    for wrongly shaped input, :func:`doi_torchrl.models.load_policy`), the observation
+    standardisation inside, plus ``policies.json`` describing the observation and action.
+
+    The program casts the observation to float32 and raises ``RuntimeError`` on a NaN or inf
+    entry (no silent NaN actions); ``policies.json``'s ``"input"`` says so."""
     from doi_torchrl.models import DeployablePolicy
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    example = torch.zeros(2, obs_dim)
+    example = torch.zeros(2, obs_dim)  # float32
     batch = {0: torch.export.Dim.DYNAMIC}  # any batch size
     for z in range(num_skills):
         module = copy.deepcopy(DeployablePolicy(actor, z, num_skills)).to("cpu").eval()
@@ -125,7 +129,13 @@ def export_policies(
         path = out_dir / f"skill_{z}.pt2"
         atomic_write(path, lambda tmp, program=program: torch.export.save(program, tmp))
         paths.append(path)
+    input_spec = {
+        "shape": ["B", obs_dim],
+        "dtype": "float32 (any other real dtype, e.g. float64, is cast to float32 inside)",
+        "non_finite": "refused: a NaN or inf entry raises RuntimeError",
+    }
     atomic_write_json(
-        {"num_skills": num_skills, "obs_dim": obs_dim, **info}, out_dir / "policies.json"
+        {"num_skills": num_skills, "obs_dim": obs_dim, "input": input_spec, **info},
+        out_dir / "policies.json",
     )
     return paths
