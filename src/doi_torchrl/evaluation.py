@@ -22,6 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from doi_torchrl.envs._config import Solo12Config
 from doi_torchrl.metrics import successor_feature_distance, successor_features
 from doi_torchrl.models import SkillConditionedPolicy
 
@@ -33,7 +34,6 @@ __all__ = [
     "rollout_policy",
 ]
 
-CONTROL_DT = 0.02  # 50 Hz control
 
 
 def alive_mask(done: torch.Tensor) -> torch.Tensor:
@@ -49,8 +49,13 @@ def rollout_policy(env, policy: TensorDictModuleBase, steps: int) -> TensorDictB
         return env.rollout(steps, policy, break_when_any_done=False, auto_reset=True)
 
 
-def rollout_features(traj: TensorDictBase) -> dict[str, torch.Tensor]:
-    """Per-env summaries of a ``[N, T]`` rollout (masked at the first fall)."""
+def rollout_features(
+    traj: TensorDictBase, control_dt: float = Solo12Config.control_dt
+) -> dict[str, torch.Tensor]:
+    """Per-env summaries of a ``[N, T]`` rollout (masked at the first fall).
+
+    ``control_dt`` (s per step, the env's ``config.control_dt``; default the SOLO12 task's)
+    turns the displacement into the world-frame velocity."""
     nxt = traj["next"]
     mask = alive_mask(nxt["done"])
     length = mask.sum(1).clamp_min(1.0)
@@ -61,7 +66,7 @@ def rollout_features(traj: TensorDictBase) -> dict[str, torch.Tensor]:
     last = (length.long() - 1).clamp_min(0)
     start_pos = traj["base_pos"][:, 0, :2]
     end_pos = pos[torch.arange(pos.shape[0]), last, :2]
-    world_velocity = (end_pos - start_pos).norm(dim=-1) / (length * CONTROL_DT)
+    world_velocity = (end_pos - start_pos).norm(dim=-1) / (length * control_dt)
     falls = (nxt["terminated"].reshape(mask.shape).float() * mask).sum(1)
     return {
         "mask": mask,
@@ -94,6 +99,12 @@ def sf_features(traj: TensorDictBase, stats: tuple[torch.Tensor, torch.Tensor]) 
     return (phi - mean.to(phi)) / std.to(phi).clamp_min(1e-6)
 
 
+def _control_dt(env) -> float:
+    """The env's control period (s): ``env.config.control_dt`` for a SOLO12 env."""
+    config = getattr(env, "config", None)
+    return float(getattr(config, "control_dt", Solo12Config.control_dt))
+
+
 @dataclass
 class EvaluationResult:
     """Metrics of one evaluation; ``per_skill`` is a list of dicts (one per skill)."""
@@ -122,7 +133,7 @@ def evaluate_skills(
     expert_policy: TensorDictModuleBase,
     *,
     rollouts: int = 30,
-    steps: int = 250,
+    steps: int = Solo12Config.episode_length,
     sf_stats: tuple[torch.Tensor, torch.Tensor],
     gamma: float = 0.99,
     seed: int = 0,
@@ -135,14 +146,15 @@ def evaluate_skills(
     skills = torch.arange(num_skills).repeat_interleave(rollouts)
     env = make_env(n, seed)
     policy = SkillConditionedPolicy(actor, skills.to(env.device), num_skills)
+    control_dt = _control_dt(env)
     traj = rollout_policy(env, policy, steps).to("cpu")
     env.close()
     expert_env = make_env(rollouts, seed)
     expert_traj = rollout_policy(expert_env, expert_policy, steps).to("cpu")
     expert_env.close()
 
-    feats = rollout_features(traj)
-    expert_return = float(rollout_features(expert_traj)["return"].mean())
+    feats = rollout_features(traj, control_dt)
+    expert_return = float(rollout_features(expert_traj, control_dt)["return"].mean())
     phi = sf_features(traj, sf_stats)
     psi = successor_features(
         phi.reshape(num_skills, rollouts, steps, -1),
