@@ -35,7 +35,6 @@ __all__ = [
 ]
 
 
-
 def alive_mask(done: torch.Tensor) -> torch.Tensor:
     """``[N, T]`` float mask: 1 up to and including each env's first done step, 0 after."""
     done = done.reshape(done.shape[0], done.shape[1]).float()

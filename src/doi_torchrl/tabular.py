@@ -35,7 +35,9 @@ from tensordict import TensorDict
 
 __all__ = [
     "DEFAULT_LOG_RATIO_FLOOR",
+    "DOIProblem",
     "ExactSolution",
+    "FullBatchSampler",
     "TabularMDP",
     "aggregate_occupancy",
     "bellman_flow_violation",
@@ -45,13 +47,17 @@ __all__ = [
     "exact_dual",
     "grid_mdp",
     "initial_state_counts",
+    "branch_mass",
     "multimodal_branch_policies",
+    "multimodal_doi_problem",
     "multimodal_expert",
     "multimodal_expert_policy",
     "multimodal_mdp",
     "policy_occupancy",
+    "run_tabular_doi",
     "smodice_reward",
     "state_marginal",
+    "tabular_doi_loss",
     "total_variation",
     "transitions_tensordict",
 ]
@@ -571,3 +577,121 @@ def aggregate_occupancy(
     if normalize:
         d = d / d.sum()
     return d
+
+
+# --------------------------------------------------------------------- DOI on a tabular MDP
+class FullBatchSampler:
+    """A sampler (``sample()``, as :class:`~doi_torchrl.trainers.DOITrainer` expects) that
+    returns the whole, tiny dataset every time: full-batch training on a tabular MDP."""
+
+    def __init__(self, td: TensorDict) -> None:
+        self.td = td
+
+    def sample(self) -> TensorDict:
+        """The whole dataset (the same tensordict every call)."""
+        return self.td
+
+
+@dataclass
+class DOIProblem:
+    """A tabular DOI problem: the MDP, its transitions (one per (s, a), key
+    ``"expert_log_weight"`` holding the exact log η_Ẽ), the offline distribution d_O and the
+    exact SMODICE solution for the expert."""
+
+    mdp: TabularMDP
+    td: TensorDict
+    d_o: np.ndarray
+    expert: ExactSolution
+
+
+def multimodal_doi_problem(num_modes: int = 3, length: int = 3, gamma: float = 0.9) -> DOIProblem:
+    """:func:`multimodal_mdp` with a uniform d_O over all (s, a) and the exact SMODICE (KL)
+    expert ratios of :func:`multimodal_expert` as ``"expert_log_weight"`` (float32, ``log``
+    of η clamped at 1e-30 where η is 0)."""
+    mdp = multimodal_mdp(num_modes, length=length, gamma=gamma)
+    td = transitions_tensordict(mdp)
+    d_o = empirical_distribution(np.ones(mdp.next_state.shape))
+    expert = exact_dual(mdp, smodice_reward(multimodal_expert(mdp), d_o), d_o, "kl")
+    eta = torch.as_tensor(expert.eta, dtype=torch.float32)[td["state"], td["action_index"]]
+    td["expert_log_weight"] = torch.log(eta.clamp_min(1e-30)).unsqueeze(-1)
+    return DOIProblem(mdp, td, d_o, expert)
+
+
+def tabular_doi_loss(problem: DOIProblem, num_skills: int, seed: int, **kwargs):
+    """A :class:`~doi_torchrl.objectives.DOILoss` with tabular networks and no actor: V is a
+    bias-free ``Linear(S, Z)`` on the one-hot state, initialised at 0; the skill discriminator a
+    bias-free logit table ``Linear(S, Z)`` with torch's default (seeded) initialisation, which
+    is what breaks the symmetry between skills. ``kwargs`` go to ``DOILoss`` (``epsilon``,
+    ``diversity_scale``, ...); γ is the MDP's."""
+    from tensordict.nn import TensorDictModule
+
+    from doi_torchrl.objectives import DOILoss
+
+    torch.manual_seed(seed)
+    s = problem.mdp.num_states
+    v_net = torch.nn.Linear(s, num_skills, bias=False)
+    torch.nn.init.zeros_(v_net.weight)
+    value = TensorDictModule(v_net, ["observation"], ["state_value"])
+    q_net = torch.nn.Linear(s, num_skills, bias=False)
+    disc = TensorDictModule(q_net, ["observation"], ["logits"])
+    return DOILoss(value, None, disc, num_skills=num_skills, gamma=problem.mdp.gamma, **kwargs)
+
+
+def branch_mass(problem: DOIProblem, eta: torch.Tensor) -> np.ndarray:
+    """``[Z, K]``: the share of each skill's branch-state occupancy (``eta`` ``[N, Z]`` over
+    ``problem.td``) in each of the K branches of the multimodal MDP (rows sum to 1)."""
+    mode = problem.mdp.mode
+    if mode is None:
+        raise ValueError("branch_mass needs a multimodal_mdp (TabularMDP.mode is None)")
+    k = int(mode.max()) + 1
+    out = []
+    for z in range(eta.shape[-1]):
+        d = state_marginal(aggregate_occupancy(problem.mdp, problem.td, eta[:, z]))
+        m = np.array([d[mode == i].sum() for i in range(k)])
+        out.append(m / m.sum())
+    return np.stack(out)
+
+
+def run_tabular_doi(
+    epsilon: float,
+    diversity_scale: float,
+    seed: int = 0,
+    *,
+    num_skills: int = 3,
+    iterations: int = 300,
+    steps: tuple[int, int, int, int] = (10, 5, 1, 0),
+    lrs: dict | None = None,
+    problem: DOIProblem | None = None,
+    **loss_kwargs,
+) -> dict:
+    """Alternating DOI, full batch, on a tabular problem (default
+    :func:`multimodal_doi_problem`), with :class:`~doi_torchrl.trainers.DOITrainer`.
+
+    ``steps`` are the gradient steps per phase (value, discriminator, multiplier, actor); ``lrs``
+    override the default Adam rates (value 0.1, discriminator 0.1, multiplier 0.05). Returns the
+    final ``eta`` ``[N, Z]``, ``eta_l1``, ``phi`` (φ_z), ``multiplier`` (λ_z), ``branch_mass``,
+    the trainer's ``history`` and the ``loss``.
+    """
+    from doi_torchrl.metrics import eta_l1_distance
+    from doi_torchrl.trainers import DOITrainer
+
+    problem = problem or multimodal_doi_problem()
+    loss = tabular_doi_loss(
+        problem, num_skills, seed, epsilon=epsilon, diversity_scale=diversity_scale, **loss_kwargs
+    )
+    rates = {"value": 0.1, "discriminator": 0.1, "multiplier": 0.05}
+    rates.update(lrs or {})
+    trainer = DOITrainer(
+        loss, FullBatchSampler(problem.td), lrs=rates, steps_per_phase=steps, device="cpu"
+    )
+    trainer.train(iterations, progress=False)
+    eta = loss.skill_weights(problem.td)
+    return {
+        "eta": eta,
+        "eta_l1": float(eta_l1_distance(eta)),
+        "phi": loss.kl_estimates(problem.td).numpy(),
+        "multiplier": loss.multiplier.numpy(),
+        "branch_mass": branch_mass(problem, eta),
+        "history": trainer.history,
+        "loss": loss,
+    }
