@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -79,3 +80,130 @@ def test_task_metrics():
         M.return_percent_of_expert(torch.tensor(1.0), 0.0)
     heights = torch.tensor([[0.2, 0.2], [0.3, 0.3]])
     torch.testing.assert_close(M.skill_spread(heights), torch.tensor(0.05))
+
+
+# ------------------------------------------------------------------ metrics.json / history.json
+def _doi_metrics(z: int = 2) -> dict:
+    """A metrics.json as recipes/doi_solo12.py writes it (every key, in its order)."""
+    per_skill = [
+        {
+            "skill": k,
+            "return_pct_expert": 80.0 + k,
+            "forward_velocity": 0.9,
+            "world_velocity": 0.8,
+            "base_height": 0.2 + 0.01 * k,
+            "falls": 0,
+            "episode_length": 250.0,
+        }
+        for k in range(z)
+    ]
+    return {
+        "epsilon": 1,
+        "num_skills": z,
+        "diversity_scale": 10.0,
+        "seed": 0,
+        "preset": "tiny",
+        "eta_l1_distance": 0.5,
+        "sf_l2_distance": 0.3,
+        "return_pct_expert": 80.5,
+        "base_height_std": 0.005,
+        "kl_estimate": [0.9] * z,
+        "kl_estimate_batch": [1.1] * z,
+        "multiplier": [0.4] * z,
+        "expert_return": 200.0,
+        "per_skill": per_skill,
+        "eta_mass_by_source": {"expert": [0.6] * z, "random": [0.4] * z},
+        "expert_eta_mass_by_source": {"expert": [0.7], "random": [0.3]},
+        "expert_ratios": {"ess": 0.1},
+        "weights": {"ess/0": 0.1, "eta_l1": 0.4},
+        "features": {"expert_classifier": [], "skill_discriminator": []},
+        "extraction": {"mode": "bc", "selection_scores": None},
+        "device": "cpu",
+        "timings_s": {"doi": 1.5},
+        "total_time_s": 3.0,
+    }
+
+
+def test_run_metrics_round_trips_the_recipes_file_exactly(tmp_path):
+    from doi_torchrl.metrics import RunMetrics, SMODICERunMetrics
+
+    raw = _doi_metrics()
+    path = tmp_path / "metrics.json"
+    RunMetrics.from_dict(raw).write(path)
+    assert path.read_text() == json.dumps(raw, indent=2) + "\n"  # same keys, order, values
+    m = RunMetrics.read(path)
+    assert m.to_dict() == raw and list(m.to_dict()) == list(raw)
+    assert m.skill_heights == [s["base_height"] for s in raw["per_skill"]] and m.path == path
+    # built the way a recipe builds it: per_skill as evaluate_skills' dicts
+    built = RunMetrics(**{k: v for k, v in raw.items()})
+    assert built.to_dict() == raw
+    smodice = {
+        "seed": 1,
+        "preset": "tiny",
+        "return_pct_expert": 70.0,
+        "expert_return": 200.0,
+        "forward_velocity": 0.9,
+        "world_velocity": 0.8,
+        "base_height": 0.22,
+        "falls": 0,
+        "expert_ratios": {"ess": 0.1},
+        "device": "cpu",
+        "total_time_s": 2.0,
+    }
+    assert list(SMODICERunMetrics.from_dict(smodice).to_dict().items()) == list(smodice.items())
+    # keys from a newer writer survive a read and write
+    assert RunMetrics.from_dict({**raw, "new_key": [1]}).to_dict()["new_key"] == [1]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda m: m.pop("sf_l2_distance"), r"missing required key 'sf_l2_distance'"),
+        (lambda m: m.update(seed="abc"), r"key 'seed' must be an integer, got str 'abc'"),
+        (lambda m: m.update(epsilon=True), r"key 'epsilon' must be a number"),
+        (lambda m: m.update(multiplier=[0.1]), r"key 'multiplier' must be a list of 2 numbers"),
+        (lambda m: m["per_skill"].pop(), r"key 'per_skill' must list num_skills=2 skills, got 1"),
+        (
+            lambda m: m["per_skill"][1].pop("base_height"),
+            r"missing required key 'per_skill\[1\]\.base_height'",
+        ),
+        (
+            lambda m: m["eta_mass_by_source"].update(random=[0.1, "x"]),
+            r"key 'eta_mass_by_source\.random\[1\]' must be a number",
+        ),
+    ],
+)
+def test_run_metrics_names_the_file_and_the_key(tmp_path, change, message):
+    from doi_torchrl.metrics import MetricsFileError, RunMetrics
+
+    raw = _doi_metrics()
+    change(raw)
+    path = tmp_path / "run" / "metrics.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps(raw))
+    with pytest.raises(MetricsFileError, match=rf"run/metrics\.json: .*{message}"):
+        RunMetrics.read(path)
+
+
+def test_unreadable_metrics_and_history_name_the_file(tmp_path):
+    from doi_torchrl.metrics import MetricsFileError, RunHistory, RunMetrics
+
+    bad = tmp_path / "metrics.json"
+    bad.write_bytes(b"\xff\xfe not json")
+    with pytest.raises(MetricsFileError, match=r"metrics\.json"):
+        RunMetrics.read(bad)
+    bad.write_text("[1, 2]")
+    with pytest.raises(MetricsFileError, match=r"metrics\.json: expected a JSON object"):
+        RunMetrics.read(bad)
+    h = tmp_path / "history.json"
+    h.write_text(json.dumps({"iteration": [1, 2], "multiplier": [[0.5, 0.5]] * 2}))
+    with pytest.raises(
+        MetricsFileError, match=r"history\.json: missing required key 'kl_estimate'"
+    ):
+        RunHistory.read(h)
+    curves = {"iteration": [1, 2], "multiplier": [[0.5, 0.5]] * 2, "kl_estimate": [[1.0]] * 2}
+    h.write_text(json.dumps({**curves, "eta_l1": [0.1, 0.2]}))
+    with pytest.raises(MetricsFileError, match=r"'kl_estimate' must have shape .*\[2, 1\]"):
+        RunHistory.read(h, num_skills=2)
+    hist = RunHistory.read(h, num_skills=None)
+    assert hist.columns == {"eta_l1": [0.1, 0.2]} and hist.to_dict()["eta_l1"] == [0.1, 0.2]

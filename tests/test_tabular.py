@@ -207,3 +207,18 @@ def test_transitions_tensordict_layout_and_proportions():
     mu = TabularMDP(mdp.next_state, np.array([0.25, 0.5, 0.25]), 0.9)
     np.testing.assert_array_equal(initial_state_counts(mu, 8), [2, 4, 2])
     assert initial_state_counts(mu, 7).sum() == 7
+
+
+def test_exact_dual_without_scipy_says_how_to_install_it(monkeypatch):
+    """Without scipy the module still imports; the exact solver names the extra to install."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "scipy", None)  # `import scipy` now fails
+    monkeypatch.setitem(sys.modules, "scipy.optimize", None)
+    monkeypatch.setitem(sys.modules, "scipy.special", None)
+    mdp = chain_mdp(3, 0.8)
+    reward = np.zeros(mdp.next_state.shape)
+    d_o = empirical_distribution(np.ones(mdp.next_state.shape))
+    assert transitions_tensordict(mdp).batch_size[0] == reward.size  # no scipy needed
+    with pytest.raises(ImportError, match=r"pip install doi-torchrl\[tabular\]"):
+        exact_dual(mdp, reward, d_o)

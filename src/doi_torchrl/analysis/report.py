@@ -41,23 +41,24 @@ def write_sweep_report(
 
 
 def _wandb_mode() -> str:
-    """``WANDB_MODE`` as given; otherwise online only when W&B is configured (the recipes' rule,
-    :func:`doi_torchrl.pipeline.runs.wandb_configured`)."""
+    """The recipes' rule (:func:`doi_torchrl.pipeline.runs.wandb_configured`): online only when
+    the user set W&B up, offline otherwise."""
     from doi_torchrl.pipeline.runs import wandb_configured
 
-    return os.environ.get("WANDB_MODE") or ("online" if wandb_configured() else "offline")
+    return "online" if wandb_configured() else "offline"
 
 
 def log_to_wandb(summary: Mapping[str, Any], *, project: str = "doi-torchrl") -> str:
-    """Log the report's figures and table to a W&B run; offline unless ``WANDB_MODE`` says
-    otherwise or W&B is configured (an API key in the environment or from ``wandb login``).
-    Returns the run's local directory."""
+    """Log the report's figures and table to a W&B run: online when W&B is set up
+    (``WANDB_MODE=online``, an API key in the environment or from ``wandb login``), offline
+    otherwise. Returns the run's local directory."""
+    mode = _wandb_mode()
     import wandb
 
     run = wandb.init(
         project=project,
         job_type="plot_sweep",
-        mode=_wandb_mode(),
+        mode=mode,
         dir=summary["out"],
         config={"dirs": summary["dirs"], "num_runs": summary["num_runs"]},
     )

@@ -91,6 +91,7 @@ def wandb_configured() -> bool:
 
 
 def make_logger(cfg: Any, out_dir: Path, signature: dict):
+    """The run's TorchRL logger for ``cfg.logger`` (``none`` → ``None``, ``csv``, ``wandb``)."""
     if cfg.logger in (None, "none"):
         return None
     from torchrl.record.loggers import CSVLogger, WandbLogger
