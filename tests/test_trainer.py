@@ -16,18 +16,18 @@ from doi_torchrl import tabular as tb
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.smodice import SMODICELoss
 from doi_torchrl.objectives.state_discriminator import StateDiscriminatorLoss
+from doi_torchrl.tabular import multimodal_doi_problem, tabular_doi_loss
 from doi_torchrl.trainers import (
     DOITrainer,
     precompute_expert_log_weights,
     train_smodice,
     train_state_discriminator,
 )
-from test_doi_tabular import multimodal_problem, tabular_doi_loss
 
 
 @pytest.fixture(scope="module")
 def problem():
-    return multimodal_problem()
+    return multimodal_doi_problem()
 
 
 class MinibatchSampler:
