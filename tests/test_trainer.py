@@ -20,6 +20,7 @@ from doi_torchrl.io import ReadBackError
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.smodice import SMODICELoss
 from doi_torchrl.objectives.state_discriminator import StateDiscriminatorLoss
+from doi_torchrl.tabular import multimodal_doi_problem, tabular_doi_loss
 from doi_torchrl.trainers import (
     DOITrainer,
     SkillWeightedSampler,
@@ -30,12 +31,11 @@ from doi_torchrl.trainers import (
     train_smodice,
     train_state_discriminator,
 )
-from test_doi_tabular import multimodal_problem, tabular_doi_loss
 
 
 @pytest.fixture(scope="module")
 def problem():
-    return multimodal_problem()
+    return multimodal_doi_problem()
 
 
 class MinibatchSampler:
