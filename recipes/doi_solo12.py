@@ -4,7 +4,7 @@
     python recipes/doi_solo12.py preset=tiny epsilon=2 logger=none
     python recipes/doi_solo12.py -m epsilon=0,1,2,4 seed=0,1     # Hydra multirun
 
-Stages (Algorithm 1 of the paper; ../shared/DESIGN.md §1):
+Stages (Algorithm 1 of the paper; docs/algorithm.md, "Execution order"):
   0. datasets D_E (expert states) and D_O (offline transitions), collected into a cache if absent
   1. state discriminator c(s) on the projection (v_x, v_y, ω_z)  -> SMODICE reward R_E
   2. SMODICE value V_E -> log η_Ẽ(s, a) for every transition of D_O (cached: ε-independent)
@@ -13,27 +13,31 @@ Stages (Algorithm 1 of the paper; ../shared/DESIGN.md §1):
   5. evaluation in the batched Solo12Env: return % of the expert, heights, successor features
   6. outputs in out_dir: metrics.json, plots, a video per skill, checkpoints, exported policies
 
-Re-running into an out_dir holding a checkpoint of the same config resumes it; a different config
-there is refused unless overwrite=true. The configuration lives in recipes/config/solo12/.
+The configuration is typed (src/doi_torchrl/config.py, DOISolo12Config; presets in
+recipes/config/solo12/preset/): a value of the wrong type or out of range is refused, naming the
+key, before anything is written. One run works in an out_dir at a time (an OS lock); re-running
+the same config there resumes it, a different one is refused unless overwrite=true
+(doi_torchrl.pipeline.runs.open_run_dir has the rule).
 """
 
 from __future__ import annotations
 
-import json
-import math
+import dataclasses
 import os
 import time
 from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from doi_torchrl.config import DOISolo12Config, validate_config
 from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch, read_json
 from doi_torchrl.pipeline import (
-    atomic_write_json,
+    build_doi_loss,
     dataset_skill_log_weights,
     export_policies,
     plot_source_mass,
@@ -43,7 +47,6 @@ from doi_torchrl.pipeline import (
 )
 from doi_torchrl.pipeline.config import (
     actor_from_config,
-    doi_loss_from_config,
     evaluate_from_config,
     expert_stage,
     train_policy,
@@ -52,53 +55,15 @@ from doi_torchrl.pipeline.runs import (
     close_logger,
     log_files,
     make_logger,
-    prepare_out_dir,
+    open_run_dir,
     resolve_device,
     run_signature,
 )
 from doi_torchrl.pipeline.skills import DOI_KEYS
-from doi_torchrl.trainers import DOITrainer, atomic_save
+from doi_torchrl.trainers import DOITrainer
 
 
-# ----------------------------------------------------------------------------- config helpers
-def validate_config(cfg: DictConfig) -> None:
-    """Refuse a configuration that cannot run, naming the key."""
-    errors = []
-    if not (
-        isinstance(cfg.epsilon, int | float) and cfg.epsilon >= 0 and math.isfinite(cfg.epsilon)
-    ):
-        errors.append(f"epsilon must be a finite number >= 0, got {cfg.epsilon!r}")
-    if not (isinstance(cfg.num_skills, int) and cfg.num_skills >= 1):
-        errors.append(f"num_skills must be an integer >= 1, got {cfg.num_skills!r}")
-    if not (isinstance(cfg.diversity_scale, int | float) and cfg.diversity_scale >= 0):
-        errors.append(f"diversity_scale must be >= 0, got {cfg.diversity_scale!r}")
-    if not (isinstance(cfg.ensemble_size, int) and cfg.ensemble_size >= 1):
-        errors.append(f"ensemble_size must be an integer >= 1, got {cfg.ensemble_size!r}")
-    if cfg.fixed_multiplier is not None and not 0.0 <= float(cfg.fixed_multiplier) <= 1.0:
-        errors.append(f"fixed_multiplier must be null or in [0, 1], got {cfg.fixed_multiplier!r}")
-    if not 0.0 <= float(cfg.gamma) < 1.0:
-        errors.append(f"gamma must lie in [0, 1), got {cfg.gamma!r}")
-    if cfg.logger not in ("wandb", "csv", "none", None):
-        errors.append(f"logger must be wandb | csv | none, got {cfg.logger!r}")
-    if cfg.extraction.mode not in ("sample", "weighted"):
-        errors.append(f"extraction.mode must be sample | weighted, got {cfg.extraction.mode!r}")
-    if not 0.0 < float(cfg.extraction.temperature) <= 1.0:
-        errors.append(
-            f"extraction.temperature must lie in (0, 1], got {cfg.extraction.temperature}"
-        )
-    if not (isinstance(cfg.extraction.select, int) and cfg.extraction.select >= 1):
-        errors.append(f"extraction.select must be an integer >= 1, got {cfg.extraction.select!r}")
-    if cfg.extraction.select > 1 and not 0.0 < float(cfg.extraction.held_out) < 1.0:
-        errors.append(f"extraction.held_out must lie in (0, 1), got {cfg.extraction.held_out!r}")
-    p = cfg.preset
-    for key in ("batch_size", "doi_iterations", "eval_rollouts", "eval_steps"):
-        if int(p[key]) < 1:
-            errors.append(f"preset.{key} must be >= 1, got {p[key]!r}")
-    if errors:
-        raise ValueError("invalid configuration:\n  " + "\n  ".join(errors))
-
-
-def default_out_dir(cfg: DictConfig) -> Path:
+def default_out_dir(cfg: DOISolo12Config | DictConfig) -> Path:
     try:  # Hydra multirun: one directory per job
         from hydra.core.hydra_config import HydraConfig
         from hydra.types import RunMode
@@ -113,16 +78,21 @@ def default_out_dir(cfg: DictConfig) -> Path:
 
 
 # ----------------------------------------------------------------------------------- the job
-def run(cfg: DictConfig) -> dict:
-    validate_config(cfg)
-    P = cfg.preset
+def run(dict_cfg: DictConfig) -> dict:
+    cfg: DOISolo12Config = validate_config(dict_cfg)  # ranges checked before anything is written
     device = resolve_device(cfg.device)
     if cfg.num_threads:
-        torch.set_num_threads(int(cfg.num_threads))
+        torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    signature = run_signature(cfg)
+    signature = run_signature(dict_cfg)
     out_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg)
-    resumed = prepare_out_dir(out_dir, signature, bool(cfg.overwrite))
+    lock, resumed = open_run_dir(out_dir, signature, cfg.overwrite)
+    with lock:  # this process alone works in out_dir until the run ends, however it ends
+        return _run(cfg, out_dir, resumed, signature, device)
+
+
+def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, device) -> dict:
+    P = cfg.preset
     logger = make_logger(cfg, out_dir, signature)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -135,7 +105,19 @@ def run(cfg: DictConfig) -> dict:
     lap("data_and_expert_ratios")
 
     # 3. DOI: alternating phases over V_z, q(z|s), μ_z
-    loss = doi_loss_from_config(cfg, data)
+    loss = build_doi_loss(
+        data,
+        num_skills=cfg.num_skills,
+        epsilon=cfg.epsilon,
+        gamma=cfg.gamma,
+        diversity_scale=cfg.diversity_scale,
+        ensemble_size=cfg.ensemble_size,
+        info_gain_coef=cfg.info_gain_coef,
+        fixed_multiplier=cfg.fixed_multiplier,
+        hidden=tuple(P.hidden),
+        disc_hidden=tuple(P.disc_hidden),
+        seed=cfg.seed,
+    )
     sampler = TransitionSampler(
         data.offline_td,
         P.batch_size,
@@ -170,25 +152,15 @@ def run(cfg: DictConfig) -> dict:
     if resumed and policy_file.exists():
         actor = actor_from_config(cfg, data, cfg.num_skills, phase_clock=cfg.extraction.phase_clock)
         actor = actor.to(device)
-        actor.load_state_dict(torch.load(policy_file, map_location=device))
+        actor.load_state_dict(load_torch(policy_file, "skill policy", map_location=device))
         if selection_file.exists():
-            actor.selection_scores = json.loads(selection_file.read_text())
+            actor.selection_scores = read_json(selection_file, "policy selection scores")
     else:
         actor = train_policy(
-            cfg,
-            data,
-            log_eta,
-            device,
-            mode=cfg.extraction.mode,
-            temperature=cfg.extraction.temperature,
-            phase_clock=cfg.extraction.phase_clock,
-            select=cfg.extraction.select,
-            held_out=cfg.extraction.held_out,
-            seed=cfg.seed,
-            logger=logger,
+            cfg, data, log_eta, device, cfg.extraction, seed=cfg.seed, logger=logger
         )
         atomic_write_json(getattr(actor, "selection_scores", None), selection_file)
-        atomic_save(actor.state_dict(), policy_file)
+        atomic_save_torch(actor.state_dict(), policy_file)
     lap("policy_extraction")
 
     # 5. evaluation: every skill at once in one batched env, the expert gait beside it
@@ -216,11 +188,11 @@ def run(cfg: DictConfig) -> dict:
         "expert_ratios": {k: v for k, v in ratios.info.items() if k != "eta_mass_by_source"},
         "weights": offline["weights"],
         "features": {
-            "expert_classifier": OmegaConf.to_container(cfg.expert_features),
-            "skill_discriminator": OmegaConf.to_container(cfg.skill_features),
+            "expert_classifier": cfg.expert_features,
+            "skill_discriminator": cfg.skill_features,
         },
         "extraction": {
-            **OmegaConf.to_container(cfg.extraction),
+            **dataclasses.asdict(cfg.extraction),
             "selection_scores": getattr(actor, "selection_scores", None),
         },
         "device": str(device),

@@ -16,26 +16,27 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
-absolute error) — the prototype's weak link (DESIGN §4b).
+absolute error): the extraction is where skills that differ in η_z can end up alike
+(docs/algorithm.md, "Pitfalls").
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.io import atomic_write_json, atomic_write_text
-from doi_torchrl.pipeline import dataset_skill_log_weights
+from doi_torchrl.config import DOISolo12Config, ExtractionConfig, validate_config
+from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, read_json
+from doi_torchrl.pipeline import build_doi_loss, dataset_skill_log_weights
 from doi_torchrl.pipeline.config import (
-    doi_loss_from_config,
     evaluate_from_config,
     expert_stage,
     train_policy,
@@ -51,20 +52,39 @@ VARIANTS = {
 }
 
 
+#: every variant changes this single fit (one BC run on all of D_O)
+SINGLE_FIT = ExtractionConfig(select=1)
+
+
 def fit(cfg, data, log_eta, device, seed: int, variant: dict):
-    actor = train_policy(cfg, data, log_eta, device, seed=seed, **variant)
+    extraction = dataclasses.replace(SINGLE_FIT, **variant)
+    actor = train_policy(cfg, data, log_eta, device, extraction, seed=seed)
     scores = getattr(actor, "selection_scores", None)
     return actor, ({"held_out_log_likelihood": scores} if scores else {})
 
 
 def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
-    cfg = OmegaConf.create(json.loads((run_dir / "config.json").read_text()))
-    cfg.progress = False
-    cfg.data_dir = cfg.get("data_dir")
+    signature = read_json(run_dir / "config.json", "run config")
+    cfg: DOISolo12Config = validate_config({**signature, "progress": False}, DOISolo12Config)
     data, ratios = expert_stage(cfg, device)
-    loss = doi_loss_from_config(cfg, data)
-    state = torch.load(
-        run_dir / "checkpoints" / "checkpoint.pt", map_location="cpu", weights_only=False
+    loss = build_doi_loss(
+        data,
+        num_skills=cfg.num_skills,
+        epsilon=cfg.epsilon,
+        gamma=cfg.gamma,
+        diversity_scale=cfg.diversity_scale,
+        ensemble_size=cfg.ensemble_size,
+        info_gain_coef=cfg.info_gain_coef,
+        fixed_multiplier=cfg.fixed_multiplier,
+        hidden=tuple(cfg.preset.hidden),
+        disc_hidden=tuple(cfg.preset.disc_hidden),
+        seed=cfg.seed,
+    )
+    state = load_torch(
+        run_dir / "checkpoints" / "checkpoint.pt",
+        "DOI checkpoint",
+        map_location="cpu",
+        weights_only=False,
     )
     loss.load_state_dict(state["loss"])
     log_eta = dataset_skill_log_weights(loss, data.offline_td, device=device)

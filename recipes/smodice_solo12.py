@@ -23,8 +23,9 @@ from omegaconf import DictConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from doi_torchrl.config import ExtractionConfig, SMODICESolo12Config, validate_config
+from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch
 from doi_torchrl.pipeline import (
-    atomic_write_json,
     export_policies,
     plot_source_mass,
     write_skill_videos,
@@ -39,24 +40,30 @@ from doi_torchrl.pipeline.runs import (
     close_logger,
     log_files,
     make_logger,
-    prepare_out_dir,
+    open_run_dir,
     resolve_device,
     run_signature,
 )
-from doi_torchrl.trainers import atomic_save
+
+#: one policy on η_Ẽ: a single weighted-BC fit, rows drawn ∝ η_Ẽ, with the gait-phase clock
+EXTRACTION = ExtractionConfig(select=1)
 
 
-def run(cfg: DictConfig) -> dict:
-    P = cfg.preset
-    if not 0.0 <= float(cfg.gamma) < 1.0:
-        raise ValueError(f"gamma must lie in [0, 1), got {cfg.gamma!r}")
+def run(dict_cfg: DictConfig) -> dict:
+    cfg: SMODICESolo12Config = validate_config(dict_cfg)  # before anything is written
     device = resolve_device(cfg.device)
     if cfg.num_threads:
-        torch.set_num_threads(int(cfg.num_threads))
+        torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    signature = run_signature(cfg)
-    out_dir = Path(cfg.out_dir or f"outputs/smodice_solo12/{P.name}/s{cfg.seed}")
-    resumed = prepare_out_dir(out_dir, signature, bool(cfg.overwrite))
+    signature = run_signature(dict_cfg)
+    out_dir = Path(cfg.out_dir or f"outputs/smodice_solo12/{cfg.preset.name}/s{cfg.seed}")
+    lock, resumed = open_run_dir(out_dir, signature, cfg.overwrite)
+    with lock:  # this process alone works in out_dir until the run ends, however it ends
+        return _run(cfg, out_dir, resumed, signature, device)
+
+
+def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict, device) -> dict:
+    P = cfg.preset
     logger = make_logger(cfg, out_dir, signature)
     t0 = time.perf_counter()
 
@@ -67,10 +74,12 @@ def run(cfg: DictConfig) -> dict:
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
         actor = actor_from_config(cfg, data, 1).to(device)
-        actor.load_state_dict(torch.load(policy_file, map_location=device))
+        actor.load_state_dict(load_torch(policy_file, "policy", map_location=device))
     else:
-        actor = train_policy(cfg, data, ratios.log_weights, device, seed=cfg.seed, logger=logger)
-        atomic_save(actor.state_dict(), policy_file)
+        actor = train_policy(
+            cfg, data, ratios.log_weights, device, EXTRACTION, seed=cfg.seed, logger=logger
+        )
+        atomic_save_torch(actor.state_dict(), policy_file)
 
     # 4. evaluation against the scripted expert from the same initial states
     result, make_env = evaluate_from_config(cfg, data, actor, 1, device)

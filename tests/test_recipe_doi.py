@@ -1,4 +1,6 @@
-"""The main recipe ``recipes/doi_solo12.py`` end to end on the ``tiny`` preset.
+"""The main recipe ``recipes/doi_solo12.py`` end to end on the ``tiny`` preset, and its run
+folder as a user hits it: one run per out_dir (real subprocesses for locks and kills), refusals
+before anything is written, recovery from failed, killed and damaged runs.
 
 The tiny datasets are collected once per session (:func:`tiny_data_dir`) and passed as
 ``data_dir`` to every run, so the expert-ratio cache beside them is also shared: only the first
@@ -14,13 +16,18 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+
+import doi_torchrl.config  # noqa: F401  (registers the recipes' structured configs with Hydra)
+from doi_torchrl.io import ReadBackError
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPE = REPO / "recipes" / "doi_solo12.py"
@@ -257,23 +264,27 @@ def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeyp
 
 
 class _Stop(Exception):
-    """Raised right after the recipe prepared its out_dir: nothing else of the run happens."""
+    """Raised by the first stage after the recipe prepared its out_dir: nothing else happens."""
 
 
-def test_different_config_in_the_same_out_dir_is_refused(recipe, data_dir, tmp_path, monkeypatch):
-    prepare = recipe.prepare_out_dir
-
-    def prepare_then_stop(*args, **kwargs):
-        prepare(*args, **kwargs)
+def stop_after_run_dir(recipe, monkeypatch) -> None:
+    def stop(*args, **kwargs):
         raise _Stop
 
-    monkeypatch.setattr(recipe, "prepare_out_dir", prepare_then_stop)
+    monkeypatch.setattr(recipe, "expert_stage", stop)
+
+
+def test_different_config_in_the_same_out_dir_is_refused(
+    recipe, data_dir, tiny_run, tmp_path, monkeypatch
+):
+    """A finished run's folder refuses every other config (naming the differing key), resumes
+    under keys that do not change results, and is replaced with overwrite=true."""
     out_dir = tmp_path / "run"
-    with pytest.raises(_Stop):
-        recipe.run(compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none")))
+    shutil.copytree(tiny_run[0], out_dir)
+    stop_after_run_dir(recipe, monkeypatch)
     signature = json.loads((out_dir / "config.json").read_text())
     assert signature["epsilon"] == 1.0 and signature["preset"]["name"] == "tiny"
-    (out_dir / "marker").write_text("from the previous run")
+    metrics = (out_dir / "metrics.json").read_bytes()
     for override, key in (
         ("epsilon=2", "epsilon"),
         ("num_skills=2", "num_skills"),
@@ -283,7 +294,7 @@ def test_different_config_in_the_same_out_dir_is_refused(recipe, data_dir, tmp_p
         cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none", override))
         with pytest.raises(FileExistsError, match=rf"differs in \['{key}'\].*overwrite=true"):
             recipe.run(cfg)
-        assert (out_dir / "marker").exists(), "a refused run touched the out_dir"
+        assert (out_dir / "metrics.json").read_bytes() == metrics, "a refused run touched it"
         assert json.loads((out_dir / "config.json").read_text()) == signature
 
     # keys that do not change the results (logger, progress, device) do not count: it resumes
@@ -291,23 +302,23 @@ def test_different_config_in_the_same_out_dir_is_refused(recipe, data_dir, tmp_p
     same.progress = True
     with pytest.raises(_Stop):
         recipe.run(same)
-    assert (out_dir / "marker").exists()
+    assert (out_dir / "metrics.json").read_bytes() == metrics
 
     # overwrite=true replaces the old run
     cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none", "epsilon=2"))
     cfg.overwrite = True
     with pytest.raises(_Stop):
         recipe.run(cfg)
-    assert not (out_dir / "marker").exists()
+    assert not (out_dir / "metrics.json").exists() and not (out_dir / "checkpoints").exists()
     assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 2
 
-    # a non-empty directory that holds no run is never replaced silently
+    # a non-empty directory that holds no run is never written into silently
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("not a run")
     with pytest.raises(FileExistsError, match="holds no run"):
         recipe.run(compose_cfg(tiny_overrides(data_dir, other, "logger=none")))
-    assert (other / "notes.txt").exists()
+    assert sorted(p.name for p in other.iterdir()) == ["notes.txt"]
 
 
 @pytest.mark.parametrize(
@@ -320,6 +331,9 @@ def test_different_config_in_the_same_out_dir_is_refused(recipe, data_dir, tmp_p
         ("ensemble_size=0", "ensemble_size"),
         ("fixed_multiplier=2", "fixed_multiplier"),
         ("gamma=1", "gamma"),
+        ("gamma=0", "gamma"),  # SMODICELoss needs γ in (0, 1)
+        ("extraction.temperature=0", "extraction.temperature"),
+        ("preset.lr=0", "preset.lr"),
         ("logger=tensorboard", "logger"),
         ("preset.doi_iterations=0", "preset.doi_iterations"),
     ],
@@ -330,6 +344,18 @@ def test_config_validation_names_the_key(recipe, data_dir, tmp_path, override, k
     with pytest.raises(ValueError, match=rf"invalid configuration:\s+{key} "):
         recipe.run(cfg)
     assert not out_dir.exists(), "an invalid config must fail before writing anything"
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [("gamma=abc", "gamma"), ("seed=abc", "seed"), ("num_skills=true", "num_skills")],
+)
+def test_config_of_the_wrong_type_names_the_key(override, key):
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException) as info:
+        compose_cfg(["preset=tiny", override])
+    assert f"full_key: {key}" in str(info.value.__cause__), str(info.value.__cause__)
 
 
 def test_hydra_multirun(data_dir, tmp_path):
@@ -362,3 +388,170 @@ def test_hydra_multirun(data_dir, tmp_path):
         assert (job / "policies" / "policies.json").is_file()
     # the jobs ran from tmp_path without writing there (hydra.run.dir and job.chdir)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["multirun", "wandb-dir"]
+
+
+# ------------------------------------------------------------------------- run folders
+def start_recipe(tmp_path: Path, *args: str) -> subprocess.Popen:
+    cmd = [sys.executable, str(RECIPE), "preset=tiny", "logger=none", "progress=false", *args]
+    return subprocess.Popen(
+        cmd,
+        cwd=tmp_path,
+        env=recipe_env(tmp_path),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    """Until ``path`` exists (the run holds its folder), failing if ``proc`` ends first."""
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended early (rc {proc.returncode}):\n{proc.stdout.read()}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"{path} did not appear within {timeout} s")
+        time.sleep(0.1)
+
+
+# ------------------------------------------------------------------------- two processes
+def test_second_run_into_a_held_out_dir_is_refused_and_the_first_finishes(data_dir, tmp_path):
+    """While a run works in out_dir, a second run there (the same config, or overwrite=true with
+    another) fails at once naming the folder and the holder; the first finishes untouched. The
+    first is paused (SIGSTOP) while the second tries, so it cannot finish in between: a paused
+    process keeps its lock."""
+    out_dir = tmp_path / "run"
+    first = start_recipe(tmp_path, f"data_dir={data_dir}", f"out_dir={out_dir}", *FAST)
+    try:
+        wait_for(out_dir / "config.json", first)
+        first.send_signal(signal.SIGSTOP)
+        second = [f"data_dir={data_dir}", f"out_dir={out_dir}", *FAST]
+        for extra in ([], ["overwrite=true", "epsilon=2"]):  # the same config, then overwrite
+            proc = subprocess.run(
+                [sys.executable, str(RECIPE), "preset=tiny", "logger=none", *second, *extra],
+                cwd=tmp_path,
+                env=recipe_env(tmp_path),
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            assert proc.returncode != 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+            message = (
+                f"run folder '{out_dir}' is in use by another running process (pid {first.pid})"
+            )
+            assert message in proc.stdout + proc.stderr, proc.stdout[-2000:] + proc.stderr[-2000:]
+            assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 1.0
+        first.send_signal(signal.SIGCONT)
+        output, _ = first.communicate(timeout=600)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert first.returncode == 0, output[-3000:]
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    assert metrics["epsilon"] == 1.0
+    history = json.loads((out_dir / "history.json").read_text())
+    assert history["iteration"] == [1, 2], "the second run wrote into the first one's history"
+
+
+def test_a_killed_run_does_not_block_the_next(recipe, data_dir, tmp_path):
+    out_dir = tmp_path / "run"
+    overrides = [f"data_dir={data_dir}", f"out_dir={out_dir}", *FAST]
+    killed = start_recipe(tmp_path, *overrides)
+    wait_for(out_dir / "config.json", killed)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait(timeout=60)
+    assert (out_dir / ".lock").read_text().strip() == str(killed.pid), "no stale lock to test"
+
+    metrics = recipe.run(compose_cfg(["preset=tiny", "logger=none", "progress=false", *overrides]))
+    assert json.loads((out_dir / "metrics.json").read_text())["epsilon"] == metrics["epsilon"]
+    assert (out_dir / ".lock").read_text().strip() == str(os.getpid())
+
+
+# ------------------------------------------------------------------------ bad configs
+def test_a_wrong_type_on_the_command_line_names_the_key_and_writes_nothing(tmp_path):
+    out_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, str(RECIPE), "preset=tiny", "gamma=abc", f"out_dir={out_dir}"],
+        cwd=tmp_path,
+        env=recipe_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode != 0
+    assert "full_key: gamma" in proc.stderr + proc.stdout, proc.stderr[-2000:]
+    assert not out_dir.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["wandb-dir"]
+
+
+def test_a_failed_run_does_not_block_its_corrected_rerun(recipe, data_dir, tmp_path, monkeypatch):
+    """The first attempt fails after it wrote config.json, before any checkpoint: a rerun with
+    a corrected config replaces it without overwrite=true (a user's file in out_dir stays)."""
+    out_dir = tmp_path / "run"
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("the data stage failed")
+
+    monkeypatch.setattr(recipe, "expert_stage", fails)
+    with pytest.raises(RuntimeError, match="the data stage failed"):
+        recipe.run(compose_cfg(tiny_overrides(data_dir, out_dir, "logger=csv", "epsilon=3")))
+    assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 3
+    (out_dir / "NOTES.txt").write_text("mine")
+
+    stop_after_run_dir(recipe, monkeypatch)
+    with pytest.raises(_Stop):
+        recipe.run(compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none", "epsilon=2")))
+    assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 2
+    assert not (out_dir / "logs").exists()
+    assert (out_dir / "NOTES.txt").read_text() == "mine"
+
+
+def test_garbage_config_json_is_refused_by_path_and_overwrite_replaces_it(
+    recipe, data_dir, tmp_path, monkeypatch
+):
+    out_dir = tmp_path / "run"
+    out_dir.mkdir()
+    (out_dir / "config.json").write_bytes(os.urandom(256) + b"\xff\xfe")
+    stop_after_run_dir(recipe, monkeypatch)
+    cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none"))
+    with pytest.raises(ReadBackError, match=rf"run config '{out_dir / 'config.json'}'.*overwrite"):
+        recipe.run(cfg)
+    cfg.overwrite = True
+    with pytest.raises(_Stop):
+        recipe.run(cfg)
+    assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 1.0
+
+
+# ---------------------------------------------------------------------- damaged runs
+def test_corrupt_policy_checkpoint_names_its_path(recipe, data_dir, tiny_run, tmp_path):
+    out_dir = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out_dir)
+    policy = out_dir / "checkpoints" / "policy.pt"
+    policy.write_bytes(policy.read_bytes()[:100])
+    with pytest.raises(ReadBackError, match=rf"skill policy '{policy}' cannot be loaded"):
+        recipe.run(compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none")))
+
+
+def test_overwrite_removes_only_what_the_run_wrote(
+    recipe, data_dir, tiny_run, tmp_path, monkeypatch
+):
+    out_dir = tmp_path / "run"
+    shutil.copytree(tiny_run[0], out_dir)
+    (out_dir / "NOTES.txt").write_text("my notes")
+    (out_dir / "analysis").mkdir()
+    (out_dir / "analysis" / "fit.csv").write_text("1,2\n")
+    stop_after_run_dir(recipe, monkeypatch)
+    cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none", "epsilon=2"))
+    cfg.overwrite = True
+    with pytest.raises(_Stop):
+        recipe.run(cfg)
+    assert sorted(p.name for p in out_dir.iterdir()) == [
+        ".lock",
+        "NOTES.txt",
+        "analysis",
+        "config.json",
+    ]
+    assert (out_dir / "NOTES.txt").read_text() == "my notes"
+    assert (out_dir / "analysis" / "fit.csv").read_text() == "1,2\n"

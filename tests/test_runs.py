@@ -1,10 +1,12 @@
 """Run directories and logger mode of the recipes (doi_torchrl.pipeline.runs)."""
 
 import json
+import os
 
 import pytest
 
-from doi_torchrl.pipeline.runs import prepare_out_dir, wandb_configured
+from doi_torchrl.io import LockedError
+from doi_torchrl.pipeline.runs import open_run_dir, prepare_out_dir, wandb_configured
 
 
 def test_prepare_out_dir_resumes_same_and_names_keys_present_on_one_side(tmp_path):
@@ -13,13 +15,18 @@ def test_prepare_out_dir_resumes_same_and_names_keys_present_on_one_side(tmp_pat
     assert json.loads((out / "config.json").read_text()) == {"epsilon": 1, "seed": 0}
     assert prepare_out_dir(out, {"epsilon": 1, "seed": 0}, overwrite=False) is True
     # a key whose value is null on one side and absent on the other still differs, by name
+    (out / "checkpoints").mkdir()  # progress: another config is refused, naming the keys
+    (out / "checkpoints" / "checkpoint.pt").write_bytes(b"0")
     with pytest.raises(FileExistsError, match=r"differs in \['extra'\]"):
         prepare_out_dir(out, {"epsilon": 1, "seed": 0, "extra": None}, overwrite=False)
     with pytest.raises(FileExistsError, match=r"differs in \['epsilon'\]"):
         prepare_out_dir(out, {"epsilon": 2, "seed": 0}, overwrite=False)
     (out / "metrics.json").write_text("{}")
     assert prepare_out_dir(out, {"epsilon": 2, "seed": 0}, overwrite=True) is False
-    assert not (out / "metrics.json").exists()
+    assert not (out / "metrics.json").exists() and not (out / "checkpoints").exists()
+    # without progress (a run that failed before its first checkpoint) another config replaces it
+    assert prepare_out_dir(out, {"epsilon": 3, "seed": 0}, overwrite=False) is False
+    assert json.loads((out / "config.json").read_text()) == {"epsilon": 3, "seed": 0}
 
 
 def test_wandb_is_offline_unless_configured(monkeypatch, tmp_path):
@@ -36,3 +43,14 @@ def test_wandb_is_offline_unless_configured(monkeypatch, tmp_path):
     (tmp_path / ".netrc").write_text("machine api.wandb.ai\n  login user\n  password secret\n")
     (tmp_path / ".netrc").chmod(0o600)
     assert wandb_configured() is True
+
+
+def test_open_run_dir_refuses_a_folder_this_or_another_process_holds(tmp_path):
+    out = tmp_path / "run"
+    lock, resumed = open_run_dir(out, {"epsilon": 1}, overwrite=False)
+    assert resumed is False
+    with lock:
+        with pytest.raises(LockedError, match=rf"pid {os.getpid()}"):
+            open_run_dir(out, {"epsilon": 1}, overwrite=True)
+        assert json.loads((out / "config.json").read_text()) == {"epsilon": 1}
+    assert prepare_out_dir(out, {"epsilon": 1}, overwrite=False) is True  # released

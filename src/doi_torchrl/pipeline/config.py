@@ -1,7 +1,8 @@
-"""Build the pipeline's stages from a recipe config (``recipes/config/solo12/*.yaml``).
+"""Stages shared by ``recipes/doi_solo12.py``, ``recipes/smodice_solo12.py`` and
+``recipes/extraction_study.py``, on the typed config (:mod:`doi_torchrl.config`).
 
-One place maps config keys to stage arguments, so the DOI recipe, the SMODICE baseline and the
-extraction study build exactly the same data, expert ratios, DOI loss and policy.
+They build exactly the same data and expert ratios (so the three share one expert-ratio cache),
+the same policy network and extraction, and evaluate in the same env with the same seeds.
 """
 
 from __future__ import annotations
@@ -11,16 +12,14 @@ from typing import Any
 
 import torch
 
+from doi_torchrl.config import ExtractionConfig
 from doi_torchrl.models import make_actor
-from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.pipeline.data import SoloData, load_solo12_data
 from doi_torchrl.pipeline.expert import ExpertRatios, train_expert_ratios
-from doi_torchrl.pipeline.skills import build_doi_loss
 
 __all__ = [
     "actor_from_config",
     "data_dir_from_config",
-    "doi_loss_from_config",
     "evaluate_from_config",
     "expert_stage",
     "train_policy",
@@ -66,24 +65,6 @@ def expert_stage(
     return data, ratios
 
 
-def doi_loss_from_config(cfg: Any, data: SoloData) -> DOILoss:
-    """The :class:`DOILoss` of the config (V_z, q(z|s) on ``"skill_features"``, no actor)."""
-    p = cfg.preset
-    return build_doi_loss(
-        data,
-        num_skills=cfg.num_skills,
-        epsilon=cfg.epsilon,
-        gamma=cfg.gamma,
-        diversity_scale=cfg.diversity_scale,
-        ensemble_size=cfg.ensemble_size,
-        info_gain_coef=cfg.info_gain_coef,
-        fixed_multiplier=cfg.fixed_multiplier,
-        hidden=tuple(p.hidden),
-        disc_hidden=tuple(p.disc_hidden),
-        seed=cfg.seed,
-    )
-
-
 def actor_from_config(
     cfg: Any, data: SoloData, num_skills: int, *, phase_clock: bool = True
 ) -> torch.nn.Module:
@@ -108,30 +89,27 @@ def train_policy(
     data: SoloData,
     log_weights: torch.Tensor,
     device: torch.device,
+    extraction: ExtractionConfig,
     *,
-    mode: str = "sample",
-    temperature: float = 1.0,
-    phase_clock: bool = True,
-    select: int = 1,
-    held_out: float = 0.1,
     seed: int = 0,
     logger: Any = None,
 ) -> torch.nn.Module:
-    """Weighted BC of a fresh π(a|s, z) on fixed log-weights ``[N, Z]`` (Lemma 3.2).
+    """Weighted BC of a fresh π(a|s, z) on fixed log-weights ``[N, Z]`` (Lemma 3.2), as
+    ``extraction`` says.
 
-    ``select > 1``: fit ``select`` policies (seeds ``seed + 1000 k``) on a random ``1 − held_out``
-    of D_O and keep the one with the highest held-out η-weighted log-likelihood
+    ``extraction.select > 1``: fit ``select`` policies (seeds ``seed + 1000 k``) on a random
+    ``1 − held_out`` of D_O and keep the one with the highest held-out η-weighted log-likelihood
     (:func:`~doi_torchrl.trainers.extraction.held_out_log_likelihood`): model selection with
     offline data only, which makes the extracted skills far less dependent on the BC seed.
     """
     from doi_torchrl.trainers.extraction import held_out_log_likelihood
 
+    mode, temperature, phase_clock = extraction.mode, extraction.temperature, extraction.phase_clock
+    select, held_out = extraction.select, extraction.held_out
     if select <= 1:
         return _fit_policy(
             cfg, data, log_weights, device, mode, temperature, phase_clock, seed, logger
         )
-    if not 0.0 < held_out < 1.0:
-        raise ValueError(f"held_out must lie in (0, 1), got {held_out}")
     gen = torch.Generator().manual_seed(seed)
     held = torch.rand(log_weights.shape[0], generator=gen) < held_out
     rows = held.nonzero().squeeze(1)

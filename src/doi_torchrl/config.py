@@ -1,0 +1,317 @@
+"""Typed configuration of the SOLO12 recipes: Hydra structured configs, one dataclass per stage.
+
+The dataclasses are the schema: every key, its type, its default and its meaning live here. The
+YAML files in ``recipes/config/solo12/`` only pick the preset and override values; Hydra checks
+every value's type while composing (``gamma=abc`` or ``num_skills=true`` is refused there, with
+the key), and :func:`validate_config` builds the dataclasses, whose ``__post_init__`` checks the
+ranges, before the recipe writes anything.
+
+The command line keeps the flat layout users' scripts and sweep files rely on (``epsilon=``,
+``seed=``, ``preset.batch_size=``, ``extraction.select=``): a recipe's config inherits the flat
+stage dataclasses (:class:`RunConfig`, :class:`DataConfig`, :class:`ExpertRatioConfig`,
+:class:`DOIConfig`) and nests :class:`PresetConfig` (the sizes of every stage) and
+:class:`ExtractionConfig`.
+
+    python recipes/doi_solo12.py preset=tiny epsilon=2 extraction.select=1 preset.bc_steps=500
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any  # noqa: UP035  (OmegaConf reads typing generics)
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+__all__ = [
+    "ConfigError",
+    "DOIConfig",
+    "DOISolo12Config",
+    "DataConfig",
+    "ExpertRatioConfig",
+    "ExtractionConfig",
+    "PhaseSteps",
+    "PresetConfig",
+    "RunConfig",
+    "SMODICESolo12Config",
+    "validate_config",
+]
+
+LOGGERS = ("wandb", "csv", "none")
+
+
+class ConfigError(ValueError):
+    """A configuration value out of its range; the message names every offending key."""
+
+
+def _refuse(errors: list[str]) -> None:
+    if errors:
+        raise ConfigError("invalid configuration:\n  " + "\n  ".join(errors))
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _positive_ints(obj: Any, prefix: str, names: tuple[str, ...], low: int) -> list[str]:
+    return [
+        f"{prefix}{n} must be an integer >= {low}, got {getattr(obj, n)!r}"
+        for n in names
+        if getattr(obj, n) < low
+    ]
+
+
+# ------------------------------------------------------------------------------- stages
+@dataclass
+class RunConfig:
+    """Run and outputs: seeds, device, logger and the run folder."""
+
+    seed: int = 0  # seed of the networks, the samplers and the evaluation's initial states
+    device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
+    num_threads: int | None = None  # torch CPU threads (null: torch's default)
+    logger: str = "csv"  # wandb | csv | none
+    wandb_project: str = "doi-torchrl"  # W&B project of logger=wandb
+    out_dir: str | None = None  # the run folder (null: a default path from the config)
+    overwrite: bool = False  # replace what the project wrote in out_dir by another config's run
+    progress: bool = True  # tqdm progress bars
+
+    def errors(self) -> list[str]:
+        errors = []
+        if self.logger not in LOGGERS:
+            errors.append(f"logger must be wandb | csv | none, got {self.logger!r}")
+        if self.num_threads is not None and self.num_threads < 1:
+            errors.append(f"num_threads must be null or an integer >= 1, got {self.num_threads!r}")
+        if self.seed < 0:
+            errors.append(f"seed must be an integer >= 0, got {self.seed!r}")
+        return errors
+
+
+@dataclass
+class DataConfig:
+    """Stage 0: the datasets D_E and D_O and the expert projection Π_E."""
+
+    data_dir: str | None = None  # null: outputs/data/solo12-<preset.data_preset>-s<data_seed>
+    data_seed: int = 0  # seed of the collection (and of the expert-ratio stage)
+    # what the expert classifier c(s) reads: [observation key, indices | null] pairs, body-frame
+    # (v_x, v_y, ω_z), standardised with the expert data's statistics
+    expert_features: list[Any] = field(
+        default_factory=lambda: [["base_linvel", [0, 1]], ["base_angvel", [2]]]
+    )
+
+    def errors(self) -> list[str]:
+        errors = []
+        if self.data_seed < 0:
+            errors.append(f"data_seed must be an integer >= 0, got {self.data_seed!r}")
+        errors += _feature_errors("expert_features", self.expert_features)
+        return errors
+
+
+def _feature_errors(key: str, spec: Any) -> list[str]:
+    ok = len(spec) > 0 and all(
+        isinstance(pair, list | tuple)
+        and len(pair) == 2
+        and isinstance(pair[0], str)
+        and (
+            pair[1] is None or all(isinstance(i, int) and not isinstance(i, bool) for i in pair[1])
+        )
+        for pair in spec
+    )
+    if ok:
+        return []
+    return [f"{key} must be a non-empty list of [observation key, indices | null], got {spec!r}"]
+
+
+@dataclass
+class ExpertRatioConfig:
+    """Stages 1-2: the state discriminator c(s) and SMODICE's expert ratios log η_Ẽ."""
+
+    gamma: float = 0.99  # discount γ of SMODICE's and DOI's duals and of the successor features
+
+    def errors(self) -> list[str]:
+        if not 0.0 < self.gamma < 1.0:  # SMODICELoss accepts (0, 1)
+            return [f"gamma must lie in (0, 1), got {self.gamma!r}"]
+        return []
+
+
+@dataclass
+class DOIConfig:
+    """Stage 3: DOI, the alternating phases over V_z, q(z|s) and μ_z."""
+
+    # KL budget ε of every skill to the expert occupancy. Any number: a value given as 2 stays 2,
+    # so default run folders (eps2-...) and Hydra's multirun folders keep their names
+    epsilon: Any = 1.0
+    num_skills: int = 3  # |Z|
+    # α, weight of the diversity reward (1 and 3 stay symmetric on SOLO12); any number, like ε
+    diversity_scale: Any = 10.0
+    info_gain_coef: float = 0.0  # DISDAIN bonus weight (needs ensemble_size > 1)
+    ensemble_size: int = 1  # skill-discriminator ensemble members
+    fixed_multiplier: float | None = None  # fix σ(μ_z) in [0, 1] (1.0: SMODICE†); null: learn
+    # what the skill discriminator q(z|s) reads: the state minus the expert projection (base
+    # height, vertical velocity, roll/pitch rates, gravity direction, joint positions),
+    # standardised with D_O's statistics
+    skill_features: list[Any] = field(
+        default_factory=lambda: [
+            ["base_height", None],
+            ["base_linvel", [2]],
+            ["base_angvel", [0, 1]],
+            ["gravity", None],
+            ["joint_pos", None],
+        ]
+    )
+
+    def errors(self) -> list[str]:
+        errors = []
+        if not (_is_number(self.epsilon) and self.epsilon >= 0):
+            errors.append(f"epsilon must be a finite number >= 0, got {self.epsilon!r}")
+        if self.num_skills < 1:
+            errors.append(f"num_skills must be an integer >= 1, got {self.num_skills!r}")
+        if not (_is_number(self.diversity_scale) and self.diversity_scale >= 0):
+            errors.append(
+                f"diversity_scale must be a finite number >= 0, got {self.diversity_scale!r}"
+            )
+        if not (math.isfinite(self.info_gain_coef) and self.info_gain_coef >= 0):
+            errors.append(
+                f"info_gain_coef must be a finite number >= 0, got {self.info_gain_coef!r}"
+            )
+        if self.ensemble_size < 1:
+            errors.append(f"ensemble_size must be an integer >= 1, got {self.ensemble_size!r}")
+        fm = self.fixed_multiplier
+        if fm is not None and not 0.0 <= fm <= 1.0:  # NaN fails too
+            errors.append(f"fixed_multiplier must be null or in [0, 1], got {fm!r}")
+        errors += _feature_errors("skill_features", self.skill_features)
+        return errors
+
+
+@dataclass
+class ExtractionConfig:
+    """Stage 4: skill policies π(a|s, z) by weighted BC on the fixed η_z (``extraction.*``)."""
+
+    mode: str = "sample"  # sample: rows drawn ∝ η_z | weighted: uniform rows, loss η_z·log π
+    temperature: float = 1.0  # η_z^τ; τ < 1 lowers variance, biased towards D_O (1: unbiased)
+    phase_clock: bool = True  # the policy reads the gait-phase clock (sin, cos)
+    # fit this many BC seeds on 1 - held_out of D_O and keep the best held-out η-weighted
+    # log-likelihood (1: one fit on all of D_O)
+    select: int = 3
+    held_out: float = 0.1  # share of D_O held out for that selection
+
+    def __post_init__(self) -> None:
+        errors = []
+        if self.mode not in ("sample", "weighted"):
+            errors.append(f"extraction.mode must be sample | weighted, got {self.mode!r}")
+        if not 0.0 < self.temperature <= 1.0:
+            errors.append(f"extraction.temperature must lie in (0, 1], got {self.temperature!r}")
+        if self.select < 1:
+            errors.append(f"extraction.select must be an integer >= 1, got {self.select!r}")
+        if self.select > 1 and not 0.0 < self.held_out < 1.0:
+            errors.append(f"extraction.held_out must lie in (0, 1), got {self.held_out!r}")
+        _refuse(errors)
+
+
+@dataclass
+class PhaseSteps:
+    """Gradient steps of each DOI phase per iteration (``preset.steps_per_phase.*``)."""
+
+    value: int = MISSING  # V_z
+    discriminator: int = MISSING  # q(z|s)
+    multiplier: int = MISSING  # μ_z
+    actor: int = MISSING  # π during the alternation (0: extracted afterwards)
+
+
+@dataclass
+class PresetConfig:
+    """Sizes of every stage, set by ``preset=tiny | quick | paper`` (``preset/<name>.yaml``
+    gives every value) and overridable as ``preset.<key>=``."""
+
+    name: str = MISSING  # the preset's name (in metrics.json and the default out_dir)
+    # data
+    data_preset: str = MISSING  # collection size of doi_torchrl.collect.PRESETS
+    # networks and optimisation, shared by the expert ratios, DOI and the extraction
+    batch_size: int = MISSING  # transitions per gradient step
+    hidden: list[int] = MISSING  # widths of V_E, V_z and π
+    disc_hidden: list[int] = MISSING  # widths of c(s) and q(z|s)
+    lr: float = MISSING  # Adam learning rate of c(s), V_E, V_z and π
+    # expert ratios
+    state_disc_steps: int = MISSING  # gradient steps of c(s)
+    smodice_steps: int = MISSING  # gradient steps of V_E
+    # DOI
+    doi_iterations: int = MISSING  # alternating iterations
+    steps_per_phase: PhaseSteps = field(default_factory=PhaseSteps)
+    skill_disc_lr: float = MISSING  # Adam learning rate of q(z|s)
+    multiplier_lr: float = MISSING  # Adam learning rate of μ_z
+    checkpoint_every: int = MISSING  # DOI iterations between checkpoints
+    # extraction
+    bc_steps: int = MISSING  # weighted-BC gradient steps per fit
+    # evaluation
+    eval_rollouts: int = MISSING  # rollouts per skill (and of the scripted expert)
+    eval_steps: int = MISSING  # steps per rollout
+    video_steps: int = MISSING  # steps of each skill's video (0: no videos)
+
+    def __post_init__(self) -> None:
+        if self.name == MISSING:  # the schema's placeholder, before a preset is merged in
+            return
+        errors = _positive_ints(
+            self,
+            "preset.",
+            ("batch_size", "doi_iterations", "eval_rollouts", "eval_steps", "checkpoint_every"),
+            1,
+        )
+        errors += _positive_ints(
+            self, "preset.", ("state_disc_steps", "smodice_steps", "bc_steps", "video_steps"), 0
+        )
+        errors += _positive_ints(
+            self.steps_per_phase,
+            "preset.steps_per_phase.",
+            ("value", "discriminator", "multiplier", "actor"),
+            0,
+        )
+        for key in ("lr", "skill_disc_lr", "multiplier_lr"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value > 0):
+                errors.append(f"preset.{key} must be a finite number > 0, got {value!r}")
+        for key in ("hidden", "disc_hidden"):
+            if not all(w >= 1 for w in getattr(self, key)):
+                errors.append(f"preset.{key} must list widths >= 1, got {getattr(self, key)!r}")
+        _refuse(errors)
+
+
+# ----------------------------------------------------------------------------- recipes
+@dataclass
+class SMODICESolo12Config(RunConfig, DataConfig, ExpertRatioConfig):
+    """``recipes/smodice_solo12.py``: data, expert ratios, one policy, evaluation."""
+
+    preset: PresetConfig = field(default_factory=PresetConfig)
+
+    def __post_init__(self) -> None:
+        _refuse(self.errors())
+
+    def errors(self) -> list[str]:
+        return RunConfig.errors(self) + DataConfig.errors(self) + ExpertRatioConfig.errors(self)
+
+
+@dataclass
+class DOISolo12Config(SMODICESolo12Config, DOIConfig):
+    """``recipes/doi_solo12.py``: every stage of DOI on SOLO12."""
+
+    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
+
+    def errors(self) -> list[str]:
+        return SMODICESolo12Config.errors(self) + DOIConfig.errors(self)
+
+
+_store = ConfigStore.instance()
+_store.store(name="doi_solo12_schema", node=DOISolo12Config)
+_store.store(name="smodice_solo12_schema", node=SMODICESolo12Config)
+
+
+def validate_config(cfg: Any, schema: type | None = None) -> Any:
+    """The typed config of ``cfg`` (a Hydra ``DictConfig`` or a plain dict such as a run's
+    ``config.json``); a value out of range raises :class:`ConfigError` naming the key.
+
+    ``schema`` defaults to the structured config ``cfg`` was composed with.
+    """
+    if isinstance(cfg, DictConfig) and schema is None:
+        return OmegaConf.to_object(cfg)
+    if schema is None:
+        raise TypeError("validate_config: pass the schema of a plain mapping")
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), cfg))
