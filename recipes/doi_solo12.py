@@ -36,6 +36,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from doi_torchrl.config import DOISolo12Config, validate_config
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch, read_json
+from doi_torchrl.metrics import RunHistory, RunMetrics
 from doi_torchrl.pipeline import (
     build_doi_loss,
     dataset_skill_log_weights,
@@ -168,35 +169,35 @@ def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, de
     lap("evaluation")
 
     # 6. outputs
-    metrics = {
-        "epsilon": cfg.epsilon,
-        "num_skills": cfg.num_skills,
-        "diversity_scale": cfg.diversity_scale,
-        "seed": cfg.seed,
-        "preset": P.name,
-        "eta_l1_distance": offline["eta_l1_distance"],
-        "sf_l2_distance": result.sf_l2_distance,
-        "return_pct_expert": result.return_pct_expert,
-        "base_height_std": result.base_height_std,
-        "kl_estimate": offline["kl_estimate_dataset"],
-        "kl_estimate_batch": history["kl_estimate"][-1],
-        "multiplier": [float(x) for x in loss.multiplier.detach().cpu()],
-        "expert_return": result.expert_return,
-        "per_skill": result.per_skill,
-        "eta_mass_by_source": offline["eta_mass_by_source"],
-        "expert_eta_mass_by_source": ratios.info["eta_mass_by_source"],
-        "expert_ratios": {k: v for k, v in ratios.info.items() if k != "eta_mass_by_source"},
-        "weights": offline["weights"],
-        "features": {
+    record = RunMetrics(
+        epsilon=cfg.epsilon,
+        num_skills=cfg.num_skills,
+        diversity_scale=cfg.diversity_scale,
+        seed=cfg.seed,
+        preset=P.name,
+        eta_l1_distance=offline["eta_l1_distance"],
+        sf_l2_distance=result.sf_l2_distance,
+        return_pct_expert=result.return_pct_expert,
+        base_height_std=result.base_height_std,
+        kl_estimate=offline["kl_estimate_dataset"],
+        kl_estimate_batch=history["kl_estimate"][-1],
+        multiplier=[float(x) for x in loss.multiplier.detach().cpu()],
+        expert_return=result.expert_return,
+        per_skill=result.per_skill,
+        eta_mass_by_source=offline["eta_mass_by_source"],
+        expert_eta_mass_by_source=ratios.info["eta_mass_by_source"],
+        expert_ratios={k: v for k, v in ratios.info.items() if k != "eta_mass_by_source"},
+        weights=offline["weights"],
+        features={
             "expert_classifier": cfg.expert_features,
             "skill_discriminator": cfg.skill_features,
         },
-        "extraction": {
+        extraction={
             **dataclasses.asdict(cfg.extraction),
             "selection_scores": getattr(actor, "selection_scores", None),
         },
-        "device": str(device),
-    }
+        device=str(device),
+    )
     plots = {
         "eta_by_source": plot_source_mass(
             offline["eta_mass_by_source"],
@@ -206,7 +207,7 @@ def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, de
         ),
         "training": plot_training(history, cfg.epsilon, out_dir / "plots" / "training.png"),
     }
-    atomic_write_json(history, out_dir / "history.json")
+    RunHistory.from_dict(history, num_skills=cfg.num_skills).write(out_dir / "history.json")
     videos = {}
     if P.video_steps > 0:
         paths = write_skill_videos(
@@ -231,9 +232,10 @@ def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, de
         },
     )
     lap("outputs")
-    metrics["timings_s"] = timings
-    metrics["total_time_s"] = round(time.perf_counter() - t0, 2)
-    atomic_write_json(metrics, out_dir / "metrics.json")
+    record.timings_s = timings
+    record.total_time_s = round(time.perf_counter() - t0, 2)
+    record.write(out_dir / "metrics.json")
+    metrics = record.to_dict()
     if logger is not None:
         for key in ("eta_l1_distance", "sf_l2_distance", "return_pct_expert", "base_height_std"):
             logger.log_scalar(f"eval/{key}", float(metrics[key]), step=trainer.iteration)

@@ -24,7 +24,8 @@ from omegaconf import DictConfig
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from doi_torchrl.config import ExtractionConfig, SMODICESolo12Config, validate_config
-from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch
+from doi_torchrl.io import atomic_save_torch, load_torch
+from doi_torchrl.metrics import SMODICERunMetrics
 from doi_torchrl.pipeline import (
     export_policies,
     plot_source_mass,
@@ -84,18 +85,18 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     # 4. evaluation against the scripted expert from the same initial states
     result, make_env = evaluate_from_config(cfg, data, actor, 1, device)
     skill = result.per_skill[0]
-    metrics = {
-        "seed": cfg.seed,
-        "preset": P.name,
-        "return_pct_expert": result.return_pct_expert,
-        "expert_return": result.expert_return,
-        "forward_velocity": skill["forward_velocity"],
-        "world_velocity": skill["world_velocity"],
-        "base_height": skill["base_height"],
-        "falls": skill["falls"],
-        "expert_ratios": ratios.info,
-        "device": str(device),
-    }
+    record = SMODICERunMetrics(
+        seed=cfg.seed,
+        preset=P.name,
+        return_pct_expert=result.return_pct_expert,
+        expert_return=result.expert_return,
+        forward_velocity=skill["forward_velocity"],
+        world_velocity=skill["world_velocity"],
+        base_height=skill["base_height"],
+        falls=skill["falls"],
+        expert_ratios=ratios.info,
+        device=str(device),
+    )
     plots = {
         "eta_by_source": plot_source_mass(
             ratios.info["eta_mass_by_source"],
@@ -116,8 +117,9 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
         out_dir / "policies",
         {"observation_keys": list(data.offline.observation_keys), "env_options": data.env_options},
     )
-    metrics["total_time_s"] = round(time.perf_counter() - t0, 2)
-    atomic_write_json(metrics, out_dir / "metrics.json")
+    record.total_time_s = round(time.perf_counter() - t0, 2)
+    record.write(out_dir / "metrics.json")
+    metrics = record.to_dict()
     if logger is not None:
         logger.log_scalar("eval/return_pct_expert", result.return_pct_expert, step=0)
         log_files(logger, plots, videos)

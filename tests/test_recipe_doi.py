@@ -51,7 +51,7 @@ def tiny_data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from doi_torchrl.collect import ensure_datasets
 
     data_dir = tmp_path_factory.getbasetemp() / "solo12-tiny-s0"
-    ensure_datasets(data_dir, "tiny", 0, progress=False)
+    ensure_datasets(data_dir, "tiny", 0, progress=False, cache=True)
     return data_dir
 
 

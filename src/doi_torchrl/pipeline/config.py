@@ -7,6 +7,7 @@ the same policy network and extraction, and evaluate in the same env with the sa
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from doi_torchrl.pipeline.expert import ExpertRatios, train_expert_ratios
 __all__ = [
     "actor_from_config",
     "data_dir_from_config",
+    "expert_cache_dir",
     "evaluate_from_config",
     "expert_stage",
     "train_policy",
@@ -29,6 +31,28 @@ __all__ = [
 def data_dir_from_config(cfg: Any) -> Path:
     """``cfg.data_dir`` or the shared cache ``outputs/data/solo12-<data preset>-s<data_seed>``."""
     return Path(cfg.data_dir or default_data_dir(cfg.preset.data_preset, cfg.data_seed))
+
+
+#: Where expert ratios of datasets in a user's own ``data_dir`` are cached (that folder is only
+#: ever read); the project's own data caches keep theirs in ``<data_dir>/cache``.
+EXTERNAL_EXPERT_CACHE = Path("outputs") / "cache" / "expert_ratios"
+
+
+def expert_cache_dir(data_dir: Path) -> Path:
+    """``<data_dir>/cache`` for a data cache the project made (it holds
+    :data:`~doi_torchrl.collect.CACHE_MARKER`); for a folder of the user's, a folder under
+    :data:`EXTERNAL_EXPERT_CACHE` named after the folder's resolved path and its cards' sizes and
+    modification times, so a user's data folder is never written to."""
+    from doi_torchrl.collect import CACHE_MARKER
+
+    data_dir = Path(data_dir)
+    if (data_dir / CACHE_MARKER).exists():
+        return data_dir / "cache"
+    stamp = [str(data_dir.resolve())]
+    for card in sorted(data_dir.glob("*/metadata.json")):
+        st = card.stat()
+        stamp.append(f"{card.parent.name}:{st.st_size}:{st.st_mtime_ns}")
+    return EXTERNAL_EXPERT_CACHE / hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
 
 
 def expert_stage(
@@ -57,7 +81,7 @@ def expert_stage(
         lr=p.lr,
         seed=cfg.data_seed,
         device=device,
-        cache_dir=data_dir / "cache",
+        cache_dir=expert_cache_dir(data_dir),
         logger=logger,
         progress=cfg.progress,
     )

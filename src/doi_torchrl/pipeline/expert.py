@@ -19,6 +19,7 @@ from tensordict import TensorDict
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.io import load_torch
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
 from doi_torchrl.pipeline.data import SoloData
@@ -113,7 +114,7 @@ def train_expert_ratios(
     if cache_dir is not None:
         cache = Path(cache_dir) / f"expert_ratios-{_cache_key(data, settings)}.pt"
         if cache.exists():
-            state = torch.load(cache, weights_only=False)
+            state = load_torch(cache, "expert-ratio cache", weights_only=False)
             print(f"using cached expert ratios {cache}")
             return ExpertRatios(state["log_weights"], state["reward"], state["info"])
 
