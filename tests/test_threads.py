@@ -1,0 +1,252 @@
+"""The CPU thread policy: cores, load sample, launcher jobs, explicit counts, passive waiting."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from doi_torchrl import threads
+from doi_torchrl.threads import (
+    apply_thread_policy,
+    available_cores,
+    cgroup_cpu_limit,
+    default_num_threads,
+    launcher_jobs,
+    other_busy_cores,
+    passive_wait_env,
+    resolve_jobs,
+)
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+SPIN = """
+import sys, time
+end = time.monotonic() + float(sys.argv[1])
+while time.monotonic() < end:
+    pass
+"""
+
+
+@pytest.fixture
+def torch_threads():
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+# ------------------------------------------------------------------------------------ cores
+def test_available_cores_is_the_cpu_set_capped_by_the_quota():
+    assert available_cores(range(8), quota=None) == 8
+    assert available_cores({0, 2, 5}, quota=None) == 3
+    assert available_cores(range(8), quota=1.5) == 2  # 150% of a core: two may run
+    assert available_cores(range(8), quota=0.3) == 1
+    assert available_cores(range(2), quota=4.0) == 2
+    assert available_cores(quota=None) == len(os.sched_getaffinity(0))
+
+
+def test_cgroup_cpu_limit_reads_v2_and_v1(tmp_path):
+    assert cgroup_cpu_limit(tmp_path) is None  # no files: no limit
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert cgroup_cpu_limit(tmp_path) is None
+    (tmp_path / "cpu.max").write_text("150000 100000\n")
+    assert cgroup_cpu_limit(tmp_path) == pytest.approx(1.5)
+
+    v1 = tmp_path / "v1"
+    (v1 / "cpu").mkdir(parents=True)
+    (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    assert cgroup_cpu_limit(v1) is None
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("300000\n")
+    assert cgroup_cpu_limit(v1) == pytest.approx(3.0)
+
+
+# ------------------------------------------------------------------------------------- load
+def test_other_busy_cores_sums_the_cpu_set_and_subtracts_this_process():
+    samples = iter(
+        [
+            {0: (100, 1000), 1: (50, 1000), 2: (0, 1000)},
+            {0: (125, 1025), 1: (60, 1025), 2: (25, 1025)},  # cpu 2 is outside the set
+        ]
+    )
+    own = iter([40, 45])  # this process used 5 of the 25 ticks
+    slept = []
+    busy = other_busy_cores(
+        {0, 1},
+        0.25,
+        read_cpu_times=lambda: next(samples),
+        read_own_ticks=lambda: next(own),
+        sleep=slept.append,
+    )
+    assert slept == [0.25]
+    assert busy == pytest.approx(1.0 + 0.4 - 0.2)
+
+
+def test_other_busy_cores_is_never_negative_and_zero_without_proc():
+    samples = iter([{0: (0, 0)}, {0: (5, 25)}])
+    own = iter([0, 25])  # ticks of several own threads: more than the machine's busy time
+    assert (
+        other_busy_cores(
+            {0}, 0, read_cpu_times=lambda: next(samples), read_own_ticks=lambda: next(own)
+        )
+        == 0.0
+    )
+
+    def missing():
+        raise FileNotFoundError("/proc/stat")
+
+    assert other_busy_cores({0}, 0, read_cpu_times=missing, sleep=lambda s: None) == 0.0
+
+
+def test_proc_readers_on_this_machine():
+    times = threads._read_cpu_times()
+    assert set(os.sched_getaffinity(0)) <= set(times)
+    assert all(0 <= busy <= total for busy, total in times.values())
+    before = threads._read_own_ticks()
+    end = time.process_time() + 0.3
+    while time.process_time() < end:
+        pass
+    assert threads._read_own_ticks() - before >= 0.2 * os.sysconf("SC_CLK_TCK")
+
+
+# ------------------------------------------------------------------------------- launchers
+def test_resolve_jobs_follows_joblib():
+    assert resolve_jobs(None) == 1
+    assert resolve_jobs(3) == 3
+    assert resolve_jobs(-1, cores=4) == 4
+    assert resolve_jobs(-2, cores=4) == 3
+    assert resolve_jobs(-9, cores=4) == 1
+    for bad in (0, "2", 1.5, True):
+        with pytest.raises(ValueError, match="hydra.launcher.n_jobs must be a non-zero integer"):
+            resolve_jobs(bad)
+
+
+def test_launcher_jobs_reads_n_jobs_in_a_multirun():
+    from hydra.types import RunMode
+
+    joblib = OmegaConf.create({"mode": "MULTIRUN", "launcher": {"n_jobs": 2}})
+    assert launcher_jobs(joblib) == 2
+    assert launcher_jobs(SimpleNamespace(mode=RunMode.MULTIRUN, launcher=joblib.launcher)) == 2
+    assert launcher_jobs(OmegaConf.create({"mode": "RUN", "launcher": {"n_jobs": 2}})) == 1
+    basic = OmegaConf.create({"mode": "MULTIRUN", "launcher": {"_target_": "basic"}})
+    assert launcher_jobs(basic) == 1
+    assert launcher_jobs() == 1  # no Hydra app running in the test process
+
+
+# ---------------------------------------------------------------------------------- policy
+@pytest.mark.parametrize(
+    ("cores", "busy", "jobs", "env", "expected"),
+    [
+        (8, 0.0, 1, {}, 8),
+        (8, 2.4, 1, {}, 6),  # busy rounds to the nearest core
+        (8, 2.6, 1, {}, 5),
+        (8, 20.0, 1, {}, 1),  # never below one thread
+        (2, 2.0, 1, {}, 1),
+        (8, 0.0, 3, {}, 2),  # cores // jobs before the siblings start
+        (8, 5.0, 2, {}, 3),  # the siblings are busy: what is free
+        (8, 0.0, 1, {"OMP_NUM_THREADS": "2"}, 2),  # a cap set for this process
+        (8, 0.0, 1, {"OMP_NUM_THREADS": "4,2"}, 4),
+        (8, 0.0, 1, {"OMP_NUM_THREADS": "many"}, 8),  # not a number: ignored
+        (2, 0.0, 1, {"OMP_NUM_THREADS": "16"}, 2),  # a cap, never more than free
+    ],
+)
+def test_default_num_threads(cores, busy, jobs, env, expected):
+    assert default_num_threads(jobs, cores=cores, busy=busy, environ=env) == expected
+
+
+def test_default_num_threads_refuses_zero_jobs():
+    with pytest.raises(ValueError, match="jobs must be >= 1, got 0"):
+        default_num_threads(0, cores=2, busy=0.0, environ={})
+
+
+def test_apply_thread_policy_sets_torch(monkeypatch, torch_threads):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(threads, "available_cores", lambda: 4)
+    monkeypatch.setattr(threads, "other_busy_cores", lambda seconds: 1.0)
+    assert apply_thread_policy(None) == 3
+    assert torch.get_num_threads() == 3
+    assert apply_thread_policy(None, jobs=4) == 1
+    assert torch.get_num_threads() == 1
+    assert apply_thread_policy(2) == 2  # explicit always wins, even above the free cores
+    assert torch.get_num_threads() == 2
+    assert apply_thread_policy(7, jobs=4) == 7
+    assert torch.get_num_threads() == 7
+
+
+@pytest.mark.parametrize("bad", [0, -1, "2", 1.5, True])
+def test_apply_thread_policy_refuses_bad_counts(bad, torch_threads):
+    before = torch.get_num_threads()
+    with pytest.raises(ValueError, match=r"num_threads must be an integer >= 1, or null"):
+        apply_thread_policy(bad)
+    assert torch.get_num_threads() == before
+
+
+# ------------------------------------------------------------------- real processes
+def _spinners(n: int, cpus: set[int], seconds: float = 30.0) -> list[subprocess.Popen]:
+    procs = []
+    for _ in range(n):
+        p = subprocess.Popen([sys.executable, "-c", SPIN, str(seconds)])
+        os.sched_setaffinity(p.pid, cpus)
+        procs.append(p)
+    return procs
+
+
+def test_policy_beside_busy_processes_in_a_subprocess():
+    """Two single-thread spinners on this process's CPU set: the load sample sees them, and a
+    fresh process applying the policy leaves their cores to them."""
+    cpus = set(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("needs two CPUs")
+    pair = set(sorted(cpus)[:2])
+    procs = _spinners(2, pair)
+    try:
+        time.sleep(0.5)
+        assert other_busy_cores(pair, 0.5) >= 1.5
+        code = (
+            "import os, torch\n"
+            f"os.sched_setaffinity(0, {pair!r})\n"
+            "from doi_torchrl.threads import apply_thread_policy\n"
+            "n = apply_thread_policy(None)\n"
+            "print(n, torch.get_num_threads())\n"
+        )
+        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+        env["PYTHONPATH"] = SRC
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.split() == ["1", "1"]
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def _openmp_spin_count(env: dict[str, str], code: str = "import torch") -> str:
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=dict(env, OMP_DISPLAY_ENV="VERBOSE"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if "GOMP_SPINCOUNT" in ln]
+    if not lines:
+        pytest.skip("torch's OpenMP runtime is not GNU OpenMP")
+    return lines[0].split("=")[1].strip().strip("'")
+
+
+def test_passive_wait_env_reaches_the_openmp_runtime_of_a_child():
+    base = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    assert _openmp_spin_count(base) != "0"  # threads spin before sleeping by default
+    env = passive_wait_env(base)
+    assert env["OMP_WAIT_POLICY"] == "PASSIVE"
+    assert _openmp_spin_count(env) == "0"  # read when torch loads the runtime
+    assert passive_wait_env(dict(base, OMP_WAIT_POLICY="ACTIVE"))["OMP_WAIT_POLICY"] == "ACTIVE"
