@@ -250,3 +250,58 @@ def test_passive_wait_env_reaches_the_openmp_runtime_of_a_child():
     assert env["OMP_WAIT_POLICY"] == "PASSIVE"
     assert _openmp_spin_count(env) == "0"  # read when torch loads the runtime
     assert passive_wait_env(dict(base, OMP_WAIT_POLICY="ACTIVE"))["OMP_WAIT_POLICY"] == "ACTIVE"
+
+
+class _FakeMachine:
+    """A clock and ``/proc`` readings on CPUs 0-1: ``run(seconds, other, own)`` advances them."""
+
+    def __init__(self) -> None:
+        self.now, self.busy, self.total, self.own = 0.0, [0, 0], [0, 0], 0
+
+    def run(self, seconds: float, other: float, own: float) -> None:
+        ticks = int(seconds * 100)
+        share = min(2.0, other + own) / 2  # per-CPU busy share
+        for c in (0, 1):
+            self.busy[c] += int(share * ticks)
+            self.total[c] += ticks
+        self.own += int(own * ticks)
+        self.now += seconds
+
+    def cpu_times(self):
+        return {c: (self.busy[c], self.total[c]) for c in (0, 1)}
+
+
+def test_thread_governor_follows_the_load(monkeypatch, torch_threads):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(threads, "available_cores", lambda: 2)
+    monkeypatch.setattr(threads, "_affinity", lambda: {0, 1})
+    monkeypatch.setattr(threads, "other_busy_cores", lambda seconds: 0.0)  # idle at the start
+    m = _FakeMachine()
+    gov = threads.ThreadGovernor(
+        None,
+        jobs=1,
+        every=10.0,
+        clock=lambda: m.now,
+        read_cpu_times=m.cpu_times,
+        read_own_ticks=lambda: m.own,
+    )
+    assert gov.threads == 2 and torch.get_num_threads() == 2
+    m.run(5, other=2.0, own=0.7)  # two busy processes start
+    assert gov.tick() == 2  # not yet time to look
+    m.run(6, other=2.0, own=0.7)
+    assert gov.tick() == 1 and torch.get_num_threads() == 1
+    m.run(11, other=2.0, own=0.67)
+    assert gov.tick() == 1
+    m.run(11, other=0.0, own=1.0)  # they end: the cores come back
+    assert gov.tick() == 2 and torch.get_num_threads() == 2
+
+
+def test_thread_governor_keeps_an_explicit_count(monkeypatch, torch_threads):
+    m = _FakeMachine()
+    gov = threads.ThreadGovernor(
+        3, every=1.0, clock=lambda: m.now, read_cpu_times=m.cpu_times, read_own_ticks=lambda: 0
+    )
+    m.run(5, other=2.0, own=0.0)
+    assert gov.tick() == 3 and torch.get_num_threads() == 3
+    with pytest.raises(ValueError, match="every must be > 0 seconds"):
+        threads.ThreadGovernor(None, every=0)

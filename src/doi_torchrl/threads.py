@@ -22,7 +22,8 @@ is a cap because a user or a launcher set it for this process (joblib's workers 
 Limits of the rule:
 
 * ``busy`` is one snapshot, taken when the policy is applied (a run's start). Load that starts
-  later is not seen; the thread count is not revisited during the run.
+  later is not seen, unless the training loop calls :meth:`ThreadGovernor.tick`, which
+  re-applies the rule every few seconds on the load measured since its last look.
 * The sample is short (0.25 s by default, in 1/100 s clock ticks): bursty load is caught or
   missed by chance. Hypervisor steal time counts as busy.
 * Only CPU use is measured, not demand: ten runnable processes on two cores count as two busy
@@ -48,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "ThreadGovernor",
     "apply_thread_policy",
     "available_cores",
     "cgroup_cpu_limit",
@@ -143,6 +145,29 @@ def _read_own_ticks(path: str = "/proc/self/stat") -> int:
     return int(fields[11]) + int(fields[12])  # utime, stime (fields 14, 15 of proc(5))
 
 
+def _busy_between(
+    cpus: Iterable[int],
+    t0: Mapping[int, tuple[int, int]],
+    own0: int,
+    t1: Mapping[int, tuple[int, int]],
+    own1: int,
+) -> float:
+    """Other processes' busy cores between two readings of ``/proc/stat`` and own ticks."""
+    busy, ticks = 0.0, []
+    for cpu in cpus:
+        if cpu not in t0 or cpu not in t1:
+            continue
+        d_busy, d_total = t1[cpu][0] - t0[cpu][0], t1[cpu][1] - t0[cpu][1]
+        if d_total > 0:
+            busy += min(1.0, max(0.0, d_busy / d_total))
+            ticks.append(d_total)
+    if not ticks:
+        return 0.0
+    per_cpu_ticks = sum(ticks) / len(ticks)  # the sample's length in ticks
+    own = max(0, own1 - own0) / per_cpu_ticks
+    return max(0.0, busy - own)
+
+
 def other_busy_cores(
     cpus: Iterable[int] | None = None,
     seconds: float = SAMPLE_SECONDS,
@@ -161,19 +186,7 @@ def other_busy_cores(
         t1, own1 = read_cpu_times(), read_own_ticks()
     except (OSError, ValueError, IndexError):
         return 0.0
-    busy, ticks = 0.0, []
-    for cpu in cpus:
-        if cpu not in t0 or cpu not in t1:
-            continue
-        d_busy, d_total = t1[cpu][0] - t0[cpu][0], t1[cpu][1] - t0[cpu][1]
-        if d_total > 0:
-            busy += min(1.0, max(0.0, d_busy / d_total))
-            ticks.append(d_total)
-    if not ticks:
-        return 0.0
-    per_cpu_ticks = sum(ticks) / len(ticks)  # the sample's length in ticks
-    own = max(0, own1 - own0) / per_cpu_ticks
-    return max(0.0, busy - own)
+    return _busy_between(cpus, t0, own0, t1, own1)
 
 
 # ------------------------------------------------------------------------------ the launcher
@@ -281,6 +294,65 @@ def apply_thread_policy(num_threads: int | None, *, jobs: int | None = None) -> 
         threads = num_threads
     torch.set_num_threads(threads)
     return threads
+
+
+class ThreadGovernor:
+    """The thread policy kept up to date during a run: call :meth:`tick` once per training step.
+
+    At most every ``every`` seconds, :meth:`tick` measures other processes' load since its last
+    look (no extra sampling wait: two readings of ``/proc/stat`` apart by ``every`` seconds, this
+    process's own CPU time subtracted) and sets torch's thread count to what
+    :func:`default_num_threads` gives for it. A run that started on an idle machine so drops
+    to fewer threads when other processes start, and takes the cores back when they end.
+    With an explicit ``num_threads`` the count is fixed and :meth:`tick` does nothing.
+    ``torch.set_num_threads`` acts on the calling thread's OpenMP settings: call
+    :meth:`tick` from the thread that runs the training.
+    """
+
+    def __init__(
+        self,
+        num_threads: int | None,
+        *,
+        jobs: int | None = None,
+        every: float = 10.0,
+        clock: Callable[[], float] = time.monotonic,
+        read_cpu_times: Callable[[], Mapping[int, tuple[int, int]]] = _read_cpu_times,
+        read_own_ticks: Callable[[], int] = _read_own_ticks,
+    ) -> None:
+        if not every > 0:
+            raise ValueError(f"every must be > 0 seconds, got {every!r}")
+        self.jobs = launcher_jobs() if jobs is None else int(jobs)
+        self.threads = apply_thread_policy(num_threads, jobs=self.jobs)
+        self.fixed = num_threads is not None
+        self.every = float(every)
+        self._clock, self._read_cpu, self._read_own = clock, read_cpu_times, read_own_ticks
+        self._next = clock() + self.every
+        self._last = self._reading()
+
+    def _reading(self) -> tuple[Mapping[int, tuple[int, int]], int] | None:
+        try:
+            return self._read_cpu(), self._read_own()
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def tick(self) -> int:
+        """Re-apply the policy if ``every`` seconds have passed; return the thread count."""
+        if self.fixed or self._clock() < self._next:
+            return self.threads
+        self._next = self._clock() + self.every
+        now, last = self._reading(), self._last
+        self._last = now
+        if now is None or last is None:
+            return self.threads
+        busy = _busy_between(_affinity(), last[0], last[1], now[0], now[1])
+        threads = default_num_threads(self.jobs, busy=busy)
+        if threads != self.threads:
+            import torch
+
+            log.info("thread policy: %d -> %d torch thread(s)", self.threads, threads)
+            torch.set_num_threads(threads)
+            self.threads = threads
+        return self.threads
 
 
 def passive_wait_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
