@@ -14,6 +14,11 @@ in the worker after the spinners have started, so it sees the busy machine). ``-
 adds torch's default with ``OMP_WAIT_POLICY=PASSIVE`` set before ``import torch``.
 
     python benchmarks/busy_machine.py [--steps 300] [--max-seconds 20] [--busy 2] [--passive]
+                                      [--configs default,policy,default_passive] [--repeats 1]
+
+With ``--repeats N`` each configuration is measured N times alone and N times busy, alternating,
+and the fastest run of each is kept: load from processes other than the spinners only ever
+slows a run down.
 
 The last line is JSON: steps/s alone and busy per stage and configuration, the thread counts,
 ``slowdown`` (busy time / alone time, i.e. alone steps/s ÷ busy steps/s; goal ≤ 3 for the
@@ -148,15 +153,27 @@ def run_worker(mode: str, env: dict[str, str], args: argparse.Namespace) -> dict
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _best(a: dict | None, b: dict) -> dict:
+    """Per stage, the faster of two runs (other load on the machine only ever slows a run)."""
+    if a is None:
+        return b
+    rates = {s: max(a["steps_per_s"][s], b["steps_per_s"][s]) for s in STAGES}
+    return {**b, "steps_per_s": rates, "threads_seen": sorted({*a["threads_seen"], b["threads"]})}
+
+
 def measure(mode: str, env: dict[str, str], args: argparse.Namespace) -> dict:
-    alone = run_worker(mode, env, args)
-    # bound: worker start-up (imports) + both stages with warm-up, and a margin
-    spinners = Spinners(args.busy, seconds=2 * args.max_seconds + 120)
-    try:
-        time.sleep(1.0)  # the spinners are running before the worker samples the load
-        busy = run_worker(mode, env, args)
-    finally:
-        spinners.stop()
+    alone = busy = None
+    for _ in range(args.repeats):
+        run = run_worker(mode, env, args)
+        alone = _best(alone, {**run, "threads_seen": [run["threads"]]})
+        # bound: worker start-up (imports) + both stages with warm-up, and a margin
+        spinners = Spinners(args.busy, seconds=2 * args.max_seconds + 120)
+        try:
+            time.sleep(1.0)  # the spinners are running before the worker samples the load
+            run = run_worker(mode, env, args)
+        finally:
+            spinners.stop()
+        busy = _best(busy, {**run, "threads_seen": [run["threads"]]})
     slowdown = {
         s: round(alone["steps_per_s"][s] / max(busy["steps_per_s"][s], 1e-9), 2) for s in STAGES
     }
@@ -169,7 +186,13 @@ def main() -> None:
     parser.add_argument("--max-seconds", type=float, default=20.0, help="time cap per stage")
     parser.add_argument("--warmup", type=int, default=10, help="untimed steps per stage")
     parser.add_argument("--busy", type=int, default=2, help="busy processes beside the run")
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="alone/busy pairs per configuration (best kept)"
+    )
     parser.add_argument("--passive", action="store_true", help="also default + passive wait")
+    parser.add_argument(
+        "--configs", default=None, help="comma-separated subset (default,policy,default_passive)"
+    )
     parser.add_argument("--worker", choices=["default", "policy"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -179,8 +202,14 @@ def main() -> None:
 
     base = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     configs = [("default", "default", base), ("policy", "policy", base)]
-    if args.passive:
+    if args.passive or (args.configs and "default_passive" in args.configs):
         configs.append(("default_passive", "default", dict(base, OMP_WAIT_POLICY="PASSIVE")))
+    if args.configs:
+        wanted = set(args.configs.split(","))
+        unknown = wanted - {name for name, _, _ in configs}
+        if unknown:
+            parser.error(f"--configs: unknown {sorted(unknown)}")
+        configs = [c for c in configs if c[0] in wanted]
     load_start = os.getloadavg()
     results = {}
     for name, mode, env in configs:
@@ -188,11 +217,11 @@ def main() -> None:
         for s in STAGES:
             print(
                 f"{name:16s} {s:20s} alone {r['alone']['steps_per_s'][s]:8.1f} steps/s "
-                f"({r['alone']['threads']} thr)   busy {r['busy']['steps_per_s'][s]:8.1f} "
-                f"steps/s ({r['busy']['threads']} thr)   slowdown {r['slowdown'][s]:6.2f}x",
+                f"({r['alone']['threads_seen']} thr)   busy {r['busy']['steps_per_s'][s]:8.1f} "
+                f"steps/s ({r['busy']['threads_seen']} thr)   slowdown {r['slowdown'][s]:6.2f}x",
                 flush=True,
             )
-    policy_worst = max(results["policy"]["slowdown"].values())
+    policy_worst = max(results["policy"]["slowdown"].values()) if "policy" in results else None
     summary = {
         "cores": len(os.sched_getaffinity(0)),
         "busy_processes": args.busy,
@@ -202,8 +231,8 @@ def main() -> None:
         "loadavg_end": [round(x, 2) for x in os.getloadavg()],
         **{
             name: {
-                "threads_alone": r["alone"]["threads"],
-                "threads_busy": r["busy"]["threads"],
+                "threads_alone": r["alone"]["threads_seen"],
+                "threads_busy": r["busy"]["threads_seen"],
                 "other_busy_cores_alone": r["alone"]["other_busy_cores"],
                 "other_busy_cores_busy": r["busy"]["other_busy_cores"],
                 "steps_per_s_alone": {s: round(v, 2) for s, v in r["alone"]["steps_per_s"].items()},
@@ -213,7 +242,7 @@ def main() -> None:
             for name, r in results.items()
         },
         "policy_max_slowdown": policy_worst,
-        "policy_within_goal": policy_worst <= GOAL,
+        "policy_within_goal": None if policy_worst is None else policy_worst <= GOAL,
     }
     print(json.dumps(summary))
 

@@ -16,7 +16,7 @@ The policy (:func:`default_num_threads`)::
 ``jobs`` is the number of runs started side by side by a parallel launcher (Hydra's joblib
 launcher: :func:`launcher_jobs` reads ``hydra.launcher.n_jobs`` in a multirun); each gets at
 most its share of the cores even when its siblings have not started yet. ``OMP_NUM_THREADS``
-is a cap because a user or a launcher set it for this process (joblib's workers get
+is a cap because a user or a launcher set it for this process (joblib's process workers get
 ``cores // n_jobs`` there). An explicit thread count always wins (:func:`apply_thread_policy`).
 
 Limits of the rule:
