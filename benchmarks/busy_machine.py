@@ -16,6 +16,16 @@ adds torch's default with ``OMP_WAIT_POLICY=PASSIVE`` set before ``import torch`
     python benchmarks/busy_machine.py [--steps 300] [--max-seconds 20] [--busy 2] [--passive]
                                       [--configs default,policy,default_passive] [--repeats 1]
 
+Measured on a 2-core CPU (torch 2.13 CPU build, GNU OpenMP; steps/s, state discriminator /
+weighted BC), with the 1-minute load average at the start 1.1:
+
+    policy            alone 195 / 168 (2 threads)   busy 93 / 109 (1 thread)   slowdown 2.1 / 1.5
+    default, passive  alone  53 / 131 (2 threads)   busy 19 /  31 (2 threads)  slowdown 2.8 / 4.2
+    default           busy 1.6 / 2.2 (2 threads): 50-100x below the policy's alone rate
+
+Passive waiting keeps the default from collapsing but costs 3.6x alone on the discriminator and
+stays 3-5x below one thread when busy; one thread per free core is what helps.
+
 With ``--repeats N`` each configuration is measured N times alone and N times busy, alternating,
 and the fastest run of each is kept: load from processes other than the spinners only ever
 slows a run down.

@@ -34,7 +34,9 @@ Limits of the rule:
 Passive OpenMP waiting (``OMP_WAIT_POLICY=PASSIVE``, threads sleep instead of spinning) is read
 by the GNU OpenMP runtime once, when it is loaded with ``import torch``: it cannot be changed
 from inside a process that has imported torch. :func:`passive_wait_env` returns an environment
-for child processes with it set; measured numbers are in ``benchmarks/busy_machine.py``.
+for child processes with it set. Measured (``benchmarks/busy_machine.py``), passive waiting
+keeps torch's default thread count from collapsing on a busy machine but is slower than the
+policy's thread count there and up to 3.6x slower alone, so the policy does not use it.
 """
 
 from __future__ import annotations
