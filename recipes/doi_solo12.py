@@ -37,6 +37,7 @@ from doi_torchrl.config import DOISolo12Config, validate_config
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch, read_json
 from doi_torchrl.metrics import RunHistory, RunMetrics
+from doi_torchrl.metrics.behavior import column_diagnostics
 from doi_torchrl.pipeline import (
     build_doi_loss,
     dataset_skill_log_weights,
@@ -52,6 +53,7 @@ from doi_torchrl.pipeline.config import (
     expert_stage,
     train_policy,
 )
+from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
 from doi_torchrl.pipeline.runs import (
     close_logger,
     log_files,
@@ -169,6 +171,8 @@ def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, de
     lap("evaluation")
 
     # 6. outputs
+    for z, skill in enumerate(result.per_skill):  # where each skill's η_z goes in D_O
+        skill.update(column_diagnostics(offline, z))
     record = RunMetrics(
         epsilon=cfg.epsilon,
         num_skills=cfg.num_skills,
@@ -186,7 +190,11 @@ def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, de
         per_skill=result.per_skill,
         eta_mass_by_source=offline["eta_mass_by_source"],
         expert_eta_mass_by_source=ratios.info["eta_mass_by_source"],
-        expert_ratios={k: v for k, v in ratios.info.items() if k != "eta_mass_by_source"},
+        expert_ratios={
+            k: v
+            for k, v in ratios.info.items()
+            if k != "eta_mass_by_source" and k not in EXPERT_BEHAVIOR_KEYS
+        },
         weights=offline["weights"],
         features={
             "expert_classifier": cfg.expert_features,
@@ -197,6 +205,8 @@ def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, de
             "selection_scores": getattr(actor, "selection_scores", None),
         },
         device=str(device),
+        expert_eta_mass_by_behavior=ratios.info.get("expert_eta_mass_by_behavior"),
+        expert_eta_mass_before_fall=ratios.info.get("expert_eta_mass_before_fall"),
     )
     plots = {
         "eta_by_source": plot_source_mass(
@@ -207,6 +217,13 @@ def _run(cfg: DOISolo12Config, out_dir: Path, resumed: bool, signature: dict, de
         ),
         "training": plot_training(history, cfg.epsilon, out_dir / "plots" / "training.png"),
     }
+    if "eta_mass_by_behavior" in offline:  # data collected with behaviour labels
+        plots["eta_by_behavior"] = plot_source_mass(
+            offline["eta_mass_by_behavior"],
+            out_dir / "plots" / "eta_by_behavior.png",
+            expert_mass=ratios.info.get("expert_eta_mass_by_behavior"),
+            title=f"η_z over D_O by behaviour (ε = {cfg.epsilon})",
+        )
     RunHistory.from_dict(history, num_skills=cfg.num_skills).write(out_dir / "history.json")
     videos = {}
     if P.video_steps > 0:

@@ -37,6 +37,7 @@ from doi_torchrl.pipeline.config import (
     expert_stage,
     train_policy,
 )
+from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
 from doi_torchrl.pipeline.runs import (
     close_logger,
     log_files,
@@ -94,8 +95,10 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
         world_velocity=skill["world_velocity"],
         base_height=skill["base_height"],
         falls=skill["falls"],
-        expert_ratios=ratios.info,
+        expert_ratios={k: v for k, v in ratios.info.items() if k not in EXPERT_BEHAVIOR_KEYS},
         device=str(device),
+        expert_eta_mass_by_behavior=ratios.info.get("expert_eta_mass_by_behavior"),
+        expert_eta_mass_before_fall=ratios.info.get("expert_eta_mass_before_fall"),
     )
     plots = {
         "eta_by_source": plot_source_mass(
@@ -104,6 +107,12 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
             title="SMODICE expert ratios η_Ẽ over D_O by source",
         )
     }
+    if "expert_eta_mass_by_behavior" in ratios.info:  # data collected with behaviour labels
+        plots["eta_by_behavior"] = plot_source_mass(
+            ratios.info["expert_eta_mass_by_behavior"],
+            out_dir / "plots" / "eta_by_behavior.png",
+            title="SMODICE expert ratios η_Ẽ over D_O by behaviour",
+        )
     videos = {}
     if P.video_steps > 0:
         paths = write_skill_videos(

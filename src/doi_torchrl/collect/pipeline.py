@@ -18,6 +18,12 @@ itself (``cache=True``, marked by :data:`CACHE_MARKER`), which is refreshed afte
 Jobs that share a ``data_dir`` wait for one another (an OS lock on the folder) instead of
 collecting it twice.
 
+Each transition records what produced its action (``"behavior"``, an index into
+:data:`~doi_torchrl.data.layout.BEHAVIORS`; the card's ``extra["behaviors"]`` lists the names).
+The resolved configuration holds those names under ``"behaviors"``, so a project cache made
+before the labels existed is refreshed; a ``data_dir`` of the user's that lacks only the labels
+is still used as it is (the behaviour diagnostics of a run are then left out).
+
 The env options the data was collected with (``phase_clock`` by default, so ``"observation"``
 ends with the gait-phase clock) are stored in each card's ``extra["env_options"]``: build the
 evaluation env with them so that its observation matches the data's.
@@ -39,6 +45,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from doi_torchrl.data.layout import BEHAVIORS
 from doi_torchrl.io import (
     DirLock,
     atomic_write_text,
@@ -139,7 +146,12 @@ def resolve_config(
     cfg["sizes"] = sizes
     cfg["preset"] = preset if isinstance(preset, str) else "custom"
     cfg["seed"] = int(seed)
+    cfg[_LABELS] = list(BEHAVIORS)
     return cfg
+
+
+#: The configuration entry naming the per-transition behaviour labels the data holds.
+_LABELS = "behaviors"
 
 
 def _config_hash(cfg: Mapping[str, Any]) -> str:
@@ -249,6 +261,7 @@ def _save(
             "config": _plain(cfg),
         },
         "env_options": info["env_options"],
+        "behaviors": list(BEHAVIORS),
         "gait_frequency_hz": info["gait_frequencies"][0]
         if len(info["gait_frequencies"]) == 1
         else info["gait_frequencies"],
@@ -447,19 +460,28 @@ def _config_differences(want: Mapping[str, Any], found: Mapping[str, Any]) -> li
     ]
 
 
-def _mismatch(data_dir: Path, cfg: dict[str, Any]) -> str | None:
+def _mismatch(data_dir: Path, cfg: dict[str, Any], *, labels_optional: bool = False) -> str | None:
     """Why the datasets in ``data_dir`` are not the collection ``cfg`` (``None``: they are).
 
+    ``labels_optional``: data collected with ``cfg`` before the behaviour labels existed (no
+    ``"behaviors"`` entry in its record) counts as the same collection.
     A dataset that does not load raises its :class:`~doi_torchrl.data.DatasetError`.
     """
     from doi_torchrl.data import OfflineDataset
 
     want = _config_hash(cfg)
+    unlabelled = _config_hash({k: v for k, v in cfg.items() if k != _LABELS})
     for name, expert in (("expert", True), ("offline", False)):
         ds = OfflineDataset.load(data_dir / name, expert=expert)
         record = ds.card.extra.get("collection")
         if not isinstance(record, Mapping) or not isinstance(record.get("config"), Mapping):
             return f"{name}: its card has no collection record (not made by doi_torchrl.collect)"
+        if (
+            labels_optional
+            and _LABELS not in record["config"]
+            and record.get("config_hash") == unlabelled
+        ):
+            continue
         if record.get("config_hash") != want:
             diffs = _config_differences(cfg, record["config"]) or [
                 f"config_hash: expected {want!r}, found {record.get('config_hash')!r}"
@@ -489,15 +511,16 @@ def _check_existing(data_dir: Path, cfg: dict[str, Any], cache: bool) -> str | N
     cache folder of the project's; any other folder raises the refusal."""
     from doi_torchrl.data import DatasetError
 
+    ours = cache and (data_dir / CACHE_MARKER).is_file()
     try:
-        reason = _mismatch(data_dir, cfg)
+        reason = _mismatch(data_dir, cfg, labels_optional=not ours)
         if reason is None and not (data_dir / COLLECTION_FILE).is_file():
             reason = f"no {COLLECTION_FILE}: an interrupted collection"
     except DatasetError as err:
         reason = f"the data does not load: {err}"
     if reason is None:
         return None
-    if cache and (data_dir / CACHE_MARKER).is_file():
+    if ours:
         return reason
     raise _refusal(data_dir, reason, cache)
 

@@ -22,6 +22,11 @@ take over. One Gaussian draw ``ε ~ N(0, I)`` per step and slot serves both: noi
 ``clip(gait + noise_std·ε)``, random slots ``clip(action_std·ε)``, with ``clip`` to the action
 bounds [-1, 1]. All randomness comes from one seeded ``torch.Generator`` and the env's seed,
 so a seed fixes every tensor.
+
+Each transition's ``"behavior"`` (an index into :data:`~doi_torchrl.data.layout.BEHAVIORS`)
+says what produced its action: ``"warmup"`` for the clean warm-up steps of a random or noisy
+episode, otherwise the source's own behaviour
+(:func:`~doi_torchrl.collect.sources.source_behavior`).
 """
 
 from __future__ import annotations
@@ -36,9 +41,9 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from tqdm.auto import tqdm
 
-from doi_torchrl.data.layout import FLAG_KEYS
+from doi_torchrl.data.layout import BEHAVIOR, BEHAVIORS, FLAG_KEYS
 
-from .sources import SourceSpec, allocate_budgets
+from .sources import SourceSpec, allocate_budgets, source_behavior
 
 __all__ = ["CollectResult", "collect_transitions", "source_grid"]
 
@@ -69,7 +74,8 @@ class CollectResult:
     Attributes:
         data: TensorDict ``[total]`` in TorchRL's layout (obs keys at the root and under
             ``"next"``, ``action`` unless states-only, ``("next", reward/done/terminated/
-            truncated)``, ``episode`` int64, ``is_init`` bool ``[total, 1]``, ``source`` int64).
+            truncated)``, ``episode`` int64, ``is_init`` bool ``[total, 1]``, ``source`` int64,
+            ``behavior`` int64 indexing :data:`~doi_torchrl.data.layout.BEHAVIORS`).
         budgets: transitions per source.
         warmup: per source, the transitions recorded during clean warm-ups.
         num_envs, steps_per_env: the grid.
@@ -296,6 +302,9 @@ def collect_transitions(
     flat.set("source", src_flat.clone())
     flat.set("episode", torch.cumsum(flat.get("is_init").squeeze(-1).long(), 0) - 1)
     warm = warm_flag.reshape(-1)[:total]
+    own = torch.tensor([BEHAVIORS.index(source_behavior(s)) for s in sources], device=device)
+    warm_id = torch.full_like(src_flat, BEHAVIORS.index("warmup"))
+    flat.set(BEHAVIOR, torch.where(warm, warm_id, own[src_flat]))
     warm_per_source = torch.bincount(src_flat[warm], minlength=n_src).tolist()
     return CollectResult(flat, budgets, warm_per_source, num_envs, steps, seconds)
 

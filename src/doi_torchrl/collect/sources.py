@@ -23,6 +23,11 @@ So random and noisy segments start from varied gait states (phases, heights, spe
 all from the reset stance, where a skill's early-episode weight would otherwise sit largely on
 random actions. The noisy sources perturb that same family member after the warm-up.
 
+Each transition also records what produced its action, ``"behavior"`` (an index into
+:data:`~doi_torchrl.data.layout.BEHAVIORS`, see :func:`source_behavior`): the warm-up steps of a
+random or noisy episode are ``"warmup"``, the steps after it ``"random"`` / ``"noisy"``; clean
+family members are ``"gait"`` and the reference gait ``"expert"``.
+
 All gaits share one frequency (the reference gait's, unless the config overrides it for every
 member), so a phase clock computed from ``step_count`` means the same in every source.
 """
@@ -33,13 +38,17 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from doi_torchrl.data.layout import BEHAVIORS
+
 __all__ = [
+    "BEHAVIORS",
     "KINDS",
     "SourceSpec",
     "allocate_budgets",
     "expert_sources",
     "family_members",
     "offline_sources",
+    "source_behavior",
 ]
 
 #: Behaviour kinds: a clean scripted gait, a gait plus action noise, clipped Gaussian actions.
@@ -88,6 +97,15 @@ class SourceSpec:
     def card_entry(self) -> dict[str, Any]:
         """``{name, kind, params}``: the static part of the card's ``sources`` entry."""
         return {"name": self.name, "kind": self.kind, "params": _jsonable(self.params)}
+
+
+def source_behavior(source: SourceSpec) -> str:
+    """The :data:`BEHAVIORS` name of ``source``'s actions after any warm-up: ``"expert"`` for
+    the source named ``expert``, else ``"gait"``, ``"noisy"`` or ``"random"`` by its kind (the
+    warm-up steps of noisy and random episodes are ``"warmup"``)."""
+    if source.name == "expert":
+        return "expert"
+    return {"gait": "gait", "noisy_gait": "noisy", "random": "random"}[source.kind]
 
 
 def _jsonable(x: Any) -> Any:

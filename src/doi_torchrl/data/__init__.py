@@ -27,6 +27,8 @@ from .chunking import chunks
 from .dataset import OfflineDataset
 from .errors import DatasetError
 from .layout import (
+    BEHAVIOR,
+    BEHAVIORS,
     DONE,
     EPISODE,
     EXPERT_LOG_WEIGHT,
@@ -48,6 +50,8 @@ from .normalization import ObservationNormalizer, compute_normalization
 from .sampling import SubsetSampler, TransitionSampler
 
 __all__ = [
+    "BEHAVIOR",
+    "BEHAVIORS",
     "DONE",
     "EPISODE",
     "EXPERT_LOG_WEIGHT",

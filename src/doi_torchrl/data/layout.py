@@ -18,6 +18,8 @@ key                               shape / dtype    notes
 ``"is_init"``                     ``[N, 1]`` bool  first row of each episode (TorchRL's
                                                    ``InitTracker`` shape)
 ``"source"`` (optional)           ``[N]`` int64    index into the card's ``sources``
+``"behavior"`` (optional)         ``[N]`` int64    what produced the action: index into
+                                                   :data:`BEHAVIORS`
 ``"expert_log_weight"`` (opt.)    ``[N, 1]`` fp    log η_Ẽ(s, a), finite
 ``"step_count"`` (optional)       ``[N, 1]`` int   TorchRL's ``StepCounter`` convention
 ================================  ===============  =========================================
@@ -44,6 +46,8 @@ from .chunking import DEFAULT_CHUNK_SIZE, chunks
 from .errors import DatasetError
 
 __all__ = [
+    "BEHAVIOR",
+    "BEHAVIORS",
     "DONE",
     "EPISODE",
     "EXPERT_LOG_WEIGHT",
@@ -73,6 +77,11 @@ FLAG_KEYS = (DONE, TERMINATED, TRUNCATED)
 EPISODE = "episode"
 IS_INIT = "is_init"
 SOURCE = "source"
+BEHAVIOR = "behavior"
+#: The values of ``"behavior"``, by index: ``"warmup"`` the clean-gait warm-up steps that open
+#: a random or noisy episode, ``"random"`` random actions, ``"noisy"`` a gait plus action noise,
+#: ``"gait"`` a clean gait-family member, ``"expert"`` the reference (expert) gait.
+BEHAVIORS = ("warmup", "random", "noisy", "gait", "expert")
 EXPERT_LOG_WEIGHT = "expert_log_weight"
 STEP_COUNT = "step_count"
 
@@ -473,6 +482,18 @@ def validate_tensordict(
                     found=src.transitions,
                     path=path,
                 )
+    if _has(td, BEHAVIOR):
+        behavior = td.get(BEHAVIOR)
+        _check_exact(behavior, BEHAVIOR, path, torch.int64, (n,), "wrong behaviour ids")
+        lo, hi = int(behavior.min()), int(behavior.max())
+        if lo < 0 or hi >= len(BEHAVIORS):
+            raise DatasetError(
+                f"behaviour index out of range of {BEHAVIORS}",
+                key=BEHAVIOR,
+                expected=f"values in [0, {len(BEHAVIORS)})",
+                found=f"values in [{lo}, {hi}]",
+                path=path,
+            )
     if _has(td, EXPERT_LOG_WEIGHT):
         value = td.get(EXPERT_LOG_WEIGHT)
         _check_float(value, EXPERT_LOG_WEIGHT, path, "floating point [N, 1]")

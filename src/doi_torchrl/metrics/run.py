@@ -181,7 +181,10 @@ class _JSONRecord:
 @dataclasses.dataclass
 class SkillMetrics(_JSONRecord):
     """One skill's evaluation: return as % of the expert's, velocities (m/s), mean base
-    height (m), falls (count over its rollouts) and mean episode length (steps)."""
+    height (m), falls (count over its rollouts) and mean episode length (steps); optionally
+    where its weights η_z go in D_O: share per behaviour (``{behaviour: share}``), share on the
+    transitions shortly before a fall, and the η_z-weighted mean base height of the data (m)
+    (:mod:`doi_torchrl.metrics.behavior`)."""
 
     return_pct_expert: float
     base_height: float
@@ -190,6 +193,9 @@ class SkillMetrics(_JSONRecord):
     world_velocity: float | None = None
     falls: int | None = None
     episode_length: float | None = None
+    eta_mass_by_behavior: dict[str, float] | None = None
+    eta_mass_before_fall: float | None = None
+    weighted_data_height: float | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     REQUIRED: ClassVar[tuple[str, ...]] = ("return_pct_expert", "base_height")
@@ -201,6 +207,9 @@ class SkillMetrics(_JSONRecord):
         "base_height",
         "falls",
         "episode_length",
+        "eta_mass_by_behavior",
+        "eta_mass_before_fall",
+        "weighted_data_height",
     )
 
     @classmethod
@@ -223,6 +232,9 @@ class SkillMetrics(_JSONRecord):
             world_velocity=opt("world_velocity", _number),
             falls=opt("falls", _integer),
             episode_length=opt("episode_length", _number),
+            eta_mass_by_behavior=opt("eta_mass_by_behavior", _number_map),
+            eta_mass_before_fall=opt("eta_mass_before_fall", _number),
+            weighted_data_height=opt("weighted_data_height", _number),
             extra={k: v for k, v in d.items() if k not in cls._ORDER},
         )
 
@@ -260,6 +272,8 @@ class RunMetrics(_JSONRecord):
         device: the device the run used.
         timings_s: seconds per stage.
         total_time_s: seconds for the whole run.
+        expert_eta_mass_by_behavior: share of η_Ẽ per behaviour, ``{behaviour: [1]}``.
+        expert_eta_mass_before_fall: share of η_Ẽ shortly before a fall, ``[1]``.
         extra: keys not in this schema, kept as read.
         path: the file this record was read from (not written).
     """
@@ -287,6 +301,8 @@ class RunMetrics(_JSONRecord):
     device: str | None = None
     timings_s: dict[str, float] | None = None
     total_time_s: float | None = None
+    expert_eta_mass_by_behavior: dict[str, list[float]] | None = None
+    expert_eta_mass_before_fall: list[float] | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
     path: Path | None = dataclasses.field(default=None, compare=False, repr=False)
 
@@ -326,6 +342,8 @@ class RunMetrics(_JSONRecord):
         "device",
         "timings_s",
         "total_time_s",
+        "expert_eta_mass_by_behavior",
+        "expert_eta_mass_before_fall",
     )
 
     def __post_init__(self) -> None:
@@ -377,6 +395,8 @@ class RunMetrics(_JSONRecord):
             device=opt("device", _string),
             timings_s=opt("timings_s", _number_map),
             total_time_s=opt("total_time_s", _number),
+            expert_eta_mass_by_behavior=opt("expert_eta_mass_by_behavior", _source_mass, None),
+            expert_eta_mass_before_fall=opt("expert_eta_mass_before_fall", _vector, None),
             extra=cls._extra(d),
             path=None if path is None else Path(path),
         )
@@ -419,6 +439,8 @@ class SMODICERunMetrics(_JSONRecord):
     expert_ratios: dict[str, Any] | None = None
     device: str | None = None
     total_time_s: float | None = None
+    expert_eta_mass_by_behavior: dict[str, list[float]] | None = None
+    expert_eta_mass_before_fall: list[float] | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
     path: Path | None = dataclasses.field(default=None, compare=False, repr=False)
 
@@ -435,6 +457,8 @@ class SMODICERunMetrics(_JSONRecord):
         "expert_ratios",
         "device",
         "total_time_s",
+        "expert_eta_mass_by_behavior",
+        "expert_eta_mass_before_fall",
     )
 
     @classmethod
@@ -443,8 +467,8 @@ class SMODICERunMetrics(_JSONRecord):
         d = cls._check_object(d, path)
         cls._require(d, cls.REQUIRED, path)
 
-        def opt(key, check):
-            return None if d.get(key) is None else check(d[key], path, key)
+        def opt(key, check, *args):
+            return None if d.get(key) is None else check(d[key], path, key, *args)
 
         return cls(
             seed=_integer(d["seed"], path, "seed"),
@@ -458,6 +482,8 @@ class SMODICERunMetrics(_JSONRecord):
             expert_ratios=opt("expert_ratios", _mapping),
             device=opt("device", _string),
             total_time_s=opt("total_time_s", _number),
+            expert_eta_mass_by_behavior=opt("expert_eta_mass_by_behavior", _source_mass, None),
+            expert_eta_mass_before_fall=opt("expert_eta_mass_before_fall", _vector, None),
             extra=cls._extra(d),
             path=None if path is None else Path(path),
         )

@@ -20,6 +20,7 @@ from tensordict import TensorDict
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.io import load_torch
+from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
 from doi_torchrl.pipeline.data import SoloData
@@ -30,7 +31,13 @@ from doi_torchrl.trainers import (
     train_state_discriminator,
 )
 
-__all__ = ["ExpertRatios", "PairedSampler", "train_expert_ratios"]
+__all__ = [
+    "EXPERT_BEHAVIOR_KEYS",
+    "ExpertRatios",
+    "PairedSampler",
+    "expert_behavior_mass",
+    "train_expert_ratios",
+]
 
 #: R_E = log c/(1-c) is clipped to this range before SMODICE (the GP-regularised logit stays far
 #: inside it; the clip only guards the exp in the dual against a diverging discriminator).
@@ -116,7 +123,8 @@ def train_expert_ratios(
         if cache.exists():
             state = load_torch(cache, "expert-ratio cache", weights_only=False)
             print(f"using cached expert ratios {cache}")
-            return ExpertRatios(state["log_weights"], state["reward"], state["info"])
+            info = {**state["info"], **expert_behavior_mass(state["log_weights"].exp(), data)}
+            return ExpertRatios(state["log_weights"], state["reward"], info)
 
     torch.manual_seed(seed)
     td = data.offline_td
@@ -190,4 +198,15 @@ def train_expert_ratios(
     }
     if cache is not None:
         atomic_save({"log_weights": log_w, "reward": reward, "info": info}, cache)
-    return ExpertRatios(log_w, reward, info)
+    return ExpertRatios(log_w, reward, {**info, **expert_behavior_mass(eta, data)})
+
+
+#: The behaviour diagnostics of η_Ẽ in ``ExpertRatios.info`` (left out for data without labels).
+EXPERT_BEHAVIOR_KEYS = ("expert_eta_mass_by_behavior", "expert_eta_mass_before_fall")
+
+
+def expert_behavior_mass(eta: torch.Tensor, data: SoloData) -> dict[str, Any]:
+    """η_Ẽ's mass by behaviour and before falls (:mod:`doi_torchrl.metrics.behavior`), keyed
+    as in :data:`EXPERT_BEHAVIOR_KEYS`; computed, never cached, so cached ratios get them too."""
+    diag = behavior_diagnostics(eta, data.offline.td, height_key=None)
+    return {f"expert_{k}": v for k, v in diag.items()}

@@ -16,6 +16,7 @@ from tensordict import TensorDictBase
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.metrics import eta_l1_distance, kl_estimate, weight_diagnostics
+from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_skill_discriminator, make_value_network
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.functional import EXPERT_LOG_WEIGHT_FLOOR, normalize_log_weights
@@ -76,7 +77,9 @@ def dataset_skill_log_weights(
 def skill_weight_report(
     log_eta: torch.Tensor, log_eta_expert: torch.Tensor, data: SoloData
 ) -> dict[str, Any]:
-    """Whole-dataset offline metrics: η ℓ1 distance, φ_z (Lemma 3.4), ESS, mass by source."""
+    """Whole-dataset offline metrics: η ℓ1 distance, φ_z (Lemma 3.4), ESS, mass by source, and
+    per skill the mass by behaviour and before falls and the weighted mean base height
+    (:func:`~doi_torchrl.metrics.behavior.behavior_diagnostics`)."""
     eta = log_eta.exp()
     phi = kl_estimate(log_eta, log_eta_expert.clamp_min(EXPERT_LOG_WEIGHT_FLOOR))
     report = {
@@ -84,6 +87,8 @@ def skill_weight_report(
         "kl_estimate_dataset": [float(x) for x in phi],
         "eta_mass_by_source": source_mass(eta, data.offline_td["source"], data.source_names),
         "weights": weight_diagnostics(eta),
+        # eta_mass_by_behavior (labelled data only), eta_mass_before_fall, weighted_data_height
+        **behavior_diagnostics(eta, data.offline.td),
     }
     if not all(math.isfinite(x) for x in report["kl_estimate_dataset"]):
         raise FloatingPointError("non-finite whole-dataset KL estimate")
