@@ -30,7 +30,7 @@ from doi_torchrl.collect import (
     source_grid,
 )
 from doi_torchrl.collect import pipeline as pipeline_mod
-from doi_torchrl.data import DatasetError, OfflineDataset
+from doi_torchrl.data import BEHAVIORS, DatasetError, OfflineDataset
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=4_000, num_envs=16)
@@ -278,3 +278,45 @@ def test_recipe_cli(tmp_path):
     off = OfflineDataset.load(out / "offline")
     assert len(off) == 4000 and off.card.extra["collection"]["seed"] == 1
     assert list(tmp_path.glob("*.log")) == []
+
+
+def test_behaviour_labels(tiny):
+    _, exp, off = tiny
+    names = list(BEHAVIORS)
+    assert off.card.extra["behaviors"] == names == exp.card.extra["behaviors"]
+    assert exp.td["behavior"].tolist() == [names.index("expert")] * len(exp)
+    behavior, source = off.td["behavior"], off.td["source"]
+    assert behavior.dtype == torch.int64 and behavior.shape == (len(off),)
+    src = _sources(off)
+    for i, s in enumerate(off.card.sources):
+        per = torch.bincount(behavior[source == i], minlength=len(names)).tolist()
+        counts = dict(zip(names, per, strict=True))
+        own = {"random": "random", "noisy_strong": "noisy", "noisy_mild": "noisy"}.get(
+            s.name, "expert" if s.name == "expert" else "gait"
+        )
+        expected = dict.fromkeys(names, 0)
+        expected[own] = s.transitions
+        if own in ("random", "noisy"):  # warm-up steps first, counted on the card
+            expected["warmup"] = s.params["warmup_transitions"]
+            expected[own] -= s.params["warmup_transitions"]
+        assert counts == expected, s.name
+    # Per episode the warm-up is a prefix of 0..warmup_max clean-gait steps, then the random /
+    # noisy actions take over; random actions are clipped N(0, 0.5²), the warm-up's are a gait's.
+    episode = off.td["episode"]
+    warm_id, rand_id = names.index("warmup"), names.index("random")
+    for name in ("random", "noisy_strong", "noisy_mild"):
+        rows = source == off.card.sources.index(src[name])
+        lengths = []
+        for e in episode[rows].unique():
+            b = behavior[episode == e]
+            w = int((b == warm_id).sum())
+            assert bool((b[:w] == warm_id).all()) and not bool((b[w:] == warm_id).any()), e
+            if w < len(b):  # episodes cut before their warm-up ended are shorter
+                lengths.append(w)
+        assert 0 <= min(lengths) and max(lengths) <= src[name].params["warmup_max"]
+        assert len(set(lengths)) > 3  # drawn per episode
+    action = off.td["action"]
+    rand = action[behavior == rand_id]
+    assert float(rand.std()) == pytest.approx(0.5, abs=0.06)
+    warm = action[behavior == warm_id]
+    assert float(warm.abs().max()) <= 1.0 and float(warm.std()) < 0.6 * float(rand.std())

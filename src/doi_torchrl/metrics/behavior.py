@@ -147,16 +147,14 @@ def behavior_diagnostics(
     present, ``"behavior"`` and ``height_key``; an entry whose key the data lacks (e.g. data
     collected without behaviour labels) is left out. ``height_key=None`` leaves out the height.
     """
-    n = td.batch_size[0]
+    w = _columns(weights, td.batch_size[0])
     out: dict[str, Any] = {}
     keys = set(td.keys(True, True))
     if BEHAVIOR in keys:
-        out["eta_mass_by_behavior"] = mass_by_behavior(weights, td.get(BEHAVIOR))
-    out["eta_mass_before_fall"] = mass_before_fall(
-        _columns(weights, n), td.get(EPISODE), td.get(TERMINATED)
-    )
+        out["eta_mass_by_behavior"] = mass_by_behavior(w, td.get(BEHAVIOR))
+    out["eta_mass_before_fall"] = mass_before_fall(w, td.get(EPISODE), td.get(TERMINATED))
     if height_key is not None and height_key in keys:
-        out["weighted_data_height"] = weighted_mean(weights, td.get(height_key))
+        out["weighted_data_height"] = weighted_mean(w, td.get(height_key))
     return out
 
 
