@@ -34,7 +34,10 @@ def plot_source_mass(
     expert_mass: Mapping[str, Sequence[float]] | None = None,
     title: str = "",
 ) -> Path:
-    """Bar chart: share of each skill's η_z over D_O by data source (and the expert's η_Ẽ)."""
+    """Bar chart: share of each skill's η_z over D_O by data source (and the expert's η_Ẽ).
+
+    Any grouping of D_O's transitions works the same: the recipes also draw the shares by
+    behaviour (``{behaviour: [Z]}``, ``plots/eta_by_behavior.png``)."""
     plt = pyplot()
 
     names = list(mass)
