@@ -254,7 +254,11 @@ def test_wandb_logs_the_figures_offline(sweep, tmp_path, monkeypatch):
     _recipe().main([str(root), "--out", str(out), "--wandb"])
     assert all((out / f"{name}.png").exists() for name in PNGS)
     (run_dir,) = (out / "wandb").glob("offline-run-*")
-    (log,) = run_dir.glob("run-*.wandb")
-    assert log.stat().st_size > 1000
+    (log,) = run_dir.glob("run-*.wandb")  # the offline run's log (flushed by the W&B service)
+    # every figure and the table were handed to W&B (media are written by the client at log
+    # time; the binary log's size depends on when W&B's own service flushes it)
+    images = sorted(p.name.split("_0_")[0] for p in (run_dir / "files/media/images").glob("*.png"))
+    assert images == sorted(PNGS)
+    assert list((run_dir / "files/media/table").glob("sweep_table_*.table.json"))
     # the report's own W&B run holds no DOI results: a second pass still finds the 4 runs
     assert len(discover_runs([root, out])) == 4

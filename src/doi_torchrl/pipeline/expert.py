@@ -66,12 +66,18 @@ class ExpertRatios:
     info: dict[str, Any]
 
 
+def _collection_hash(card: Any) -> str | None:
+    """The collection config hash a collected dataset's card records (``None`` for others)."""
+    collection = card.extra.get("collection")
+    return collection.get("config_hash") if isinstance(collection, dict) else None
+
+
 def _cache_key(data: SoloData, settings: dict[str, Any]) -> str:
-    card = data.offline.card
+    card, expert = data.offline.card, data.expert.card
     blob = json.dumps(
         {
-            "offline": [card.num_transitions, card.seed, card.extra.get("config_hash")],
-            "expert": [data.expert.card.num_transitions, data.expert.card.seed],
+            "offline": [card.num_transitions, card.seed, _collection_hash(card)],
+            "expert": [expert.num_transitions, expert.seed, _collection_hash(expert)],
             "settings": settings,
         },
         sort_keys=True,
