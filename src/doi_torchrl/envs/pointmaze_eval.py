@@ -48,8 +48,10 @@ __all__ = [
     "json_metrics",
     "plot_trajectories",
     "route_name",
+    "route_mass",
     "route_shares",
     "rollout_batch",
+    "transition_routes",
     "write_pointmaze_videos",
 ]
 
@@ -72,6 +74,40 @@ def route_shares(routes: Sequence[int], num_routes: int) -> dict[str, float]:
     share = {route_name(k): sum(r == k for r in routes) / n for k in range(num_routes)}
     share[NO_ROUTE] = sum(r < 0 for r in routes) / n
     return share
+
+
+def transition_routes(maze: RouteMaze, xy: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """Per position ``[N, 2+]``: the route whose corridor cell (between the left and right
+    columns, where the routes are apart) holds it, else ``-1``; ``[N]`` int64."""
+    xy = torch.as_tensor(np.asarray(xy), dtype=torch.float64)[..., :2].reshape(-1, 2)
+    j = torch.floor(xy[:, 0] + maze.width / 2)
+    i = torch.floor(maze.height / 2 - xy[:, 1])
+    inner = (j >= maze.inner_columns[0]) & (j <= maze.inner_columns[1])
+    routes = torch.full((xy.shape[0],), -1, dtype=torch.int64)
+    for k, row in enumerate(maze.route_rows):
+        routes[inner & (i == row)] = k
+    return routes
+
+
+def route_mass(weights: torch.Tensor, routes: torch.Tensor, num_routes: int) -> list[dict]:
+    """Per column of ``weights`` ``[N, K]`` (e.g. η_z over D_O): ``{route_name: share of the
+    column's total weight on that route's corridor cells}`` (``routes`` from
+    :func:`transition_routes`; the shares of the shared cells make up the rest, ``"none"``)."""
+    weights = torch.as_tensor(weights, dtype=torch.float64)
+    if weights.ndim != 2 or weights.shape[0] != routes.shape[0]:
+        raise ValueError(
+            f"route_mass: weights must be [N={routes.shape[0]}, K], got {tuple(weights.shape)}"
+        )
+    total = weights.sum(0).clamp_min(1e-300)
+    out = []
+    for c in range(weights.shape[1]):
+        share = {
+            route_name(k): float(weights[routes == k, c].sum() / total[c])
+            for k in range(num_routes)
+        }
+        share[NO_ROUTE] = float(weights[routes < 0, c].sum() / total[c])
+        out.append(share)
+    return out
 
 
 def rollout_batch(
@@ -327,7 +363,7 @@ def plot_trajectories(
         name = "expert" if k == 0 else f"skill {k - 1}"
         ax.set_title(f"{name}  success {rates[k]:.2f}\nroutes {share}", fontsize=7)
     if title:
-        fig.suptitle(title, fontsize=9)
+        fig.suptitle(title, fontsize=9, y=1.08)
     return save_figure(fig, path)
 
 
