@@ -661,3 +661,23 @@ def test_save_removes_staging_of_a_killed_save(tmp_path):
     finally:
         child.kill()
         child.wait()
+
+
+def test_terminations_on_the_last_step_load_when_the_card_says_they_are_real(tmp_path):
+    from doi_torchrl.data.layout import TERMINAL_AT_LIMIT
+
+    td = make_transitions().exclude("source")
+    td["next", "terminated"][9] = True  # a goal reached exactly on the time limit's last step
+    td["next", "truncated"][9] = False
+    with pytest.raises(DatasetError, match="time-limit"):
+        OfflineDataset.from_tensordict(td, observation_keys=list(FEATURES), episode_length=10)
+    ds = OfflineDataset.from_tensordict(
+        td, observation_keys=list(FEATURES), episode_length=10, extra={TERMINAL_AT_LIMIT: True}
+    )
+    ds.save(tmp_path / "ds")
+    loaded = OfflineDataset.load(tmp_path / "ds")
+    assert bool(loaded.td["next", "terminated"][9])
+    with pytest.raises(DatasetError, match="terminal_at_limit"):
+        OfflineDataset.from_tensordict(
+            td, observation_keys=list(FEATURES), episode_length=10, extra={TERMINAL_AT_LIMIT: 1}
+        )

@@ -38,6 +38,7 @@ import torch
 from tensordict import TensorDict
 
 from doi_torchrl.data import OfflineDataset, Source
+from doi_torchrl.data.layout import TERMINAL_AT_LIMIT
 from doi_torchrl.data.minari import to_minari
 from doi_torchrl.envs.pointmaze import (
     DEFAULT_EPISODE_STEPS,
@@ -206,6 +207,8 @@ def collect_pointmaze(
         "projection_key": PROJECTION_KEY,
         "preset": name,
         "preset_sizes": dataclasses.asdict(preset),
+        # reaching the goal on the time limit's last step is a real termination
+        TERMINAL_AT_LIMIT: True,
     }
     seconds: dict[str, float] = {}
     try:

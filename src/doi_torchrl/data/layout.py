@@ -46,6 +46,7 @@ from .chunking import DEFAULT_CHUNK_SIZE, chunks
 from .errors import DatasetError
 
 __all__ = [
+    "TERMINAL_AT_LIMIT",
     "BEHAVIOR",
     "BEHAVIORS",
     "DONE",
@@ -284,6 +285,13 @@ def _check_finite(td: TensorDictBase, path: Any, chunk_size: int) -> None:
         start += chunk.shape[0]
 
 
+#: Card ``extra`` flag: the data's terminations are the env's own, also on the time limit's last
+#: step (a goal reached, or a fall, exactly at the limit), as Minari datasets record them. Without
+#: it, a termination on the last step of a full-length episode (or a transition both terminated
+#: and truncated) is refused as a time-limit end recorded as a termination.
+TERMINAL_AT_LIMIT = "terminal_at_limit"
+
+
 def validate_tensordict(
     td: TensorDictBase,
     card: DatasetCard,
@@ -390,8 +398,17 @@ def validate_tensordict(
             found=f"done={bool(flags[DONE][row])}",
             path=path,
         )
+    limit_terminals = card.extra.get(TERMINAL_AT_LIMIT, False)
+    if not isinstance(limit_terminals, bool):
+        raise DatasetError(
+            "card field has the wrong type",
+            key=f"extra.{TERMINAL_AT_LIMIT}",
+            expected="bool",
+            found=f"{type(limit_terminals).__name__} {limit_terminals!r}",
+            path=path,
+        )
     both = flags[TERMINATED] & flags[TRUNCATED]
-    if both.any():
+    if both.any() and not limit_terminals:
         row = int(both.nonzero()[0, 0])
         raise DatasetError(
             f"terminated on a time-limit end (terminated and truncated both true at row {row}); "
@@ -449,7 +466,7 @@ def validate_tensordict(
                 path=path,
             )
         at_limit = flags[TERMINATED] & (step == card.episode_length - 1)
-        if at_limit.any():
+        if at_limit.any() and not limit_terminals:
             row = int(at_limit.nonzero()[0, 0])
             raise DatasetError(
                 f"terminated on a time-limit end (row {row} is step {card.episode_length} of "

@@ -73,6 +73,7 @@ from .layout import (
     OBSERVATION,
     REWARD,
     SOURCE,
+    TERMINAL_AT_LIMIT,
     TERMINATED,
     TRUNCATED,
     _has,
@@ -437,6 +438,9 @@ def from_minari(
         ]
     extra_all = dict(card_ours.get("extra", {})) if extra is None else dict(extra)
     extra_all["minari"] = {"dataset_id": dataset_id, "env_spec": spec}
+    # Minari keeps the env's own terminations and truncations apart: a termination on the time
+    # limit's last step is real (a goal reached or a failure exactly there)
+    extra_all.setdefault(TERMINAL_AT_LIMIT, True)
     try:
         return OfflineDataset.from_tensordict(
             td,
