@@ -555,3 +555,14 @@ def test_overwrite_removes_only_what_the_run_wrote(
     ]
     assert (out_dir / "NOTES.txt").read_text() == "my notes"
     assert (out_dir / "analysis" / "fit.csv").read_text() == "1,2\n"
+
+
+def test_corrupt_expert_ratio_cache_names_its_path(recipe, data_dir, tiny_run, tmp_path):
+    copy = tmp_path / "data"
+    shutil.copytree(data_dir, copy)  # the tiny run filled its expert-ratio cache
+    (cache,) = (copy / "cache").glob("expert_ratios-*.pt")
+    cache.write_bytes(cache.read_bytes()[:64])
+    out_dir = tmp_path / "run"
+    with pytest.raises(ReadBackError, match=rf"expert-ratio cache '{cache}' cannot be loaded"):
+        recipe.run(compose_cfg(tiny_overrides(copy, out_dir, "logger=none")))
+    assert cache.stat().st_size == 64  # reported, not silently replaced
