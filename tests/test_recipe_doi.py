@@ -31,9 +31,11 @@ from doi_torchrl.io import ReadBackError
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPE = REPO / "recipes" / "doi_solo12.py"
-CONFIG_DIR = REPO / "recipes" / "config" / "solo12"
+CONFIG_DIR = REPO / "recipes" / "config"
+#: the code recipes/doi_solo12.py runs (task=solo12), patched in-process by some tests
+DOI_RECIPE = REPO / "recipes" / "doi.py"
 NUM_SKILLS = 3  # the config's default |Z|
-TINY_ITERATIONS = 8  # recipes/config/solo12/preset/tiny.yaml: doi_iterations
+TINY_ITERATIONS = 8  # recipes/config/preset/tiny.yaml: doi_iterations
 TINY_CHECKPOINT_EVERY = 4  # ... checkpoint_every
 # overrides that shorten a tiny run without touching the cached expert ratios (their cache key
 # holds batch_size, the c(s)/SMODICE steps, the widths, lr and gamma, not these)
@@ -122,8 +124,9 @@ def _offline_env(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def recipe():
-    """``recipes/doi_solo12.py`` imported as a module (it is a script, not a package)."""
-    spec = importlib.util.spec_from_file_location("doi_solo12_recipe", RECIPE)
+    """``recipes/doi.py``, the code ``recipes/doi_solo12.py`` runs, imported as a module (it is a
+    script, not a package); runs compose ``doi_solo12``'s config."""
+    spec = importlib.util.spec_from_file_location("doi_recipe", DOI_RECIPE)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -1,8 +1,8 @@
-"""Typed configuration of the SOLO12 recipes: Hydra structured configs, one dataclass per stage.
+"""Typed configuration of the recipes: Hydra structured configs, one dataclass per stage.
 
 The dataclasses are the schema: every key, its type, its default and its meaning live here. The
-YAML files in ``recipes/config/solo12/`` only pick the preset and override values; Hydra checks
-every value's type while composing (``gamma=abc`` or ``num_skills=true`` is refused there, with
+YAML files in ``recipes/config/`` only pick the task and the preset and override values; Hydra
+checks every value's type while composing (``gamma=abc`` or ``num_skills=true`` is refused there, with
 the key), and :func:`validate_config` builds the dataclasses, whose ``__post_init__`` checks the
 ranges, before the recipe writes anything.
 
@@ -13,6 +13,7 @@ stage dataclasses (:class:`RunConfig`, :class:`DataConfig`, :class:`ExpertRatioC
 :class:`ExtractionConfig`.
 
     python recipes/doi_solo12.py preset=tiny epsilon=2 extraction.select=1 preset.bc_steps=500
+    python recipes/doi.py task=minari task.offline=<id> task.expert=<id> preset=tiny
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 __all__ = [
     "ConfigError",
     "DOIConfig",
+    "DOIRecipeConfig",
     "DOISolo12Config",
     "DataConfig",
     "ExpertRatioConfig",
@@ -35,6 +37,7 @@ __all__ = [
     "PresetConfig",
     "RunConfig",
     "SMODICESolo12Config",
+    "TaskConfig",
     "validate_config",
 ]
 
@@ -299,7 +302,61 @@ class DOISolo12Config(SMODICESolo12Config, DOIConfig):
         return SMODICESolo12Config.errors(self) + DOIConfig.errors(self)
 
 
+@dataclass
+class TaskConfig:
+    """The task ``recipes/doi.py`` runs (``task=solo12 | minari``, ``task.<key>=``).
+
+    ``solo12`` reads the top-level ``data_dir``, ``data_seed``, ``expert_features`` and
+    ``skill_features``; ``minari`` reads the keys below."""
+
+    name: str = "solo12"  # which task (doi_torchrl.tasks.TASKS)
+    offline: str | None = None  # minari: id of D_O in the local Minari store (transitions)
+    expert: str | None = None  # minari: id of the expert dataset (only its states are used)
+    # minari: Π read by c(s) and by q(z|s): indices into the flat observation ([0, 1]), key
+    # names of a dict observation (["achieved_goal"]), or [key, indices | null] pairs
+    # (null: the whole flat observation)
+    expert_features: list[Any] | None = None
+    skill_features: list[Any] | None = None
+    # minari: indices into the flat observation the policy reads (null: all of it)
+    policy_observation: list[int] | None = None
+    success_key: str = "success"  # minari: the env's info entry that says the episode succeeded
+
+    def errors(self) -> list[str]:
+        from doi_torchrl.tasks import TASKS
+
+        if self.name not in TASKS:
+            return [f"task.name must be one of {' | '.join(sorted(TASKS))}, got {self.name!r}"]
+        errors = []
+        if self.name == "minari":
+            for key in ("offline", "expert"):
+                if not getattr(self, key):
+                    errors.append(
+                        f"task.{key} must name a dataset of the local Minari store "
+                        f"(task.{key}=<namespace/name-v0>), got {getattr(self, key)!r}"
+                    )
+        for key in ("expert_features", "skill_features"):
+            if getattr(self, key) is not None and len(getattr(self, key)) == 0:
+                errors.append(f"task.{key} must be null or a non-empty list")
+        if self.policy_observation is not None and any(i < 0 for i in self.policy_observation):
+            errors.append(
+                f"task.policy_observation must list indices >= 0, got {self.policy_observation!r}"
+            )
+        return errors
+
+
+@dataclass
+class DOIRecipeConfig(DOISolo12Config):
+    """``recipes/doi.py``: every stage of DOI on the task ``task`` (``recipes/doi_solo12.py``
+    is this with ``task=solo12``)."""
+
+    task: TaskConfig = field(default_factory=TaskConfig)
+
+    def errors(self) -> list[str]:
+        return DOISolo12Config.errors(self) + self.task.errors()
+
+
 _store = ConfigStore.instance()
+_store.store(name="doi_schema", node=DOIRecipeConfig)
 _store.store(name="doi_solo12_schema", node=DOISolo12Config)
 _store.store(name="smodice_solo12_schema", node=SMODICESolo12Config)
 

@@ -1,8 +1,10 @@
-"""The SOLO12 DOI pipeline's stages, shared by ``recipes/doi_solo12.py`` and
-``recipes/smodice_solo12.py``: data and projections → expert ratios (c(s), SMODICE) → DOI →
-policy extraction → evaluation → outputs."""
+"""The DOI pipeline's stages, the same for every task (:mod:`doi_torchrl.tasks`) and shared by
+``recipes/doi.py`` and ``recipes/smodice_solo12.py``: data and projections → expert ratios
+(c(s), SMODICE) → DOI → policy extraction → evaluation → outputs."""
 
-from doi_torchrl.pipeline.data import EXPERT_FEATURES, SKILL_FEATURES, SoloData, load_solo12_data
+from typing import Any
+
+from doi_torchrl.pipeline.data import SoloData, TaskData, build_task_data
 from doi_torchrl.pipeline.expert import ExpertRatios, PairedSampler, train_expert_ratios
 from doi_torchrl.pipeline.outputs import (
     atomic_write_json,
@@ -23,6 +25,8 @@ __all__ = [
     "ExpertRatios",
     "PairedSampler",
     "SoloData",
+    "TaskData",
+    "build_task_data",
     "atomic_write_json",
     "build_doi_loss",
     "dataset_skill_log_weights",
@@ -34,3 +38,12 @@ __all__ = [
     "train_expert_ratios",
     "write_skill_videos",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """The SOLO12 task's names (defined in :mod:`doi_torchrl.tasks.solo12`), as before."""
+    if name in ("EXPERT_FEATURES", "SKILL_FEATURES", "load_solo12_data"):
+        from doi_torchrl.tasks import solo12
+
+        return getattr(solo12, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

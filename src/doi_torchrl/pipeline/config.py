@@ -1,12 +1,14 @@
-"""Stages shared by ``recipes/doi_solo12.py``, ``recipes/smodice_solo12.py`` and
+"""Stages shared by ``recipes/doi.py`` (every task), ``recipes/smodice_solo12.py`` and
 ``recipes/extraction_study.py``, on the typed config (:mod:`doi_torchrl.config`).
 
-They build exactly the same data and expert ratios (so the three share one expert-ratio cache),
-the same policy network and extraction, and evaluate in the same env with the same seeds.
+They build exactly the same data and expert ratios for one task (so the recipes share one
+expert-ratio cache), the same policy network and extraction, and evaluate in the same env with
+the same seeds.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 from typing import Any
@@ -15,11 +17,12 @@ import torch
 
 from doi_torchrl.config import ExtractionConfig
 from doi_torchrl.models import make_actor
-from doi_torchrl.pipeline.data import SoloData, default_data_dir, load_solo12_data
+from doi_torchrl.pipeline.data import TaskData, build_task_data
 from doi_torchrl.pipeline.expert import ExpertRatios, train_expert_ratios
 
 __all__ = [
     "actor_from_config",
+    "task_data",
     "data_dir_from_config",
     "expert_cache_dir",
     "evaluate_from_config",
@@ -30,6 +33,8 @@ __all__ = [
 
 def data_dir_from_config(cfg: Any) -> Path:
     """``cfg.data_dir`` or the shared cache ``outputs/data/solo12-<data preset>-s<data_seed>``."""
+    from doi_torchrl.tasks.solo12 import default_data_dir
+
     return Path(cfg.data_dir or default_data_dir(cfg.preset.data_preset, cfg.data_seed))
 
 
@@ -55,21 +60,44 @@ def expert_cache_dir(data_dir: Path) -> Path:
     return EXTERNAL_EXPERT_CACHE / hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
 
 
-def expert_stage(
-    cfg: Any, device: torch.device, logger: Any = None, *, skill_features: bool = True
-) -> tuple[SoloData, ExpertRatios]:
-    """Datasets with the projections Π, then c(s) and SMODICE's log η_Ẽ (cached), written into
-    the offline working copy as ``"expert_log_weight"``."""
-    p = cfg.preset
-    data_dir = data_dir_from_config(cfg)
-    data = load_solo12_data(
-        data_dir,
-        preset=p.data_preset,
-        seed=cfg.data_seed,
-        expert_features=[tuple(x) for x in cfg.expert_features],
-        skill_features=[tuple(x) for x in cfg.skill_features] if skill_features else [],
-        progress=cfg.progress,
+def task_data(task: Any) -> TaskData:
+    """The working copy of a :class:`~doi_torchrl.tasks.Task`'s datasets (with its statistics)."""
+    data = build_task_data(
+        task.expert,
+        task.offline,
+        task.expert_features,
+        task.skill_features,
+        keep_keys=task.keep_keys,
+        env_options=dict(task.env_options),
+        expert_path=task.expert_path,
+        offline_path=task.offline_path,
     )
+    data.task = task
+    if task.stats is not None:
+        task.stats(data)
+    return data
+
+
+def expert_stage(
+    cfg: Any,
+    device: torch.device,
+    logger: Any = None,
+    *,
+    skill_features: bool = True,
+    task: Any = None,
+) -> tuple[TaskData, ExpertRatios]:
+    """The task's datasets with the projections Π, then c(s) and SMODICE's log η_Ẽ (cached in
+    the task's ``cache_dir``), written into the offline working copy as ``"expert_log_weight"``.
+
+    ``task``: a :class:`~doi_torchrl.tasks.Task` (default: the SOLO12 task of ``cfg``)."""
+    if task is None:
+        from doi_torchrl.tasks.solo12 import solo12_task
+
+        task = solo12_task(cfg, device, skill_features=skill_features)
+    elif not skill_features:
+        task = dataclasses.replace(task, skill_features=[])
+    p = cfg.preset
+    data = task_data(task)
     ratios = train_expert_ratios(
         data,
         batch_size=p.batch_size,
@@ -81,7 +109,7 @@ def expert_stage(
         lr=p.lr,
         seed=cfg.data_seed,
         device=device,
-        cache_dir=expert_cache_dir(data_dir),
+        cache_dir=task.cache_dir,
         logger=logger,
         progress=cfg.progress,
     )
@@ -90,11 +118,15 @@ def expert_stage(
 
 
 def actor_from_config(
-    cfg: Any, data: SoloData, num_skills: int, *, phase_clock: bool = True
+    cfg: Any, data: TaskData, num_skills: int, *, phase_clock: bool = True
 ) -> torch.nn.Module:
-    """π(a|s, z) on the full observation, or without the trailing gait-phase clock."""
+    """π(a|s, z) on the full observation, on the task's ``policy_observation`` indices, or
+    without the trailing gait-phase clock."""
     obs_indices = None
-    if not phase_clock and "phase" in data.offline.observation_keys:
+    task = getattr(data, "task", None)
+    if task is not None and task.policy_observation is not None:
+        obs_indices = [int(i) for i in task.policy_observation]
+    elif not phase_clock and "phase" in data.offline.observation_keys:
         if data.offline.observation_keys[-1] != "phase":
             raise ValueError("the gait-phase clock must be the last observation key to drop it")
         obs_indices = list(range(data.obs_dim - 2))
@@ -110,7 +142,7 @@ def actor_from_config(
 
 def train_policy(
     cfg: Any,
-    data: SoloData,
+    data: TaskData,
     log_weights: torch.Tensor,
     device: torch.device,
     extraction: ExtractionConfig,
@@ -183,7 +215,7 @@ def _fit_policy(cfg, data, log_weights, device, mode, temperature, phase_clock, 
 
 
 def evaluate_from_config(
-    cfg: Any, data: SoloData, actor: torch.nn.Module, num_skills: int, device: torch.device
+    cfg: Any, data: TaskData, actor: torch.nn.Module, num_skills: int, device: torch.device
 ):
     """:func:`~doi_torchrl.evaluation.evaluate_skills` in the env the data was collected in,
     against the scripted reference gait from the same initial states."""

@@ -1,9 +1,8 @@
-"""Stage 0 of the SOLO12 pipeline: datasets and the observation projections Π.
+"""Stage 0 of the DOI pipeline: the working copy of a task's datasets, with the projections Π.
 
-:func:`load_solo12_data` reads the datasets of a ``data_dir`` (collected into the project's cache
-folder when none is named), validates them against the SOLO12 env's specs, and builds the
-in-memory working copy the training stages sample from: the keys V, π and the discriminators
-read, plus two projected feature keys
+:func:`build_task_data` takes a task's D_E and D_O (:class:`~doi_torchrl.tasks.Task`) and builds
+the in-memory working copy the training stages sample from: the keys V, π and the
+discriminators read, plus two projected feature keys
 
 * ``"expert_features"``: what the expert classifier c(s) reads, standardised with the **expert**
   data's statistics (docs/algorithm.md, "Pitfalls": with D_O's statistics the gradient penalty
@@ -11,20 +10,20 @@ read, plus two projected feature keys
 * ``"skill_features"``: what the skill discriminator q(z|s) reads, standardised with D_O's.
 
 Only the first state of a transition is projected: R_E(s) and log q(z|s) are functions of s.
+The SOLO12 task's loader (:func:`doi_torchrl.tasks.solo12.load_solo12_data`, also importable
+from here) is one user of it.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict
 
-from doi_torchrl.data import DatasetError, OfflineDataset, validate_pair
+from doi_torchrl.data import OfflineDataset, validate_pair
 from doi_torchrl.data.layout import (
     ACTION,
     EXPERT_LOG_WEIGHT,
@@ -34,35 +33,33 @@ from doi_torchrl.data.layout import (
     TERMINATED,
 )
 from doi_torchrl.data.normalization import mean_std
-from doi_torchrl.evaluation import SF_KEYS, sf_feature_values
 from doi_torchrl.models import FeatureProjection
 
 __all__ = [
     "DOI_KEYS",
-    "EXPERT_FEATURES",
     "EXPERT_FEATURES_KEY",
     "OFFLINE_KEYS",
-    "SKILL_FEATURES",
     "SKILL_FEATURES_KEY",
     "VALUE_KEYS",
     "SoloData",
-    "default_data_dir",
-    "load_solo12_data",
+    "TaskData",
+    "build_task_data",
     "projection",
 ]
 
-FeatureSpec = Sequence[tuple[str, Sequence[int] | None]]
+#: The SOLO12 task's names, importable from here as before (defined in doi_torchrl.tasks.solo12).
+_SOLO12 = ("EXPERT_FEATURES", "SKILL_FEATURES", "default_data_dir", "load_solo12_data")
 
-#: c(s) reads body-frame (v_x, v_y, ω_z): the paper's expert projection.
-EXPERT_FEATURES: FeatureSpec = (("base_linvel", (0, 1)), ("base_angvel", (2,)))
-#: q(z|s) reads the state minus the expert projection (the neutral default).
-SKILL_FEATURES: FeatureSpec = (
-    ("base_height", None),
-    ("base_linvel", (2,)),
-    ("base_angvel", (0, 1)),
-    ("gravity", None),
-    ("joint_pos", None),
-)
+
+def __getattr__(name: str) -> Any:
+    if name in _SOLO12:
+        from doi_torchrl.tasks import solo12
+
+        return getattr(solo12, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+FeatureSpec = Sequence[tuple[str, Sequence[int] | None]]
 
 #: Where the working copies hold the projected features.
 EXPERT_FEATURES_KEY = "expert_features"
@@ -75,46 +72,17 @@ OFFLINE_KEYS = (*VALUE_KEYS, ACTION, IS_INIT, SOURCE)
 DOI_KEYS = (*VALUE_KEYS, SKILL_FEATURES_KEY, EXPERT_LOG_WEIGHT)
 
 
-def default_data_dir(preset: str, seed: int) -> Path:
-    """The project's data cache folder ``outputs/data/solo12-<preset>-s<seed>``."""
-    return Path(f"outputs/data/solo12-{preset}-s{seed}")
-
-
 def projection(spec: FeatureSpec, out_key: str, stats=None) -> FeatureProjection:
     """A :class:`~doi_torchrl.models.FeatureProjection` from a config-style spec."""
     return FeatureProjection([(k, None if i is None else list(i)) for k, i in spec], out_key, stats)
 
 
-def _check_against_env(
-    ds: OfflineDataset, env_options: dict[str, Any], *, actions: bool, path: Any
-) -> None:
-    """Refuse data whose observation (and action) dtype or width differs from the env's."""
-    from doi_torchrl.envs import Solo12Env
-
-    env = Solo12Env(1, **env_options)
-    try:
-        specs = {OBSERVATION: env.observation_spec[OBSERVATION]}
-        if actions:
-            specs[ACTION] = env.action_spec
-    finally:
-        env.close()
-    n = len(ds)
-    for key, spec in specs.items():
-        value = ds.td.get(key)
-        want = [n, *spec.shape[1:]]
-        if value.dtype != spec.dtype or list(value.shape) != want:
-            raise DatasetError(
-                "data does not fit the SOLO12 env it is trained and evaluated in",
-                key=key,
-                expected=f"shape {want} dtype {spec.dtype} (env options {env_options})",
-                found=f"shape {list(value.shape)} dtype {value.dtype}",
-                path=path,
-            )
-
-
 @dataclass
-class SoloData:
-    """The working copy of D_E and D_O for one pipeline run."""
+class TaskData:
+    """The working copy of D_E and D_O for one pipeline run.
+
+    ``sf_stats``: SOLO12's successor-feature standardisation (``None`` for other tasks);
+    ``task``: the :class:`~doi_torchrl.tasks.Task` it was built from."""
 
     expert: OfflineDataset
     offline: OfflineDataset
@@ -124,8 +92,9 @@ class SoloData:
     observation_stats: tuple[torch.Tensor, torch.Tensor]
     expert_feature_stats: tuple[torch.Tensor, torch.Tensor]
     skill_feature_stats: tuple[torch.Tensor, torch.Tensor] | None
-    sf_stats: tuple[torch.Tensor, torch.Tensor]
+    sf_stats: tuple[torch.Tensor, torch.Tensor] | None = None
     source_names: list[str] = field(default_factory=list)
+    task: Any = None
 
     @property
     def obs_dim(self) -> int:
@@ -140,50 +109,47 @@ class SoloData:
         return self.offline_td["is_init"].reshape(-1).nonzero().squeeze(-1)
 
 
-def load_solo12_data(
-    data_dir: str | os.PathLike | None = None,
+#: The working copy's former name (SOLO12 was the only task).
+SoloData = TaskData
+
+
+def build_task_data(
+    expert: OfflineDataset,
+    offline: OfflineDataset,
+    expert_features: FeatureSpec,
+    skill_features: FeatureSpec,
     *,
-    preset: str = "quick",
-    seed: int = 0,
-    expert_features: FeatureSpec = EXPERT_FEATURES,
-    skill_features: FeatureSpec = SKILL_FEATURES,
-    progress: bool = True,
-    cache: bool | None = None,
-) -> SoloData:
-    """The datasets in ``data_dir``, validated, with the projected features computed once.
+    keep_keys: Sequence[str] = (),
+    env_options: dict[str, Any] | None = None,
+    expert_path: Any = None,
+    offline_path: Any = None,
+) -> TaskData:
+    """The working copy of ``expert`` (D_E) and ``offline`` (D_O) with the projected features.
 
-    ``data_dir=None`` (or :func:`default_data_dir`) is the project's cache folder: collected
-    with :func:`doi_torchrl.collect.ensure_datasets` if absent, refreshed (after saying why)
-    if it was made with another preset/seed or does not load. Any other ``data_dir`` is read,
-    never replaced: datasets that do not load or were collected with another configuration
-    stop the run with the reason; an absent or empty one is collected into. ``cache``
-    overrides which of the two a folder is. Concurrent runs on one folder wait for one
-    another instead of collecting it twice.
+    ``keep_keys``: further keys of both datasets to keep (a task's evaluation statistics).
+    Refuses (naming the key and the files) feature keys missing from or shaped differently in
+    the two datasets and flat observations of different widths. D_O without ``"source"`` is
+    one source named ``"offline"``.
     """
-    from doi_torchrl.collect import ensure_datasets
-
-    default = default_data_dir(preset, seed)
-    data_dir = default if data_dir is None else Path(data_dir)
-    if cache is None:
-        cache = data_dir.resolve() == default.resolve()
-    expert_path, offline_path = ensure_datasets(
-        data_dir, preset, seed, progress=progress, cache=cache
-    )
-    expert = OfflineDataset.load(expert_path, expert=True)
-    offline = OfflineDataset.load(offline_path, expert=False)
-    env_options = dict(offline.card.extra.get("env_options", {}))
-    _check_against_env(expert, env_options, actions=False, path=expert_path)
-    _check_against_env(offline, env_options, actions=True, path=offline_path)
-    # the evaluation's successor features are standardised with D_O's statistics
-    feature_keys = sorted({k for k, _ in (*expert_features, *skill_features)} | set(SF_KEYS))
+    feature_keys = sorted({k for k, _ in (*expert_features, *skill_features)} | set(keep_keys))
     validate_pair(expert, offline, feature_keys)
-    if expert.td["observation"].shape[-1] != offline.td["observation"].shape[-1]:
+    if expert.td[OBSERVATION].shape[-1] != offline.td[OBSERVATION].shape[-1]:
         raise ValueError(
-            f"'observation' has {expert.td['observation'].shape[-1]} features in {expert_path} "
-            f"but {offline.td['observation'].shape[-1]} in {offline_path}"
+            f"'observation' has {expert.td[OBSERVATION].shape[-1]} features in {expert_path} "
+            f"but {offline.td[OBSERVATION].shape[-1]} in {offline_path}"
         )
-    offline_td = offline.td.select(*OFFLINE_KEYS, *feature_keys, strict=True).to_tensordict()
-    expert_src = expert.td.select("observation", *feature_keys, strict=True)
+    state_keys = [k for k in feature_keys if k != OBSERVATION]
+    source_names = [s.name for s in offline.card.sources]
+    offline_keys = list(OFFLINE_KEYS)
+    if SOURCE not in offline.td.keys():
+        offline_keys.remove(SOURCE)
+    offline_td = offline.td.select(*offline_keys, *state_keys, strict=True).to_tensordict()
+    if SOURCE not in offline_td.keys():
+        offline_td.set(SOURCE, torch.zeros(offline_td.shape[0], dtype=torch.int64))
+        source_names = ["offline"]
+    elif not source_names:
+        source_names = [f"source_{i}" for i in range(int(offline_td[SOURCE].max()) + 1)]
+    expert_src = expert.td.select(OBSERVATION, *state_keys, strict=True)
     expert_td = expert_src.to_tensordict()
 
     # c(s) reads Π_E(s) standardised with the expert's statistics, for both datasets
@@ -200,18 +166,15 @@ def load_solo12_data(
 
     # Recomputed rather than read from the cards: the cards' float64 chunked statistics differ
     # from these by up to one float32 ulp, which would change every trained network's bits.
-    obs_stats = mean_std(offline_td["observation"])
-    sf_stats = mean_std(sf_feature_values(offline_td))
-    card = offline.card
-    return SoloData(
+    obs_stats = mean_std(offline_td[OBSERVATION])
+    return TaskData(
         expert=expert,
         offline=offline,
         offline_td=offline_td,
         expert_td=expert_td,
-        env_options=env_options,
+        env_options=dict(env_options or {}),
         observation_stats=obs_stats,
         expert_feature_stats=exp_stats,
         skill_feature_stats=skill_stats,
-        sf_stats=sf_stats,
-        source_names=[s.name for s in card.sources],
+        source_names=source_names,
     )

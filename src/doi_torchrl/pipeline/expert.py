@@ -1,4 +1,4 @@
-"""Stages 1-2 of the SOLO12 pipeline (Algorithm 1's pre-computation): the state discriminator
+"""Stages 1-2 of the DOI pipeline (Algorithm 1's pre-computation): the state discriminator
 c(s) and SMODICE's expert ratios log η_Ẽ(s, a) for every transition of D_O.
 
 The result does not depend on ε, |Z| or α, so it is cached (atomically) next to the datasets,
@@ -22,7 +22,7 @@ from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.io import load_torch
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
-from doi_torchrl.pipeline.data import SoloData
+from doi_torchrl.pipeline.data import TaskData
 from doi_torchrl.trainers import (
     atomic_save,
     precompute_expert_log_weights,
@@ -59,7 +59,7 @@ class ExpertRatios:
     info: dict[str, Any]
 
 
-def _cache_key(data: SoloData, settings: dict[str, Any]) -> str:
+def _cache_key(data: TaskData, settings: dict[str, Any]) -> str:
     card = data.offline.card
     blob = json.dumps(
         {
@@ -80,7 +80,7 @@ def source_mass(weights: torch.Tensor, source: torch.Tensor, names: list[str]) -
 
 
 def train_expert_ratios(
-    data: SoloData,
+    data: TaskData,
     *,
     batch_size: int,
     disc_steps: int,

@@ -1,4 +1,4 @@
-"""Stages 3-4 of the SOLO12 pipeline: DOI (Algorithm 1's loop) and skill-policy extraction.
+"""Stages 3-4 of the DOI pipeline: DOI (Algorithm 1's loop) and skill-policy extraction.
 
 DOI runs as ratios only (``actor_network=None``): its output is η_z(s, a) for every transition
 of D_O. The skill policy is then fitted once to those fixed weights
@@ -19,14 +19,14 @@ from doi_torchrl.metrics import eta_l1_distance, kl_estimate, weight_diagnostics
 from doi_torchrl.models import make_skill_discriminator, make_value_network
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.functional import EXPERT_LOG_WEIGHT_FLOOR, normalize_log_weights
-from doi_torchrl.pipeline.data import DOI_KEYS, SoloData
+from doi_torchrl.pipeline.data import DOI_KEYS, TaskData
 from doi_torchrl.pipeline.expert import source_mass
 
 __all__ = ["build_doi_loss", "dataset_skill_log_weights", "skill_weight_report"]
 
 
 def build_doi_loss(
-    data: SoloData,
+    data: TaskData,
     *,
     num_skills: int,
     epsilon: float,
@@ -74,7 +74,7 @@ def dataset_skill_log_weights(
 
 
 def skill_weight_report(
-    log_eta: torch.Tensor, log_eta_expert: torch.Tensor, data: SoloData
+    log_eta: torch.Tensor, log_eta_expert: torch.Tensor, data: TaskData
 ) -> dict[str, Any]:
     """Whole-dataset offline metrics: η ℓ1 distance, φ_z (Lemma 3.4), ESS, mass by source."""
     eta = log_eta.exp()

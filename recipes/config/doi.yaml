@@ -1,0 +1,22 @@
+# DOI on any task (python recipes/doi.py task=<name>). Every key, its type, default and meaning
+# is defined in src/doi_torchrl/config.py (DOIRecipeConfig, TaskConfig); this file only picks the
+# task and the preset and sets Hydra's folders. E.g.
+#   python recipes/doi.py task=solo12 preset=tiny epsilon=2 logger=none
+#   python recipes/doi.py task=minari task.offline=<id> task.expert=<id> preset=tiny
+# The preset (tiny | quick | paper) sets dataset size (SOLO12) and step counts.
+defaults:
+  - doi_schema
+  - _self_
+  - task: solo12
+  - preset: quick
+  - override hydra/job_logging: stdout
+
+hydra:
+  output_subdir: null     # the recipe writes its own config.json into out_dir
+  run:
+    dir: .
+  sweep:                  # multirun (-m): one out_dir per job
+    dir: multirun/doi_${task.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}-eps${epsilon}-z${num_skills}-s${seed}
+  job:
+    chdir: false

@@ -1,0 +1,288 @@
+"""Diverse Offline Imitation on any task, end to end.
+
+    python recipes/doi.py                                        # SOLO12, quick preset
+    python recipes/doi.py task=solo12 preset=tiny epsilon=2 logger=none
+    python recipes/doi.py task=minari task.offline=<D_O id> task.expert=<D_E id> \
+        task.expert_features=[0,1] task.skill_features=[0,1] preset=tiny
+    python recipes/doi.py -m epsilon=0,1,2,4 seed=0,1           # Hydra multirun
+
+Stages (Algorithm 1 of the paper; docs/algorithm.md, "Execution order"), the same for every task
+(src/doi_torchrl/tasks/: the datasets, the projections Π, the env and the task's evaluation):
+  0. datasets D_E (expert states) and D_O (offline transitions), with the projections Π
+  1. state discriminator c(s) on the expert projection           -> SMODICE reward R_E
+  2. SMODICE value V_E -> log η_Ẽ(s, a) for every transition of D_O (cached: ε-independent)
+  3. DOI: V_z, q(z|s), μ_z alternating (eq. 11-14) -> η_z(s, a) for every transition
+  4. skill policies π(a|s, z) by weighted BC on η_z (Lemma 3.2)
+  5. evaluation in the task's env: return % of the expert, the task's own metrics
+  6. outputs in out_dir: metrics.json, plots, videos, checkpoints, exported policies
+
+``recipes/doi_solo12.py`` is this recipe with task=solo12 (its own default folders).
+The configuration is typed (src/doi_torchrl/config.py, DOIRecipeConfig and TaskConfig; tasks in
+recipes/config/task/, presets in recipes/config/preset/): a value of the wrong type or out of
+range is refused, naming the key, before anything is written. One run works in an out_dir at a
+time (an OS lock); re-running the same config there resumes it, a different one is refused
+unless overwrite=true (doi_torchrl.pipeline.runs.open_run_dir has the rule).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from doi_torchrl.config import DOIRecipeConfig, validate_config
+from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch, read_json
+from doi_torchrl.metrics import RunHistory, RunMetrics
+from doi_torchrl.pipeline import (
+    build_doi_loss,
+    dataset_skill_log_weights,
+    export_policies,
+    plot_source_mass,
+    plot_training,
+    skill_weight_report,
+)
+from doi_torchrl.pipeline.config import (
+    actor_from_config,
+    expert_stage,
+    train_policy,
+)
+from doi_torchrl.pipeline.runs import (
+    close_logger,
+    log_files,
+    make_logger,
+    open_run_dir,
+    resolve_device,
+    run_signature,
+)
+from doi_torchrl.pipeline.skills import DOI_KEYS
+from doi_torchrl.tasks import Task, make_task
+from doi_torchrl.tasks.base import TaskRunMetrics
+from doi_torchrl.trainers import DOITrainer
+
+
+def task_name(cfg: DOIRecipeConfig | DictConfig) -> str:
+    task = getattr(cfg, "task", None)
+    return "solo12" if task is None else task.name
+
+
+def default_out_dir(cfg: DOIRecipeConfig | DictConfig) -> Path:
+    try:  # Hydra multirun: one directory per job
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        hc = HydraConfig.get()
+        if hc.mode == RunMode.MULTIRUN:
+            return Path(hc.sweep.dir) / hc.sweep.subdir
+    except (ImportError, ValueError):
+        pass
+    name = f"eps{cfg.epsilon}-z{cfg.num_skills}-a{cfg.diversity_scale}-s{cfg.seed}"
+    return Path("outputs") / f"doi_{task_name(cfg)}" / cfg.preset.name / name
+
+
+# ----------------------------------------------------------------------------------- the job
+def run(dict_cfg: DictConfig) -> dict:
+    cfg: DOIRecipeConfig = validate_config(dict_cfg)  # ranges checked before anything is written
+    device = resolve_device(cfg.device)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    signature = run_signature(dict_cfg)
+    if task_name(cfg) == "solo12":  # the signature SOLO12 runs had before there were tasks
+        signature.pop("task", None)
+    out_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(cfg)
+    lock, resumed = open_run_dir(out_dir, signature, cfg.overwrite)
+    with lock:  # this process alone works in out_dir until the run ends, however it ends
+        return _run(cfg, out_dir, resumed, signature, device)
+
+
+def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, device) -> dict:
+    P = cfg.preset
+    logger = make_logger(cfg, out_dir, signature)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        timings[name] = round(time.perf_counter() - t0 - sum(timings.values()), 2)
+
+    # 0-2. datasets and projections Π; expert classifier c(s) and SMODICE log η_Ẽ (cached)
+    task: Task = make_task(cfg, device)
+    data, ratios = expert_stage(cfg, device, logger, task=task)
+    lap("data_and_expert_ratios")
+
+    # 3. DOI: alternating phases over V_z, q(z|s), μ_z
+    loss = build_doi_loss(
+        data,
+        num_skills=cfg.num_skills,
+        epsilon=cfg.epsilon,
+        gamma=cfg.gamma,
+        diversity_scale=cfg.diversity_scale,
+        ensemble_size=cfg.ensemble_size,
+        info_gain_coef=cfg.info_gain_coef,
+        fixed_multiplier=cfg.fixed_multiplier,
+        hidden=tuple(P.hidden),
+        disc_hidden=tuple(P.disc_hidden),
+        seed=cfg.seed,
+    )
+    sampler = TransitionSampler(
+        data.offline_td,
+        P.batch_size,
+        keys=list(DOI_KEYS),
+        initial_indices=data.initial_indices,
+        initial_keys=["observation"],
+        seed=cfg.seed,
+        device=device,
+    )
+    steps = P.steps_per_phase
+    trainer = DOITrainer(
+        loss,
+        sampler,
+        lrs={"value": P.lr, "discriminator": P.skill_disc_lr, "multiplier": P.multiplier_lr},
+        value_weight_decay=1e-4,
+        steps_per_phase=(steps.value, steps.discriminator, steps.multiplier, steps.actor),
+        logger=logger,
+        checkpoint_dir=out_dir / "checkpoints",
+        checkpoint_every=P.checkpoint_every,
+        device=device,
+    )
+    if resumed and trainer.load_checkpoint():
+        print(f"DOI resumed at iteration {trainer.iteration}/{P.doi_iterations}")
+    history = trainer.train(P.doi_iterations, progress=cfg.progress)
+    log_eta = dataset_skill_log_weights(loss, data.offline_td, device=device)
+    offline = skill_weight_report(log_eta, ratios.log_weights, data)
+    lap("doi")
+
+    # 4. skill policies by weighted BC on the fixed η_z
+    policy_file = out_dir / "checkpoints" / "policy.pt"
+    selection_file = out_dir / "checkpoints" / "policy_selection.json"
+    if resumed and policy_file.exists():
+        actor = actor_from_config(cfg, data, cfg.num_skills, phase_clock=cfg.extraction.phase_clock)
+        actor = actor.to(device)
+        actor.load_state_dict(load_torch(policy_file, "skill policy", map_location=device))
+        if selection_file.exists():
+            actor.selection_scores = read_json(selection_file, "policy selection scores")
+    else:
+        actor = train_policy(
+            cfg, data, log_eta, device, cfg.extraction, seed=cfg.seed, logger=logger
+        )
+        atomic_write_json(getattr(actor, "selection_scores", None), selection_file)
+        atomic_save_torch(actor.state_dict(), policy_file)
+    lap("policy_extraction")
+
+    # 5. evaluation in the task's env (SOLO12: every skill at once, the expert gait beside it)
+    evaluation = task.evaluate(data, actor, cfg.num_skills, device)
+    lap("evaluation")
+
+    # 6. outputs
+    ev = dict(evaluation.metrics)
+    known = ("sf_l2_distance", "return_pct_expert", "base_height_std", "expert_return", "per_skill")
+    record_cls = RunMetrics if "base_height_std" in ev else TaskRunMetrics
+    record = record_cls(
+        epsilon=cfg.epsilon,
+        num_skills=cfg.num_skills,
+        diversity_scale=cfg.diversity_scale,
+        seed=cfg.seed,
+        preset=P.name,
+        eta_l1_distance=offline["eta_l1_distance"],
+        sf_l2_distance=ev.get("sf_l2_distance"),
+        return_pct_expert=ev["return_pct_expert"],
+        base_height_std=ev.get("base_height_std"),
+        kl_estimate=offline["kl_estimate_dataset"],
+        kl_estimate_batch=history["kl_estimate"][-1],
+        multiplier=[float(x) for x in loss.multiplier.detach().cpu()],
+        expert_return=ev.get("expert_return"),
+        per_skill=ev["per_skill"],
+        eta_mass_by_source=offline["eta_mass_by_source"],
+        expert_eta_mass_by_source=ratios.info["eta_mass_by_source"],
+        expert_ratios={k: v for k, v in ratios.info.items() if k != "eta_mass_by_source"},
+        weights=offline["weights"],
+        features={
+            "expert_classifier": _spec_json(task.expert_features, cfg.expert_features),
+            "skill_discriminator": _spec_json(task.skill_features, cfg.skill_features),
+        },
+        extraction={
+            **dataclasses.asdict(cfg.extraction),
+            "selection_scores": getattr(actor, "selection_scores", None),
+        },
+        device=str(device),
+        extra={k: v for k, v in ev.items() if k not in known},
+    )
+    plots = {
+        "eta_by_source": plot_source_mass(
+            offline["eta_mass_by_source"],
+            out_dir / "plots" / "eta_by_source.png",
+            expert_mass=ratios.info["eta_mass_by_source"],
+            title=f"η_z over D_O by source (ε = {cfg.epsilon})",
+        ),
+        "training": plot_training(history, cfg.epsilon, out_dir / "plots" / "training.png"),
+    }
+    RunHistory.from_dict(history, num_skills=cfg.num_skills).write(out_dir / "history.json")
+    task_plots, videos = task.pictures(cfg, data, actor, cfg.num_skills, out_dir, evaluation)
+    plots.update(task_plots)
+    export_policies(
+        actor,
+        cfg.num_skills,
+        data.obs_dim,
+        out_dir / "policies",
+        {
+            "observation_keys": list(data.offline.observation_keys),
+            "env_options": data.env_options,
+            **task.export_info,
+            "usage": "torch.export.load('skill_<z>.pt2').module()(observation[B, obs_dim])",
+        },
+    )
+    lap("outputs")
+    record.timings_s = timings
+    record.total_time_s = round(time.perf_counter() - t0, 2)
+    record.write(out_dir / "metrics.json")
+    metrics = record.to_dict()
+    if logger is not None:
+        scalars = {"eta_l1_distance": float(metrics["eta_l1_distance"]), **evaluation.scalars}
+        for key, value in scalars.items():
+            logger.log_scalar(f"eval/{key}", value, step=trainer.iteration)
+        log_files(logger, plots, videos)
+        close_logger(logger)
+    print_summary(metrics, out_dir, task)
+    return metrics
+
+
+def _spec_json(spec, configured) -> list:
+    """A projection as metrics.json records it: as configured where the task took it from the
+    top-level keys (SOLO12), else as ``[key, indices | null]`` pairs."""
+    pairs = [[k, None if i is None else list(i)] for k, i in spec]
+    as_configured = [[k, None if i is None else list(i)] for k, i in configured]
+    return configured if pairs == as_configured else pairs
+
+
+def print_summary(metrics: dict, out_dir: Path, task: Task) -> None:
+    if task.summary is not None:
+        task.summary(metrics, out_dir)
+        return
+    print(
+        f"\nDOI on {task.name}: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
+        f"α = {metrics['diversity_scale']}  ->  {out_dir}"
+    )
+    print(
+        f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   return "
+        f"{metrics['return_pct_expert']:.1f}% of expert"
+    )
+    for s, phi in zip(metrics["per_skill"], metrics["kl_estimate"], strict=True):
+        print(f"  skill {s['skill']}: return {s['return_pct_expert']:.1f}%  φ_z {phi:.2f}")
+    print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
+
+
+@hydra.main(config_path="config", config_name="doi", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    metrics = run(cfg)
+    return metrics["return_pct_expert"]
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,367 @@
+"""DOI on any pair of local Minari datasets (``recipes/doi.py task=minari``).
+
+* D_O: ``task.offline`` read with :func:`~doi_torchrl.data.from_minari` (transitions);
+* D_E: ``task.expert`` read with ``from_minari(id, expert=True)``: only its states (and, for the
+  reference return, its rewards) are used;
+* Π of c(s) and q(z|s): ``task.expert_features`` / ``task.skill_features``, indices into the
+  flat observation, names of a dict observation's entries, or ``[key, indices | null]`` pairs
+  (:func:`~doi_torchrl.tasks.feature_spec`; default: the whole flat observation);
+* evaluation: in the env Minari recovers from the offline dataset
+  (``minari.load_dataset(id).recover_environment()``), ``num_skills × preset.eval_rollouts``
+  episodes of at most ``preset.eval_steps`` steps run in lockstep (:class:`GymBatch`), the
+  policy's deterministic action clipped to the action space. Reported: ``return_pct_expert``
+  (each skill's mean episode return against the expert dataset's mean episode return),
+  ``success_rate`` where the env's ``info`` holds ``task.success_key``, and ``sf_l2_distance``
+  on the skill projection (standardised with D_O's statistics, as q(z|s) reads it);
+  ``plots/skill_features.png`` draws each skill's visited states in the first two skill
+  features, and ``videos/skill_<z>.mp4`` one episode per skill where the env renders.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from doi_torchrl.data import DatasetError, OfflineDataset, from_minari
+from doi_torchrl.data.layout import ACTION, EPISODE, OBSERVATION, REWARD
+from doi_torchrl.data.minari import _flat_names, _leaf, minari_dataset_path
+from doi_torchrl.metrics import successor_feature_distance, successor_features
+from doi_torchrl.pipeline.data import TaskData, projection
+from doi_torchrl.tasks.base import Task, TaskEvaluation, feature_spec
+
+__all__ = ["GymBatch", "expert_mean_return", "minari_cache_dir", "minari_task"]
+
+#: Where the expert ratios of Minari datasets are cached (the Minari store is only ever read).
+MINARI_EXPERT_CACHE = Path("outputs") / "cache" / "expert_ratios"
+
+
+def minari_cache_dir(*dataset_ids: str) -> Path:
+    """A folder under :data:`MINARI_EXPERT_CACHE` named after the datasets' resolved paths and
+    their files' sizes and modification times (a dataset written again gets a new folder)."""
+    stamp = []
+    for dataset_id in dataset_ids:
+        root = minari_dataset_path(dataset_id).resolve()
+        stamp.append(str(root))
+        for f in sorted(p for p in root.rglob("*") if p.is_file()):
+            st = f.stat()
+            stamp.append(f"{f.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}")
+    return MINARI_EXPERT_CACHE / (
+        "minari-" + hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
+    )
+
+
+def expert_mean_return(expert: OfflineDataset, dataset_id: str) -> float:
+    """Mean episode return of a dataset (its ``("next", "reward")`` summed per episode)."""
+    td = expert.td
+    if REWARD not in td.keys(include_nested=True):
+        raise DatasetError(
+            "expert dataset holds no rewards: return % of the expert is undefined",
+            key=REWARD,
+            path=dataset_id,
+        )
+    episode = td[EPISODE].reshape(-1).long()
+    _, index = torch.unique(episode, return_inverse=True)
+    sums = torch.zeros(int(index.max()) + 1, dtype=torch.float64)
+    sums.index_add_(0, index, td[REWARD].reshape(-1).double())
+    value = float(sums.mean())
+    if not np.isfinite(value) or abs(value) < 1e-8:
+        raise DatasetError(
+            "the expert dataset's mean episode return is 0 (or not finite): return % of the "
+            "expert is undefined",
+            key=REWARD,
+            found=f"mean episode return {value}",
+            path=dataset_id,
+        )
+    return value
+
+
+class GymBatch:
+    """``num_envs`` gymnasium envs stepped in lockstep, observations as ``[N, D]`` tensors laid
+    out as :func:`~doi_torchrl.data.from_minari` lays them out (dict entries by their flattened
+    names, ``"observation"`` their concatenation in ``observation_keys`` order).
+
+    An env that terminated or was truncated is no longer stepped: it repeats its last
+    observation and reports zero reward with ``alive = False``."""
+
+    def __init__(self, make_one, num_envs: int, observation_keys: list[str]) -> None:
+        self.envs = [make_one() for _ in range(num_envs)]
+        space = self.envs[0].observation_space
+        self.paths = dict((name, path) for path, name in _flat_names(space))
+        self.keys = list(observation_keys) or [OBSERVATION]
+        self.is_dict = bool(observation_keys)
+        act = self.envs[0].action_space
+        self.low = torch.as_tensor(act.low, dtype=torch.float32)
+        self.high = torch.as_tensor(act.high, dtype=torch.float32)
+        self.alive = torch.ones(num_envs, dtype=torch.bool)
+        self._last: list[Any] = []
+
+    def _td(self, observations: list[Any]) -> TensorDict:
+        n = len(observations)
+        td = TensorDict({}, batch_size=[n])
+        if self.is_dict:
+            for name in self.keys:
+                path = self.paths[name]
+                value = [
+                    np.asarray(_leaf(o, path), dtype=np.float32).reshape(-1) for o in observations
+                ]
+                td.set(name, torch.as_tensor(np.stack(value)))
+            td.set(OBSERVATION, torch.cat([td[k] for k in self.keys], -1))
+        else:
+            value = [np.asarray(o, dtype=np.float32).reshape(-1) for o in observations]
+            td.set(OBSERVATION, torch.as_tensor(np.stack(value)))
+        return td
+
+    def reset(self, seed: int) -> TensorDict:
+        self.alive[:] = True
+        self._last = [env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]
+        return self._td(self._last)
+
+    def step(self, action: torch.Tensor, success_key: str):
+        action = torch.maximum(torch.minimum(action.detach().cpu().float(), self.high), self.low)
+        n = len(self.envs)
+        reward = torch.zeros(n)
+        success = torch.zeros(n, dtype=torch.bool)
+        has_success = False
+        for i, env in enumerate(self.envs):
+            if not self.alive[i]:
+                continue
+            obs, r, term, trunc, info = env.step(action[i].numpy())
+            self._last[i] = obs
+            reward[i] = float(r)
+            if success_key in info:
+                has_success = True
+                success[i] = bool(info[success_key])
+            if term or trunc:
+                self.alive[i] = False
+        return self._td(self._last), reward, success, has_success
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _features(td: TensorDict, spec, stats) -> torch.Tensor:
+    raw = projection(spec, "_").project(td)
+    return raw if stats is None else (raw - stats[0]) / stats[1]
+
+
+@torch.no_grad()
+def _rollouts(cfg, data: TaskData, actor, num_skills: int, make_env, success_key: str):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from doi_torchrl.models import SkillConditionedPolicy
+
+    episodes = cfg.preset.eval_rollouts
+    n = num_skills * episodes
+    skills = torch.arange(num_skills).repeat_interleave(episodes)
+    env = make_env(n, 10_000 + cfg.seed)
+    policy = SkillConditionedPolicy(actor, skills, num_skills).cpu()
+    td = env.reset(10_000 + cfg.seed)
+    returns = torch.zeros(n)
+    lengths = torch.zeros(n)
+    succeeded = torch.zeros(n, dtype=torch.bool)
+    reported = False
+    feats, valid = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(cfg.preset.eval_steps):
+            if not env.alive.any():
+                break
+            alive = env.alive.clone()
+            feats.append(_features(td, data.task.skill_features, data.skill_feature_stats))
+            valid.append(alive)
+            action = policy(td.clone())[ACTION]
+            td, reward, success, has_success = env.step(action, success_key)
+            reported |= has_success
+            returns += reward * alive
+            lengths += alive.float()
+            succeeded |= success & alive
+    env.close()
+    return (
+        skills,
+        returns,
+        lengths,
+        succeeded,
+        reported,
+        torch.stack(feats, 1),
+        torch.stack(valid, 1),
+    )
+
+
+def _evaluate(
+    cfg, data: TaskData, actor, num_skills: int, make_env, expert_return: float, success_key: str
+):
+    skills, returns, lengths, succeeded, reported, feats, valid = _rollouts(
+        cfg, data, actor, num_skills, make_env, success_key
+    )
+    e = cfg.preset.eval_rollouts
+    per_skill, scalars = [], {}
+    for z in range(num_skills):
+        rows = skills == z
+        entry = {
+            "skill": z,
+            "return_pct_expert": float(100.0 * returns[rows].mean() / expert_return),
+            "return": float(returns[rows].mean()),
+            "episode_length": float(lengths[rows].mean()),
+        }
+        if reported:
+            entry["success_rate"] = float(succeeded[rows].float().mean())
+        per_skill.append(entry)
+        for key in ("return_pct_expert", "success_rate"):
+            if key in entry:
+                scalars[f"{key}/{z}"] = entry[key]
+    metrics: dict[str, Any] = {
+        "return_pct_expert": float(np.mean([s["return_pct_expert"] for s in per_skill])),
+        "expert_return": expert_return,
+        "per_skill": per_skill,
+    }
+    if data.task.skill_features:
+        f = feats.reshape(num_skills, e, *feats.shape[1:])
+        psi = successor_features(f, cfg.gamma, valid.reshape(num_skills, e, -1))
+        metrics["sf_l2_distance"] = float(successor_feature_distance(psi))
+    if reported:
+        metrics["success_rate"] = float(np.mean([s["success_rate"] for s in per_skill]))
+    for key in ("return_pct_expert", "sf_l2_distance", "success_rate"):
+        if key in metrics:
+            scalars[key] = metrics[key]
+    scalars = {
+        **{k: scalars[k] for k in scalars if "/" not in k},
+        **{k: v for k, v in scalars.items() if "/" in k},
+    }
+    evaluation = TaskEvaluation(metrics=metrics, scalars=scalars, make_env=make_env)
+    evaluation.rollout_features = (skills, feats, valid)
+    return evaluation
+
+
+def _pictures(cfg, data: TaskData, actor, num_skills: int, out_dir: Path, evaluation):
+    """``plots/skill_features.png`` (each skill's visited states in the first two skill
+    features) and one video per skill where the env renders ``rgb_array`` frames."""
+    from doi_torchrl.plotting import pyplot, save_figure
+
+    plots: dict[str, Path] = {}
+    skills, feats, valid = evaluation.rollout_features
+    if feats.shape[-1] >= 1:
+        plt = pyplot()
+        fig, ax = plt.subplots(figsize=(5, 5))
+        for z in range(num_skills):
+            rows = skills == z
+            pts = feats[rows][valid[rows]]
+            y = pts[:, 1] if pts.shape[-1] > 1 else torch.zeros(len(pts))
+            ax.scatter(pts[:, 0], y, s=3, alpha=0.5, label=f"skill {z}")
+        ax.set_xlabel("skill feature 0 (standardised)")
+        ax.set_ylabel("skill feature 1 (standardised)")
+        ax.legend(markerscale=4)
+        ax.set_title(f"visited states per skill (ε = {cfg.epsilon})")
+        path = out_dir / "plots" / "skill_features.png"
+        save_figure(fig, path)
+        plots["skill_features"] = path
+    videos: dict[str, Path] = {}
+    if cfg.preset.video_steps > 0:
+        videos = _videos(cfg, actor, num_skills, out_dir / "videos", evaluation.make_env)
+    return plots, videos
+
+
+def _videos(cfg, actor, num_skills: int, out_dir: Path, make_env) -> dict[str, Path]:
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from doi_torchrl.io import atomic_write
+    from doi_torchrl.models import SkillConditionedPolicy
+
+    try:
+        import imageio.v2 as imageio
+    except ImportError:  # videos are optional
+        return {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    videos = {}
+    for z in range(num_skills):
+        env = make_env(1, 20_000 + cfg.seed, render=True)
+        policy = SkillConditionedPolicy(actor, torch.tensor([z]), num_skills).cpu()
+        td = env.reset(20_000 + cfg.seed + z)
+        frames = []
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(cfg.preset.video_steps):
+                frame = env.envs[0].render()
+                if frame is None:
+                    break
+                frames.append(np.asarray(frame))
+                if not env.alive.any():
+                    break
+                td, *_ = env.step(policy(td.clone())[ACTION], cfg.task.success_key)
+        env.close()
+        if not frames:
+            return {}
+        path = out_dir / f"skill_{z}.mp4"
+        atomic_write(
+            path, lambda tmp, frames=frames: imageio.mimwrite(tmp, frames, fps=30, format="mp4")
+        )
+        videos[f"video/skill_{z}"] = path
+    return videos
+
+
+def minari_task(cfg: Any, device: Any) -> Task:
+    """The task of ``cfg.task`` (``offline``, ``expert``, ``expert_features``,
+    ``skill_features``, ``policy_observation``, ``success_key``)."""
+    import minari
+
+    t = cfg.task
+    offline = from_minari(t.offline, expert=False)
+    expert = from_minari(t.expert, expert=True)
+    action = offline.td[ACTION]
+    if action.abs().max() > 1.0 + 1e-6:
+        raise DatasetError(
+            "actions outside [-1, 1]: the skill policies are tanh-squashed to [-1, 1] "
+            "(rescale the dataset's actions to [-1, 1])",
+            key=ACTION,
+            found=f"range [{float(action.min()):.3g}, {float(action.max()):.3g}]",
+            path=t.offline,
+        )
+    keys = list(offline.card.observation_keys)  # a dict observation's entries, in order
+    whole = [(OBSERVATION, None)]
+    expert_features = (
+        feature_spec(t.expert_features, "task.expert_features", [OBSERVATION, *keys])
+        if t.expert_features
+        else whole
+    )
+    skill_features = (
+        feature_spec(t.skill_features, "task.skill_features", [OBSERVATION, *keys])
+        if t.skill_features
+        else whole
+    )
+    obs_dim = offline.td[OBSERVATION].shape[-1]
+    if t.policy_observation is not None and any(i >= obs_dim for i in t.policy_observation):
+        raise ValueError(
+            f"task.policy_observation {list(t.policy_observation)} indexes beyond the flat "
+            f"observation of {t.offline} ({obs_dim} features)"
+        )
+    expert_return = expert_mean_return(expert, t.expert)
+    dataset = minari.load_dataset(t.offline)
+
+    def make_env(n: int, seed: int, device: Any = "cpu", render: bool = False) -> GymBatch:
+        kwargs = {"render_mode": "rgb_array"} if render else {}
+        return GymBatch(lambda: dataset.recover_environment(**kwargs), n, keys)
+
+    def evaluate(data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
+        return _evaluate(cfg, data, actor, num_skills, make_env, expert_return, t.success_key)
+
+    return Task(
+        name="minari",
+        expert=expert,
+        offline=offline,
+        expert_features=expert_features,
+        skill_features=skill_features,
+        evaluate=evaluate,
+        make_env=make_env,
+        pictures=_pictures,
+        policy_observation=t.policy_observation,
+        cache_dir=minari_cache_dir(t.offline, t.expert),
+        env_options={"minari": {"offline": t.offline, "expert": t.expert}},
+        export_info={
+            "action": "the env's action, clipped to its action space; policy output in [-1, 1]",
+        },
+        expert_path=t.expert,
+        offline_path=t.offline,
+    )
