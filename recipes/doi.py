@@ -84,7 +84,12 @@ def default_out_dir(cfg: DOIRecipeConfig | DictConfig) -> Path:
     except (ImportError, ValueError):
         pass
     name = f"eps{cfg.epsilon}-z{cfg.num_skills}-a{cfg.diversity_scale}-s{cfg.seed}"
-    return Path("outputs") / f"doi_{task_name(cfg)}" / cfg.preset.name / name
+    root = Path("outputs") / f"doi_{task_name(cfg)}"
+    offline = getattr(getattr(cfg, "task", None), "offline", None)
+    if task_name(cfg) == "minari" and offline:  # one folder per dataset pair
+        expert = str(cfg.task.expert).replace("/", "_")
+        root = root / f"{str(offline).replace('/', '_')}--{expert}"
+    return root / cfg.preset.name / name
 
 
 # ----------------------------------------------------------------------------------- the job

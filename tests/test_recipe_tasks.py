@@ -1,0 +1,229 @@
+"""``recipes/doi.py task=<name>``: the generic recipe on local Minari datasets (a real
+subprocess, end to end) and on SOLO12, where it must equal ``recipes/doi_solo12.py``.
+
+The Minari datasets are a tiny PointMaze D_E / D_O pair written into a temporary Minari store
+(``MINARI_DATASETS_PATH``) by :func:`doi_torchrl.collect.pointmaze.collect_pointmaze`.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("minari")
+
+from hydra import compose, initialize_config_dir  # noqa: E402
+
+from doi_torchrl.config import ConfigError, validate_config  # noqa: E402
+from doi_torchrl.tasks import feature_spec  # noqa: E402
+from test_recipe_doi import FAST, REPO, VOLATILE, recipe_env, tiny_data_dir  # noqa: E402
+
+DOI = REPO / "recipes" / "doi.py"
+CONFIG_DIR = REPO / "recipes" / "config"
+# a tiny run made shorter still: every stage runs, for a few steps
+MINARI_FAST = [
+    *FAST,
+    "preset.state_disc_steps=30",
+    "preset.smodice_steps=30",
+    "preset.eval_rollouts=2",
+    "preset.eval_steps=40",
+    "extraction.select=1",
+]
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """A local Minari store holding a tiny PointMaze D_E / D_O pair: ``(root, expert, offline)``."""
+    from doi_torchrl.collect.pointmaze import collect_pointmaze
+
+    root = tmp_path_factory.mktemp("minari-store")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(root))
+        c = collect_pointmaze("tiny", 0)
+    return root, c.expert_id, c.offline_id
+
+
+def run_doi(cwd: Path, root: Path, *args: str) -> subprocess.CompletedProcess:
+    env = {**recipe_env(cwd), "MINARI_DATASETS_PATH": str(root)}
+    cmd = [sys.executable, str(DOI), "preset=tiny", "logger=none", "progress=false", *args]
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def minari_args(expert: str, offline: str, out_dir: Path) -> list[str]:
+    return [
+        "task=minari",
+        f"task.offline={offline}",
+        f"task.expert={expert}",
+        "task.expert_features=[achieved_goal]",
+        "task.skill_features=[0,1]",  # the same (x, y), as indices into the flat observation
+        "task.policy_observation=[4,5,6,7]",  # obs_observation: (x, y, vx, vy)
+        f"out_dir={out_dir}",
+        *MINARI_FAST,
+    ]
+
+
+def test_minari_task_end_to_end(store, tmp_path):
+    from doi_torchrl.data import from_minari
+    from doi_torchrl.models import load_policy
+
+    root, expert_id, offline_id = store
+    out_dir = tmp_path / "run"
+    proc = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    for key in (
+        "epsilon",
+        "eta_l1_distance",
+        "return_pct_expert",
+        "kl_estimate",
+        "multiplier",
+        "sf_l2_distance",
+        "success_rate",
+        "expert_return",
+        "per_skill",
+    ):
+        assert key in metrics, key
+    assert "base_height_std" not in metrics  # a SOLO12 quantity
+    assert len(metrics["per_skill"]) == 3
+    for z, s in enumerate(metrics["per_skill"]):
+        assert s["skill"] == z and {"return_pct_expert", "success_rate", "return"} <= set(s)
+        assert 0.0 <= s["success_rate"] <= 1.0
+    # return % is against the expert dataset's mean episode return
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        expert = from_minari(expert_id, expert=True)
+    finally:
+        del os.environ["MINARI_DATASETS_PATH"]
+    td = expert.td
+    returns = [
+        float(td["next", "reward"][td["episode"] == e].sum()) for e in td["episode"].unique()
+    ]
+    assert metrics["expert_return"] == pytest.approx(sum(returns) / len(returns))
+    assert metrics["features"]["expert_classifier"] == [["achieved_goal", None]]
+    assert metrics["features"]["skill_discriminator"] == [["observation", [0, 1]]]
+    assert (out_dir / "plots" / "skill_features.png").stat().st_size > 0
+    # exported policies read the whole flat observation (8 features) and act in [-1, 1]
+    card = json.loads((out_dir / "policies" / "policies.json").read_text())
+    assert card["obs_dim"] == 8 and card["env_options"]["minari"]["offline"] == offline_id
+    policy = load_policy(out_dir / "policies" / "skill_0.pt2")
+    action = policy(torch.zeros(3, 8))
+    assert action.shape == (3, 2) and action.abs().max() <= 1.0
+    # the expert ratios were cached outside the Minari store, which is left as it was
+    caches = list((tmp_path / "outputs" / "cache" / "expert_ratios").glob("minari-*/*.pt"))
+    assert len(caches) == 1
+    assert not list(root.rglob("expert_ratios*"))
+
+    # the same command again resumes the run and reuses the cached ratios: same metrics
+    again = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert "using cached expert ratios" in again.stdout
+    second = json.loads((out_dir / "metrics.json").read_text())
+    assert {k: v for k, v in second.items() if k not in VOLATILE} == {
+        k: v for k, v in metrics.items() if k not in VOLATILE
+    }
+    # another config in the same out_dir is refused, naming the key
+    other = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir), "epsilon=2")
+    assert other.returncode != 0 and "epsilon" in other.stdout + other.stderr
+
+
+def test_minari_task_refusals(store, tmp_path):
+    root, expert_id, offline_id = store
+    out_dir = tmp_path / "run"
+    # a task=minari without its datasets: Hydra names the missing key, nothing is written
+    proc = run_doi(tmp_path, root, "task=minari", f"out_dir={out_dir}")
+    assert proc.returncode != 0 and "task.offline" in proc.stdout + proc.stderr
+    assert not out_dir.exists()
+    # an id that is not in the local store is refused by name; nothing is downloaded
+    proc = run_doi(
+        tmp_path,
+        root,
+        "task=minari",
+        "task.offline=none/missing-v0",
+        f"task.expert={expert_id}",
+        f"out_dir={out_dir}",
+        *MINARI_FAST,
+    )
+    assert proc.returncode != 0
+    assert "none/missing-v0" in proc.stderr and "not in the local Minari store" in proc.stderr
+    # a feature key the data does not have
+    proc = run_doi(
+        tmp_path,
+        root,
+        *minari_args(expert_id, offline_id, tmp_path / "run2"),
+        "task.skill_features=[no_such_key]",
+    )
+    assert proc.returncode != 0 and "no_such_key" in proc.stderr
+
+
+def test_feature_spec_forms():
+    keys = ["observation", "achieved_goal"]
+    assert feature_spec([0, 1], "k", keys) == [("observation", [0, 1])]
+    assert feature_spec(["achieved_goal"], "k", keys) == [("achieved_goal", None)]
+    assert feature_spec([["achieved_goal", [1]]], "k", keys) == [("achieved_goal", [1])]
+    with pytest.raises(ValueError, match="task.skill_features"):
+        feature_spec([0, "achieved_goal"], "task.skill_features", keys)
+    with pytest.raises(ValueError, match="not observation keys"):
+        feature_spec(["velocity"], "task.skill_features", keys)
+
+
+def test_task_name_is_checked():
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(config_name="doi", overrides=["preset=tiny", "task.name=maze9"])
+    with pytest.raises(ConfigError, match="task.name must be one of"):
+        validate_config(cfg)
+
+
+def _load(path: Path, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_task_solo12_equals_doi_solo12(tmp_path_factory, tmp_path):
+    """``recipes/doi.py task=solo12`` and ``recipes/doi_solo12.py``: the same config.json
+    (so existing run folders resume), default out_dir and metrics."""
+    data_dir = tiny_data_dir(tmp_path_factory)
+    doi = _load(DOI, "doi_recipe_tasks")
+    alias = _load(REPO / "recipes" / "doi_solo12.py", "doi_solo12_recipe_tasks")
+    results = []
+    for name, module, extra in (("doi", doi, ["task=solo12"]), ("doi_solo12", alias, [])):
+        out_dir = tmp_path / name
+        overrides = [
+            "preset=tiny",
+            "logger=none",
+            "progress=false",
+            f"data_dir={data_dir}",
+            f"out_dir={out_dir}",
+            *FAST,
+            *extra,
+        ]
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose(config_name=name, overrides=overrides)
+        typed = validate_config(cfg)
+        assert str(module.default_out_dir(typed)).startswith("outputs/doi_solo12/tiny/")
+        metrics = module.run(cfg)
+        config = json.loads((out_dir / "config.json").read_text())
+        assert "task" not in config
+        config.pop("out_dir", None)
+        results.append(({k: v for k, v in metrics.items() if k not in VOLATILE}, config))
+    assert results[0] == results[1]
+
+
+def test_minari_default_out_dir_names_the_datasets():
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(
+            config_name="doi",
+            overrides=["preset=tiny", "task=minari", "task.offline=a/o-v0", "task.expert=a/e-v0"],
+        )
+    doi = _load(DOI, "doi_recipe_out_dir")
+    assert doi.default_out_dir(validate_config(cfg)) == Path(
+        "outputs/doi_minari/a_o-v0--a_e-v0/tiny/eps1.0-z3-a10.0-s0"
+    )
