@@ -217,23 +217,9 @@ def _fit_policy(cfg, data, log_weights, device, mode, temperature, phase_clock, 
 def evaluate_from_config(
     cfg: Any, data: TaskData, actor: torch.nn.Module, num_skills: int, device: torch.device
 ):
-    """:func:`~doi_torchrl.evaluation.evaluate_skills` in the env the data was collected in,
-    against the scripted reference gait from the same initial states."""
-    from doi_torchrl.envs import Solo12Env, TrotGait
-    from doi_torchrl.evaluation import evaluate_skills
+    """SOLO12's evaluation (:func:`doi_torchrl.tasks.solo12.evaluate_solo12`) in the env the data
+    was collected in, against the scripted reference gait: ``(EvaluationResult, make_env)``."""
+    from doi_torchrl.tasks.solo12 import evaluate_solo12, solo12_make_env
 
-    def make_env(n: int, seed: int) -> Solo12Env:
-        return Solo12Env(n, device=device, seed=seed, **data.env_options)
-
-    result = evaluate_skills(
-        make_env,
-        actor,
-        num_skills,
-        TrotGait(),
-        rollouts=cfg.preset.eval_rollouts,
-        steps=cfg.preset.eval_steps,
-        sf_stats=data.sf_stats,
-        gamma=cfg.gamma,
-        seed=10_000 + cfg.seed,
-    )
-    return result, make_env
+    make_env = solo12_make_env(data.env_options, device)
+    return evaluate_solo12(cfg, data, actor, num_skills, make_env), make_env

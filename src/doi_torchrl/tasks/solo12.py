@@ -22,7 +22,9 @@ __all__ = [
     "SKILL_FEATURES",
     "default_data_dir",
     "load_solo12_data",
+    "evaluate_solo12",
     "print_solo12_summary",
+    "solo12_make_env",
     "solo12_task",
 ]
 
@@ -142,10 +144,7 @@ def solo12_task(cfg: Any, device: torch.device, *, skill_features: bool = True) 
         data_dir, cfg.preset.data_preset, cfg.data_seed, cfg.progress, None
     )
 
-    def make_env(n: int, seed: int, device: Any = device):
-        from doi_torchrl.envs import Solo12Env
-
-        return Solo12Env(n, device=device, seed=seed, **env_options)
+    make_env = solo12_make_env(env_options, device)
 
     def evaluate(data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
         return _evaluate_solo12(cfg, data, actor, num_skills, make_env)
@@ -194,13 +193,24 @@ def _sf_stats(data: TaskData) -> None:
     data.sf_stats = mean_std(sf_feature_values(data.offline_td))
 
 
-def _evaluate_solo12(cfg, data: TaskData, actor, num_skills: int, make_env) -> TaskEvaluation:
+def solo12_make_env(env_options: dict[str, Any], device: Any):
+    """``make_env(num_envs, seed, device=device)``: the batched Solo12Env the data came from."""
+
+    def make_env(n: int, seed: int, device: Any = device):
+        from doi_torchrl.envs import Solo12Env
+
+        return Solo12Env(n, device=device, seed=seed, **env_options)
+
+    return make_env
+
+
+def evaluate_solo12(cfg, data: TaskData, actor, num_skills: int, make_env):
     """:func:`~doi_torchrl.evaluation.evaluate_skills` in the env the data was collected in,
     against the scripted reference gait from the same initial states."""
     from doi_torchrl.envs import TrotGait
     from doi_torchrl.evaluation import evaluate_skills
 
-    result = evaluate_skills(
+    return evaluate_skills(
         lambda n, seed: make_env(n, seed),
         actor,
         num_skills,
@@ -211,6 +221,10 @@ def _evaluate_solo12(cfg, data: TaskData, actor, num_skills: int, make_env) -> T
         gamma=cfg.gamma,
         seed=10_000 + cfg.seed,
     )
+
+
+def _evaluate_solo12(cfg, data: TaskData, actor, num_skills: int, make_env) -> TaskEvaluation:
+    result = evaluate_solo12(cfg, data, actor, num_skills, make_env)
     metrics = {
         "sf_l2_distance": result.sf_l2_distance,
         "return_pct_expert": result.return_pct_expert,
