@@ -242,6 +242,7 @@ def _evaluate_solo12(cfg, data: TaskData, actor, num_skills: int, make_env) -> T
 
 
 def print_solo12_summary(metrics: dict, out_dir: Path) -> None:
+    """The run's result on SOLO12: diversity, return, per-skill body statistics, φ_z, σ(μ_z)."""
     print(
         f"\nDOI on SOLO12: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
         f"α = {metrics['diversity_scale']}  ->  {out_dir}"
