@@ -17,11 +17,11 @@ Stages (Algorithm 1 of the paper; docs/algorithm.md, "Execution order"), the sam
   6. outputs in out_dir: metrics.json, plots, videos, checkpoints, exported policies
 
 ``recipes/doi_solo12.py`` is this recipe with task=solo12 (its own default folders).
-The configuration is typed (src/doi_torchrl/config.py, DOIRecipeConfig and TaskConfig; tasks in
-recipes/config/task/, presets in recipes/config/preset/): a value of the wrong type or out of
-range is refused, naming the key, before anything is written. One run works in an out_dir at a
-time (an OS lock); re-running the same config there resumes it, a different one is refused
-unless overwrite=true (doi_torchrl.pipeline.runs.open_run_dir has the rule).
+The configuration is typed (src/doi_torchrl/config.py, DOIRecipeConfig and TaskConfig; config in
+recipes/config/doi/, tasks in its task/, presets in its preset/): a value of the wrong type or
+out of range is refused, naming the key, before anything is written. One run works in an
+out_dir at a time (an OS lock); re-running the same config there resumes it, a different one is
+refused unless overwrite=true (doi_torchrl.pipeline.runs.open_run_dir has the rule).
 """
 
 from __future__ import annotations
@@ -283,7 +283,7 @@ def print_summary(metrics: dict, out_dir: Path, task: Task) -> None:
     print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
 
 
-@hydra.main(config_path="config", config_name="doi", version_base="1.3")
+@hydra.main(config_path="config/doi", config_name="doi", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     metrics = run(cfg)
     return metrics["return_pct_expert"]

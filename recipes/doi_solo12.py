@@ -8,7 +8,7 @@ run folders resume as before.
     python recipes/doi_solo12.py -m epsilon=0,1,2,4 seed=0,1     # Hydra multirun
 
 The stages and the configuration are described in ``recipes/doi.py``; the config is
-``recipes/config/doi_solo12.yaml`` (presets in ``recipes/config/preset/``).
+``recipes/config/doi/doi_solo12.yaml`` (presets in ``recipes/config/doi/preset/``).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ default_out_dir = doi.default_out_dir
 validate_config = doi.validate_config
 
 
-@hydra.main(config_path="config", config_name="doi_solo12", version_base="1.3")
+@hydra.main(config_path="config/doi", config_name="doi_solo12", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     metrics = run(cfg)
     return metrics["return_pct_expert"]

@@ -133,7 +133,7 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     return metrics
 
 
-@hydra.main(config_path="config", config_name="smodice_solo12", version_base="1.3")
+@hydra.main(config_path="config/doi", config_name="smodice_solo12", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     run(cfg)
 

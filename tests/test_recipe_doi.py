@@ -31,11 +31,11 @@ from doi_torchrl.io import ReadBackError
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPE = REPO / "recipes" / "doi_solo12.py"
-CONFIG_DIR = REPO / "recipes" / "config"
+CONFIG_DIR = REPO / "recipes" / "config" / "doi"
 #: the code recipes/doi_solo12.py runs (task=solo12), patched in-process by some tests
 DOI_RECIPE = REPO / "recipes" / "doi.py"
 NUM_SKILLS = 3  # the config's default |Z|
-TINY_ITERATIONS = 8  # recipes/config/preset/tiny.yaml: doi_iterations
+TINY_ITERATIONS = 8  # recipes/config/doi/preset/tiny.yaml: doi_iterations
 TINY_CHECKPOINT_EVERY = 4  # ... checkpoint_every
 # overrides that shorten a tiny run without touching the cached expert ratios (their cache key
 # holds batch_size, the c(s)/SMODICE steps, the widths, lr and gamma, not these)

@@ -26,7 +26,7 @@ from doi_torchrl.tasks import feature_spec  # noqa: E402
 from test_recipe_doi import FAST, REPO, VOLATILE, recipe_env, tiny_data_dir  # noqa: E402
 
 DOI = REPO / "recipes" / "doi.py"
-CONFIG_DIR = REPO / "recipes" / "config"
+CONFIG_DIR = REPO / "recipes" / "config" / "doi"
 # a tiny run made shorter still: every stage runs, for a few steps
 MINARI_FAST = [
     *FAST,

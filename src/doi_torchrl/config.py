@@ -1,10 +1,10 @@
 """Typed configuration of the recipes: Hydra structured configs, one dataclass per stage.
 
 The dataclasses are the schema: every key, its type, its default and its meaning live here. The
-YAML files in ``recipes/config/`` only pick the task and the preset and override values; Hydra
-checks every value's type while composing (``gamma=abc`` or ``num_skills=true`` is refused there,
-with the key), and :func:`validate_config` builds the dataclasses, whose ``__post_init__`` checks
-the ranges, before the recipe writes anything.
+YAML files in ``recipes/config/doi/`` only pick the task and the preset and override values;
+Hydra checks every value's type while composing (``gamma=abc`` or ``num_skills=true`` is refused
+there, with the key), and :func:`validate_config` builds the dataclasses, whose
+``__post_init__`` checks the ranges, before the recipe writes anything.
 
 The command line keeps the flat layout users' scripts and sweep files rely on (``epsilon=``,
 ``seed=``, ``preset.batch_size=``, ``extraction.select=``): a recipe's config inherits the flat

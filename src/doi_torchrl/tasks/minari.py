@@ -34,7 +34,13 @@ from doi_torchrl.metrics import successor_feature_distance, successor_features
 from doi_torchrl.pipeline.data import TaskData, projection
 from doi_torchrl.tasks.base import Task, TaskEvaluation, feature_spec
 
-__all__ = ["GymBatch", "expert_mean_return", "minari_cache_dir", "minari_task"]
+__all__ = [
+    "GymBatch",
+    "expert_mean_return",
+    "minari_cache_dir",
+    "minari_task",
+    "task_from_minari",
+]
 
 #: Where the expert ratios of Minari datasets are cached (the Minari store is only ever read).
 MINARI_EXPERT_CACHE = Path("outputs") / "cache" / "expert_ratios"
@@ -290,7 +296,7 @@ def _videos(cfg, actor, num_skills: int, out_dir: Path, make_env) -> dict[str, P
                 frames.append(np.asarray(frame))
                 if not env.alive.any():
                     break
-                td, *_ = env.step(policy(td.clone())[ACTION], cfg.task.success_key)
+                td, *_ = env.step(policy(td.clone())[ACTION], "success")
         env.close()
         if not frames:
             return {}
@@ -305,9 +311,17 @@ def _videos(cfg, actor, num_skills: int, out_dir: Path, make_env) -> dict[str, P
 def minari_task(cfg: Any, device: Any) -> Task:
     """The task of ``cfg.task`` (``offline``, ``expert``, ``expert_features``,
     ``skill_features``, ``policy_observation``, ``success_key``)."""
+    return task_from_minari(cfg, cfg.task)
+
+
+def task_from_minari(cfg: Any, t: Any, name: str = "minari") -> Task:
+    """A :class:`Task` on the Minari datasets ``t.offline`` / ``t.expert`` with ``t``'s
+    projections, evaluated with ``cfg``'s sizes (``preset.eval_rollouts``, ``eval_steps``,
+    ``video_steps``, ``gamma``, ``seed``). A task built on Minari data (e.g. a maze with its own
+    metrics) takes this one and replaces ``evaluate`` / ``pictures``
+    (``dataclasses.replace``)."""
     import minari
 
-    t = cfg.task
     offline = from_minari(t.offline, expert=False)
     expert = from_minari(t.expert, expert=True)
     action = offline.td[ACTION]
@@ -348,7 +362,7 @@ def minari_task(cfg: Any, device: Any) -> Task:
         return _evaluate(cfg, data, actor, num_skills, make_env, expert_return, t.success_key)
 
     return Task(
-        name="minari",
+        name=name,
         expert=expert,
         offline=offline,
         expert_features=expert_features,
