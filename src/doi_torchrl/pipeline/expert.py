@@ -1,4 +1,4 @@
-"""Stages 1-2 of the SOLO12 pipeline (Algorithm 1's pre-computation): the state discriminator
+"""Stages 1-2 of the DOI pipeline (Algorithm 1's pre-computation): the state discriminator
 c(s) and SMODICE's expert ratios log η_Ẽ(s, a) for every transition of D_O.
 
 The result does not depend on ε, |Z| or α, so it is cached (atomically) next to the datasets,
@@ -23,7 +23,7 @@ from doi_torchrl.io import load_torch
 from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
-from doi_torchrl.pipeline.data import SoloData
+from doi_torchrl.pipeline.data import TaskData
 from doi_torchrl.trainers import (
     atomic_save,
     precompute_expert_log_weights,
@@ -72,7 +72,7 @@ def _collection_hash(card: Any) -> str | None:
     return collection.get("config_hash") if isinstance(collection, dict) else None
 
 
-def _cache_key(data: SoloData, settings: dict[str, Any]) -> str:
+def _cache_key(data: TaskData, settings: dict[str, Any]) -> str:
     card, expert = data.offline.card, data.expert.card
     blob = json.dumps(
         {
@@ -93,7 +93,7 @@ def source_mass(weights: torch.Tensor, source: torch.Tensor, names: list[str]) -
 
 
 def train_expert_ratios(
-    data: SoloData,
+    data: TaskData,
     *,
     batch_size: int,
     disc_steps: int,
@@ -211,7 +211,7 @@ def train_expert_ratios(
 EXPERT_BEHAVIOR_KEYS = ("expert_eta_mass_by_behavior", "expert_eta_mass_before_fall")
 
 
-def expert_behavior_mass(eta: torch.Tensor, data: SoloData) -> dict[str, Any]:
+def expert_behavior_mass(eta: torch.Tensor, data: TaskData) -> dict[str, Any]:
     """η_Ẽ's mass by behaviour and before falls (:mod:`doi_torchrl.metrics.behavior`), keyed
     as in :data:`EXPERT_BEHAVIOR_KEYS`; computed, never cached, so cached ratios get them too."""
     diag = behavior_diagnostics(eta, data.offline.td, height_key=None)
