@@ -67,6 +67,7 @@ from doi_torchrl.pipeline.runs import (
 from doi_torchrl.pipeline.skills import DOI_KEYS
 from doi_torchrl.tasks import Task, make_task
 from doi_torchrl.tasks.base import TaskRunMetrics
+from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import DOITrainer
 
 
@@ -98,8 +99,9 @@ def default_out_dir(cfg: DOIRecipeConfig | DictConfig) -> Path:
 def run(dict_cfg: DictConfig) -> dict:
     cfg: DOIRecipeConfig = validate_config(dict_cfg)  # ranges checked before anything is written
     device = resolve_device(cfg.device)
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
+    # CPU threads: the given count, else the cores free for this run (÷ a parallel launcher's jobs)
+    threads = apply_thread_policy(cfg.num_threads)
+    print(f"torch CPU threads: {threads}")
     torch.manual_seed(cfg.seed)
     signature = run_signature(dict_cfg)
     if task_name(cfg) == "solo12":  # the signature SOLO12 runs had before there were tasks

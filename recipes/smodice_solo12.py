@@ -46,6 +46,7 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
+from doi_torchrl.threads import apply_thread_policy
 
 #: one policy on η_Ẽ: a single weighted-BC fit, rows drawn ∝ η_Ẽ, with the gait-phase clock
 EXTRACTION = ExtractionConfig(select=1)
@@ -54,8 +55,9 @@ EXTRACTION = ExtractionConfig(select=1)
 def run(dict_cfg: DictConfig) -> dict:
     cfg: SMODICESolo12Config = validate_config(dict_cfg)  # before anything is written
     device = resolve_device(cfg.device)
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
+    # CPU threads: the given count, else the cores free for this run (÷ a parallel launcher's jobs)
+    threads = apply_thread_policy(cfg.num_threads)
+    print(f"torch CPU threads: {threads}")
     torch.manual_seed(cfg.seed)
     signature = run_signature(dict_cfg)
     out_dir = Path(cfg.out_dir or f"outputs/smodice_solo12/{cfg.preset.name}/s{cfg.seed}")

@@ -11,6 +11,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("WANDB_SILENT", "true")
 
+# The recipes' thread policy caps at OMP_NUM_THREADS: runs in tests (in-process and in
+# subprocesses) use one thread, so results compared across runs share one thread count.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import torch  # noqa: E402
 
 torch.set_num_threads(1)

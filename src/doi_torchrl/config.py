@@ -72,7 +72,9 @@ class RunConfig:
 
     seed: int = 0  # seed of the networks, the samplers and the evaluation's initial states
     device: str = "auto"  # auto (cuda if available) | cpu | cuda | cuda:N
-    num_threads: int | None = None  # torch CPU threads (null: torch's default)
+    # torch CPU threads (null: the cores free for this run, shared among a parallel launcher's
+    # jobs; doi_torchrl.threads)
+    num_threads: int | None = None
     logger: str = "csv"  # wandb | csv | none
     wandb_project: str = "doi-torchrl"  # W&B project of logger=wandb
     out_dir: str | None = None  # the run folder (null: a default path from the config)
