@@ -24,6 +24,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 __all__ = [
+    "CachedKeys",
     "check_finite_batch",
     "finite_float",
     "per_skill_values",
@@ -159,3 +160,45 @@ def warn_epsilon_beyond_batch(who: str, epsilon: torch.Tensor, batch: int) -> No
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
     return (key,) if isinstance(key, str) else tuple(key)
+
+
+class CachedKeys:
+    """TorchRL's key idiom for a loss, written once: ``in_keys`` / ``out_keys`` are computed on
+    first use (``_set_in_keys()`` stores ``self._in_keys``; ``_default_out_keys()`` returns the
+    list), recomputed when ``set_keys`` remaps a key (TorchRL calls
+    ``_forward_value_estimator_keys``), and stored as given when assigned.
+
+    Put it first among the bases: ``class MyLoss(CachedKeys, LossModule)``.
+    """
+
+    _in_keys = None
+    _out_keys = None
+
+    def _set_in_keys(self) -> None:  # pragma: no cover - every loss defines it
+        raise NotImplementedError
+
+    def _default_out_keys(self) -> list[str]:  # pragma: no cover - every loss defines it
+        raise NotImplementedError
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._set_in_keys()
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[str]:
+        if self._out_keys is None:
+            self._out_keys = self._default_out_keys()
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self._out_keys = values

@@ -53,6 +53,7 @@ from torchrl.objectives import LossModule
 
 from doi_torchrl.metrics.weights import eta_l1_distance
 from doi_torchrl.objectives.checks import (
+    CachedKeys,
     check_finite_batch,
     finite_float,
     per_skill_values,
@@ -82,7 +83,7 @@ def _prefixed(prefix: NestedKey, key: NestedKey) -> tuple[str, ...]:
     return (*head, *((key,) if isinstance(key, str) else key))
 
 
-class DOILoss(LossModule):
+class DOILoss(CachedKeys, LossModule):
     """DOI's value, skill-discriminator, multiplier and (optional) policy losses.
 
     Args:
@@ -308,28 +309,11 @@ class DOILoss(LossModule):
             keys += self._actor_keys()
         self._in_keys = list(dict.fromkeys(keys))
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
-
-    @property
-    def out_keys(self) -> list[str]:
-        if self._out_keys is None:
-            keys = ["loss_value", "loss_discriminator", "loss_multiplier"]
-            if self.actor_network is not None:
-                keys.append("loss_actor")
-            self._out_keys = keys + ["kl_estimate", "multiplier"]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values) -> None:
-        self._out_keys = values
+    def _default_out_keys(self) -> list[str]:
+        keys = ["loss_value", "loss_discriminator", "loss_multiplier"]
+        if self.actor_network is not None:
+            keys.append("loss_actor")
+        return keys + ["kl_estimate", "multiplier"]
 
     def _actor_obs_keys(self) -> list[NestedKey]:
         return [k for k in self.actor_network.in_keys if k != self.tensor_keys.skill]

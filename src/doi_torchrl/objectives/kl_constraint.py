@@ -27,12 +27,17 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from doi_torchrl.objectives.checks import check_finite_batch, per_skill_values, positive_int
+from doi_torchrl.objectives.checks import (
+    CachedKeys,
+    check_finite_batch,
+    per_skill_values,
+    positive_int,
+)
 
 __all__ = ["KLConstraintLoss"]
 
 
-class KLConstraintLoss(LossModule):
+class KLConstraintLoss(CachedKeys, LossModule):
     """Multiplier loss ``Σ_z σ(μ_z)(ε − φ_z)`` of Lemma 3.4 with bounded multipliers λ = σ(μ).
 
     Args:
@@ -124,28 +129,8 @@ class KLConstraintLoss(LossModule):
     def _set_in_keys(self) -> None:
         self._in_keys = [self.tensor_keys.kl_estimate]
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
-
-    @property
-    def out_keys(self) -> list[str]:
-        if self._out_keys is None:
-            self._out_keys = ["loss_multiplier", "multiplier", "constraint_violation"]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values) -> None:
-        self._out_keys = values
+    def _default_out_keys(self) -> list[str]:
+        return ["loss_multiplier", "multiplier", "constraint_violation"]
 
     # ------------------------------------------------------------------ loss
     def multiplier_loss(self, kl_estimate: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _vmap_func
 
-from doi_torchrl.objectives.checks import check_finite_batch, positive_int
+from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch, positive_int
 
 __all__ = ["SkillDiscriminatorLoss", "fresh_copies"]
 
@@ -72,7 +72,7 @@ def fresh_copies(module: nn.Module, num: int) -> list[nn.Module]:
     return members
 
 
-class SkillDiscriminatorLoss(LossModule):
+class SkillDiscriminatorLoss(CachedKeys, LossModule):
     """η_z-weighted cross-entropy for the skill discriminator q(z|s) (Lemma 3.3).
 
     Loss (per member i, then averaged over the ``K = ensemble_size`` members)::
@@ -193,32 +193,12 @@ class SkillDiscriminatorLoss(LossModule):
     def _set_in_keys(self) -> None:
         self._in_keys = [*self.discriminator.in_keys, self.tensor_keys.skill_weights]
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
-
-    @property
-    def out_keys(self) -> list[str]:
-        if self._out_keys is None:
-            self._out_keys = [
-                "loss_discriminator",
-                "discriminator_entropy",
-                "discriminator_accuracy",
-            ]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values) -> None:
-        self._out_keys = values
+    def _default_out_keys(self) -> list[str]:
+        return [
+            "loss_discriminator",
+            "discriminator_entropy",
+            "discriminator_accuracy",
+        ]
 
     def member_log_probs(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log q_i(z|s)`` for every member, ``[K, B, Z]`` (one vmapped call, with gradient)."""

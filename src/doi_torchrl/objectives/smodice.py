@@ -27,7 +27,7 @@ from torchrl.objectives.common import LossModule
 from tqdm.auto import tqdm
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
-from doi_torchrl.objectives.checks import check_finite_batch, finite_float
+from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch, finite_float
 from doi_torchrl.objectives.functional import (
     DIVERGENCES,
     bellman_residual,
@@ -45,7 +45,7 @@ def _next(key: NestedKey) -> tuple[str, ...]:
     return ("next", key) if isinstance(key, str) else ("next", *key)
 
 
-class SMODICELoss(LossModule):
+class SMODICELoss(CachedKeys, LossModule):
     """The SMODICE dual loss for a state-value network (KL or χ²).
 
     Args:
@@ -186,31 +186,14 @@ class SMODICELoss(LossModule):
     def _set_in_keys(self) -> None:
         self._in_keys = sorted(self._ratio_keys(with_initial=True), key=str)
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
-
-    @property
-    def out_keys(self) -> list[str]:
-        if self._out_keys is None:
-            self._out_keys = [
-                "loss_value",
-                "log_partition",
-                "weight_max",
-                "effective_sample_size",
-                "initial_value",
-            ]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values) -> None:
-        self._out_keys = values
+    def _default_out_keys(self) -> list[str]:
+        return [
+            "loss_value",
+            "log_partition",
+            "weight_max",
+            "effective_sample_size",
+            "initial_value",
+        ]
 
     # ------------------------------------------------------------------ core
     def _column(self, td: TensorDictBase, key: NestedKey) -> torch.Tensor:

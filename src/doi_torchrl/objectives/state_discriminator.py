@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from doi_torchrl.objectives.checks import check_finite_batch, finite_float
+from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch, finite_float
 
 __all__ = ["StateDiscriminatorLoss", "interpolated_gradient_penalty"]
 
@@ -55,7 +55,7 @@ def interpolated_gradient_penalty(
     return (norm - 1.0).pow(2).mean(), norm
 
 
-class StateDiscriminatorLoss(LossModule):
+class StateDiscriminatorLoss(CachedKeys, LossModule):
     """BCE expert(1)-vs-offline(0) classifier loss with the WGAN-GP gradient penalty.
 
     Args:
@@ -152,34 +152,14 @@ class StateDiscriminatorLoss(LossModule):
                 keys.append((*sub, *((k,) if isinstance(k, str) else k)))
         self._in_keys = keys
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    @property
-    def out_keys(self):
-        if self._out_keys is None:
-            self._out_keys = [
-                "loss_discriminator",
-                "gradient_penalty",
-                "accuracy",
-                "logit_expert",
-                "logit_offline",
-            ]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values):
-        self._out_keys = values
+    def _default_out_keys(self) -> list[str]:
+        return [
+            "loss_discriminator",
+            "gradient_penalty",
+            "accuracy",
+            "logit_expert",
+            "logit_offline",
+        ]
 
     def _split(self, td: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         who = type(self).__name__

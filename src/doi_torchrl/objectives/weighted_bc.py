@@ -15,7 +15,7 @@ from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from doi_torchrl.objectives.checks import check_finite_batch
+from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch
 
 __all__ = ["WeightedBCLoss", "clamp_to_support"]
 
@@ -42,7 +42,7 @@ def clamp_to_support(dist: torch.distributions.Distribution, action: torch.Tenso
     return torch.maximum(torch.minimum(action, high - margin), low + margin)
 
 
-class WeightedBCLoss(LossModule):
+class WeightedBCLoss(CachedKeys, LossModule):
     """``loss_actor = −mean(w · log π(a|s))`` over the batch.
 
     Args:
@@ -129,28 +129,8 @@ class WeightedBCLoss(LossModule):
         keys.update([self.tensor_keys.action, self.tensor_keys.weight])
         self._in_keys = sorted(keys, key=str)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    @property
-    def out_keys(self):
-        if self._out_keys is None:
-            self._out_keys = ["loss_actor", "log_prob", "weighted_log_prob"]
-        return self._out_keys
-
-    @out_keys.setter
-    def out_keys(self, values):
-        self._out_keys = values
+    def _default_out_keys(self) -> list[str]:
+        return ["loss_actor", "log_prob", "weighted_log_prob"]
 
     def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log π(a|s)`` ``[B, 1]`` of the batch's (clamped) actions, with gradient."""
