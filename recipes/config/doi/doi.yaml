@@ -9,6 +9,8 @@ defaults:
   - _self_
   - task: solo12
   - preset: quick
+  # a task's own sizes for a preset, over the preset's (task_preset/<task>_<preset>.yaml)
+  - optional task_preset@_global_: ${task}_${preset}
   - override hydra/job_logging: stdout
 
 hydra:

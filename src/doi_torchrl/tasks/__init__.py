@@ -3,7 +3,9 @@ observation, the evaluation env and the task's own metrics and pictures.
 
 * :mod:`doi_torchrl.tasks.solo12`: the SOLO12 quadruped (``recipes/doi.py task=solo12``);
 * :mod:`doi_torchrl.tasks.minari`: any pair of local Minari datasets, evaluated in the env Minari
-  recovers from the offline dataset (``task=minari``).
+  recovers from the offline dataset (``task=minari``);
+* :mod:`doi_torchrl.tasks.pointmaze`: the PointMaze with several routes, its datasets collected
+  into the local Minari store (``task=pointmaze``).
 
 :func:`make_task` builds a recipe config's task by ``cfg.task.name``; a new task is one module
 with a ``make_task(cfg, device) -> Task`` function, named in :data:`TASKS`.
@@ -22,6 +24,7 @@ __all__ = ["TASKS", "FeatureSpec", "Task", "TaskEvaluation", "feature_spec", "ma
 TASKS = {
     "solo12": "doi_torchrl.tasks.solo12:solo12_task",
     "minari": "doi_torchrl.tasks.minari:minari_task",
+    "pointmaze": "doi_torchrl.tasks.pointmaze:pointmaze_task",
 }
 
 

@@ -1,0 +1,204 @@
+"""The PointMaze with several routes (``recipes/doi.py task=pointmaze``).
+
+* data: D_E and D_O of :func:`doi_torchrl.collect.pointmaze.collect_pointmaze` for
+  ``(preset.data_preset, data_seed)``, read from the local Minari store
+  (``$MINARI_DATASETS_PATH``; when unset, the project's store :data:`POINTMAZE_STORE`,
+  ``outputs/minari``), collected there first if absent. Jobs that share a store wait for one
+  another (an OS lock on the datasets' namespace folder) instead of collecting twice;
+* Π of c(s) and of q(z|s): the point's ``(x, y)`` (``achieved_goal``); the policy observes
+  ``(x, y, vx, vy)`` (``obs_observation``); the exported policies read the whole flat
+  observation;
+* evaluation (:func:`~doi_torchrl.envs.pointmaze_eval.evaluate_pointmaze_skills`):
+  ``preset.eval_rollouts`` episodes per skill and of the scripted expert from the maze's start,
+  each up to the env's time limit (the data's episode length): ``success_rate`` (mean over
+  skills), ``expert_success_rate``, ``expert_route_share`` and per skill ``success_rate``,
+  ``route_share`` (``{route: fraction}``) and ``return_pct_expert``;
+* pictures: ``plots/trajectories.png`` (every skill's trajectories over the maze walls) and
+  ``videos/skill_<z>.mp4`` (none when ``preset.video_steps`` is 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+from doi_torchrl.data.layout import OBSERVATION
+from doi_torchrl.pipeline.data import TaskData
+from doi_torchrl.tasks.base import Task, TaskEvaluation
+
+__all__ = ["POINTMAZE_STORE", "ensure_pointmaze_datasets", "pointmaze_store", "pointmaze_task"]
+
+#: The Minari store the PointMaze datasets go to when ``MINARI_DATASETS_PATH`` is unset.
+POINTMAZE_STORE = Path("outputs") / "minari"
+#: The env's observation entries in the order of the flat ``"observation"`` of the data.
+ENV_OBSERVATION_KEYS = ("achieved_goal", "desired_goal", "observation")
+
+
+def pointmaze_store() -> Path:
+    """The Minari store in use: ``$MINARI_DATASETS_PATH``, else :data:`POINTMAZE_STORE` (which
+    is then set as ``MINARI_DATASETS_PATH`` for this process, so Minari reads it too)."""
+    root = os.environ.get("MINARI_DATASETS_PATH")
+    if root:
+        return Path(root)
+    root = POINTMAZE_STORE.resolve()
+    os.environ["MINARI_DATASETS_PATH"] = os.fspath(root)
+    return root
+
+
+def ensure_pointmaze_datasets(preset: str, seed: int) -> tuple[str, str]:
+    """``(expert_id, offline_id)`` of the PointMaze datasets for ``(preset, seed)`` in the local
+    Minari store, collected into it first when either is absent (under a lock: a second job
+    waits for the first one's collection and then reads it)."""
+    from doi_torchrl.collect.pointmaze import collect_pointmaze, dataset_ids
+    from doi_torchrl.data.minari import _is_local, minari_dataset_path
+    from doi_torchrl.io import DirLock
+
+    root = pointmaze_store()
+    expert_id, offline_id = dataset_ids(preset, seed)
+    lock = DirLock(minari_dataset_path(expert_id).parent, what="data cache")
+    lock.acquire(wait=True)
+    try:
+        if not (_is_local(expert_id) and _is_local(offline_id)):
+            print(f"collecting the PointMaze datasets ({preset}, seed {seed}) into {root}")
+            collect_pointmaze(preset, seed, overwrite=True)
+    finally:
+        lock.release()
+    return expert_id, offline_id
+
+
+def _policy_indices(task: Task) -> list[int]:
+    """Indices of ``obs_observation`` ``(x, y, vx, vy)`` in the flat observation."""
+    from doi_torchrl.collect.pointmaze import POLICY_OBSERVATION_KEY
+
+    td = task.offline.td
+    start = 0
+    for key in task.offline.card.observation_keys:
+        width = td[key].shape[-1]
+        if key == POLICY_OBSERVATION_KEY:
+            return list(range(start, start + width))
+        start += width
+    raise ValueError(
+        f"{task.offline_path}: no {POLICY_OBSERVATION_KEY!r} among the observation keys "
+        f"{list(task.offline.card.observation_keys)}"
+    )
+
+
+def pointmaze_task(cfg: Any, device: Any) -> Task:
+    """The PointMaze task of a recipe config (``preset.data_preset``, ``data_seed``; evaluation
+    sizes ``preset.eval_rollouts``, ``preset.video_steps``, ``seed``)."""
+    from doi_torchrl.collect.pointmaze import PROJECTION_KEY
+    from doi_torchrl.envs.pointmaze import route_maze
+    from doi_torchrl.tasks.minari import task_from_minari
+
+    expert_id, offline_id = ensure_pointmaze_datasets(cfg.preset.data_preset, cfg.data_seed)
+    spec = dataclasses.make_dataclass(
+        "PointMazeSpec",
+        ["offline", "expert", "expert_features", "skill_features", "policy_observation"],
+    )(offline_id, expert_id, [PROJECTION_KEY], [PROJECTION_KEY], None)
+    task = task_from_minari(cfg, spec, name="pointmaze")
+    maze = route_maze()
+    steps = int(task.offline.card.episode_length)
+    obs_dim = task.offline.td[OBSERVATION].shape[-1]
+
+    def evaluate(data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
+        return _evaluate(cfg, actor, num_skills, device, maze, steps, obs_dim)
+
+    def pictures(cfg, data, actor, num_skills: int, out_dir: Path, evaluation):
+        return _pictures(cfg, actor, num_skills, out_dir, evaluation, maze, steps)
+
+    return dataclasses.replace(
+        task,
+        evaluate=evaluate,
+        pictures=pictures,
+        policy_observation=_policy_indices(task),
+        summary=print_pointmaze_summary,
+        env_options={"pointmaze": {"offline": offline_id, "expert": expert_id}},
+        export_info={
+            "action": "the point's force in [-1, 1]^2",
+            "observation": "achieved_goal (x, y), desired_goal, observation (x, y, vx, vy)",
+        },
+    )
+
+
+def _evaluate(cfg, actor, num_skills, device, maze, steps, obs_dim) -> TaskEvaluation:
+    from doi_torchrl.envs.pointmaze_eval import evaluate_pointmaze_skills, json_metrics
+
+    result = evaluate_pointmaze_skills(
+        actor,
+        num_skills,
+        episodes=cfg.preset.eval_rollouts,
+        seed=10_000 + cfg.seed,
+        maze=maze,
+        max_episode_steps=steps,
+        observation_keys=ENV_OBSERVATION_KEYS,
+        device=device,
+    )
+    metrics = json_metrics(result)
+    metrics["eval_seed"] = metrics.pop("seed")  # "seed" is the run's seed in metrics.json
+    metrics["per_skill"] = [{"skill": z, **s} for z, s in enumerate(metrics["per_skill"])]
+    scalars = {
+        k: float(metrics[k]) for k in ("success_rate", "return_pct_expert", "expert_success_rate")
+    }
+    for s in metrics["per_skill"]:
+        z = s["skill"]
+        scalars[f"success_rate/{z}"] = s["success_rate"]
+        scalars[f"return_pct_expert/{z}"] = s["return_pct_expert"]
+        for route, share in s["route_share"].items():
+            scalars[f"route_share/{z}/{route}"] = share
+    evaluation = TaskEvaluation(metrics=metrics, scalars=scalars)
+    evaluation.result = result  # with the trajectories, for the pictures
+    return evaluation
+
+
+def _pictures(cfg, actor, num_skills, out_dir: Path, evaluation, maze, steps):
+    from doi_torchrl.envs.pointmaze_eval import plot_trajectories, write_pointmaze_videos
+
+    path = plot_trajectories(
+        evaluation.result,
+        out_dir / "plots" / "trajectories.png",
+        maze,
+        title=f"PointMaze skills (ε = {cfg.epsilon}, |Z| = {num_skills}, seed {cfg.seed})",
+    )
+    videos: dict[str, Path] = {}
+    if cfg.preset.video_steps > 0:
+        device = next(actor.parameters()).device
+        paths = write_pointmaze_videos(
+            actor,
+            num_skills,
+            out_dir / "videos",
+            seed=20_000 + cfg.seed,
+            maze=maze,
+            max_episode_steps=min(int(cfg.preset.video_steps), steps),
+            observation_keys=ENV_OBSERVATION_KEYS,
+            device=device,
+        )
+        videos = {f"video/skill_{z}": p for z, p in enumerate(paths)}
+    return {"trajectories": path}, videos
+
+
+def print_pointmaze_summary(metrics: dict, out_dir: Path) -> None:
+    """The run's result on the maze: success, route shares per skill, η ℓ1, φ_z, σ(μ_z)."""
+
+    def shares(share: dict) -> str:
+        return " ".join(f"{k}:{v:.2f}" for k, v in share.items())
+
+    print(
+        f"\nDOI on PointMaze: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
+        f"α = {metrics['diversity_scale']}  ->  {out_dir}"
+    )
+    print(
+        f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   success {metrics['success_rate']:.2f}"
+        f" (expert {metrics['expert_success_rate']:.2f}, routes "
+        f"{shares(metrics['expert_route_share'])})   return {metrics['return_pct_expert']:.1f}%"
+    )
+    for s, phi, lam in zip(
+        metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
+    ):
+        print(
+            f"  skill {s['skill']}: success {s['success_rate']:.2f}  routes "
+            f"{shares(s['route_share'])}  return {s['return_pct_expert']:.1f}%  φ_z {phi:.2f}  "
+            f"σ(μ_z) {lam:.3f}"
+        )
+    print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
