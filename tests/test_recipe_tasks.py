@@ -227,3 +227,103 @@ def test_minari_default_out_dir_names_the_datasets():
     assert doi.default_out_dir(validate_config(cfg)) == Path(
         "outputs/doi_minari/a_o-v0--a_e-v0/tiny/eps1.0-z3-a10.0-s0"
     )
+
+
+# ------------------------------------------------------------------------- task=pointmaze
+def test_pointmaze_task_end_to_end(tmp_path):
+    """An empty Minari store: the run collects the tiny maze datasets into it, then trains,
+    evaluates every skill and the scripted expert and draws their trajectories."""
+    root = tmp_path / "store"
+    out_dir = tmp_path / "run"
+    proc = run_doi(
+        tmp_path, root, "task=pointmaze", "num_skills=2", f"out_dir={out_dir}", *MINARI_FAST
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "collecting the PointMaze datasets (tiny, seed 0)" in proc.stdout
+    assert sorted(p.name for p in (root / "doi_torchrl" / "pointmaze").iterdir() if p.is_dir()) == [
+        "tiny-seed0-expert-v0",
+        "tiny-seed0-offline-v0",
+    ]
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    for key in ("epsilon", "eta_l1_distance", "return_pct_expert", "kl_estimate", "multiplier"):
+        assert key in metrics, key
+    assert metrics["seed"] == 0 and metrics["episodes"] == 2
+    assert metrics["expert_success_rate"] == 1.0  # the scripted expert reaches the goal
+    assert metrics["expert_route_share"] == {"route_0": 0.5, "route_1": 0.5, "none": 0.0}
+    assert len(metrics["per_skill"]) == 2
+    for z, s in enumerate(metrics["per_skill"]):
+        assert s["skill"] == z
+        assert 0.0 <= s["success_rate"] <= 1.0 and "return_pct_expert" in s
+        assert set(s["route_share"]) == {"route_0", "route_1", "none"}
+        assert sum(s["route_share"].values()) == pytest.approx(1.0)
+    assert metrics["success_rate"] == pytest.approx(
+        sum(s["success_rate"] for s in metrics["per_skill"]) / 2
+    )
+    # both discriminators read (x, y); the policy reads (x, y, vx, vy) of the flat observation
+    assert metrics["features"]["expert_classifier"] == [["achieved_goal", None]]
+    assert metrics["features"]["skill_discriminator"] == [["achieved_goal", None]]
+    assert (out_dir / "plots" / "trajectories.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (out_dir / "videos").exists()  # preset.video_steps=0
+    card = json.loads((out_dir / "policies" / "policies.json").read_text())
+    assert card["obs_dim"] == 8
+
+
+def test_pointmaze_collection_waits_for_the_data_cache_lock(tmp_path):
+    """A job that finds another one collecting into the same store waits for it, then reads
+    its datasets instead of collecting again."""
+    from doi_torchrl.collect.pointmaze import dataset_ids
+    from doi_torchrl.io import DirLock
+
+    root = tmp_path / "store"
+    namespace = root / "doi_torchrl" / "pointmaze"
+    script = (
+        "from doi_torchrl.tasks.pointmaze import ensure_pointmaze_datasets\n"
+        "print('imported', flush=True)\n"
+        "print(ensure_pointmaze_datasets('tiny', 3))\n"
+    )
+    env = {**recipe_env(tmp_path), "MINARI_DATASETS_PATH": str(root)}
+    lock = DirLock(namespace, what="data cache").acquire()
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", script],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert proc.stdout.readline() == "imported\n"
+        with pytest.raises(subprocess.TimeoutExpired):
+            proc.wait(timeout=5)  # blocked on the lock (a tiny collection takes about 1 s)
+        assert not (namespace / "tiny-seed3-expert-v0").exists()
+    finally:
+        lock.release()
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    assert "collecting the PointMaze datasets (tiny, seed 3)" in out
+    assert str(dataset_ids("tiny", 3)) in out
+    # a second job finds them and collects nothing
+    again = subprocess.run(
+        [sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "collecting" not in again.stdout and str(dataset_ids("tiny", 3)) in again.stdout
+
+
+def test_pointmaze_quick_calibration_leaves_other_tasks_and_presets_alone():
+    def composed(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            return compose(config_name="doi", overrides=list(overrides))
+
+    maze = composed("task=pointmaze")
+    assert (maze.preset.state_disc_steps, maze.preset.smodice_steps) == (2000, 4000)
+    assert (maze.preset.doi_iterations, maze.preset.bc_steps) == (120, 3000)
+    assert (maze.extraction.temperature, maze.extraction.select) == (0.5, 1)
+    # the command line still wins; other presets and tasks keep their own sizes
+    assert composed("task=pointmaze", "preset.bc_steps=7").preset.bc_steps == 7
+    for cfg in (composed("task=pointmaze", "preset=tiny"), composed("task=solo12"), composed()):
+        preset = {"tiny": (100, 8, 150), "quick": (3000, 150, 6000)}[cfg.preset.name]
+        assert (cfg.preset.state_disc_steps, cfg.preset.doi_iterations, cfg.preset.bc_steps) == (
+            preset
+        )
+        assert (cfg.extraction.temperature, cfg.extraction.select) == (1.0, 3)

@@ -304,10 +304,11 @@ class DOISolo12Config(SMODICESolo12Config, DOIConfig):
 
 @dataclass
 class TaskConfig:
-    """The task ``recipes/doi.py`` runs (``task=solo12 | minari``, ``task.<key>=``).
+    """The task ``recipes/doi.py`` runs (``task=solo12 | minari | pointmaze``, ``task.<key>=``).
 
     ``solo12`` reads the top-level ``data_dir``, ``data_seed``, ``expert_features`` and
-    ``skill_features``; ``minari`` reads the keys below."""
+    ``skill_features``; ``minari`` reads the keys below; ``pointmaze`` reads ``data_seed`` and
+    ``preset.data_preset`` (its projections are fixed: the point's (x, y))."""
 
     name: str = "solo12"  # which task (doi_torchrl.tasks.TASKS)
     offline: str | None = None  # minari: id of D_O in the local Minari store (transitions)
