@@ -4,6 +4,7 @@
     python recipes/doi.py task=solo12 preset=tiny epsilon=2 logger=none
     python recipes/doi.py task=minari task.offline=<D_O id> task.expert=<D_E id> \
         task.expert_features=[0,1] task.skill_features=[0,1] preset=tiny
+    python recipes/doi.py task=pointmaze epsilon=1 num_skills=2   # the maze with two routes
     python recipes/doi.py -m epsilon=0,1,2,4 seed=0,1           # Hydra multirun
 
 Stages (Algorithm 1 of the paper; docs/algorithm.md, "Execution order"), the same for every task
