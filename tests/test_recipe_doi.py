@@ -15,6 +15,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -391,6 +392,68 @@ def test_hydra_multirun(data_dir, tmp_path):
         assert (job / "policies" / "policies.json").is_file()
     # the jobs ran from tmp_path without writing there (hydra.run.dir and job.chdir)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["multirun", "wandb-dir"]
+
+
+def test_joblib_launcher_runs_the_jobs_side_by_side(tmp_path):
+    """``hydra/launcher=joblib hydra.launcher.n_jobs=2``: the two jobs of ``seed=0,1`` run at the
+    same time in two worker processes, each with at most its share of the cores (cores ÷ 2), and
+    on an empty data cache only one of them collects while the other waits for its lock."""
+    from doi_torchrl.metrics import RunMetrics
+    from doi_torchrl.threads import available_cores
+
+    sweep_dir, data_dir = tmp_path / "multirun", tmp_path / "data"
+    cmd = [
+        sys.executable,
+        str(DOI_RECIPE),
+        "-m",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        "seed=0,1",
+        "preset=tiny",
+        f"data_dir={data_dir}",
+        "logger=none",
+        "progress=false",
+        f"hydra.sweep.dir={sweep_dir}",
+        *FAST,
+    ]
+    env = recipe_env(tmp_path)
+    del env["OMP_NUM_THREADS"]  # the thread policy decides, not a cap set by the test
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    try:
+        output, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, output[-4000:]
+    assert "Joblib.Parallel(n_jobs=2,backend=loky" in output, output[-4000:]
+    jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir())
+    assert [p.name for p in jobs] == ["0-eps1.0-z3-s0", "1-eps1.0-z3-s1"]
+    records = [RunMetrics.read(job / "metrics.json") for job in jobs]
+    assert [r.seed for r in records] == [0, 1]
+    # two worker processes, neither of them the launcher: the pid each run's folder lock holds
+    pids = {int((job / ".lock").read_text()) for job in jobs}
+    assert len(pids) == 2 and proc.pid not in pids, pids
+    # side by side: each run opened its folder (config.json) before the other one finished
+    # (metrics.json, written last)
+    opened = [(job / "config.json").stat().st_mtime_ns for job in jobs]
+    finished = [(job / "metrics.json").stat().st_mtime_ns for job in jobs]
+    assert opened[0] < finished[1] and opened[1] < finished[0], (opened, finished)
+    # the thread policy saw the launcher's two jobs in each worker
+    policy = re.findall(
+        r"thread policy: (\d+) torch thread\(s\) \((\d+) core\(s\), (\d+) parallel job\(s\)\)",
+        output,
+    )
+    assert len(policy) == 2, output[-4000:]
+    cores = available_cores()
+    for threads, job_cores, n_jobs in policy:
+        assert int(n_jobs) == 2 and int(job_cores) == cores
+        assert 1 <= int(threads) <= max(1, cores // 2)
+    # one collection into the empty cache; the other job waited for it and read it
+    assert output.count("collecting the datasets in") == 1, output[-4000:]
+    assert output.count("using cached datasets in") == 1, output[-4000:]
 
 
 # ------------------------------------------------------------------------- run folders

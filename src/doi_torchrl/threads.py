@@ -290,8 +290,14 @@ def apply_thread_policy(num_threads: int | None, *, jobs: int | None = None) -> 
     import torch
 
     if num_threads is None:
+        jobs = launcher_jobs() if jobs is None else int(jobs)
         threads = default_num_threads(jobs)
-        log.info("thread policy: %d torch thread(s)", threads)
+        log.info(
+            "thread policy: %d torch thread(s) (%d core(s), %d parallel job(s))",
+            threads,
+            available_cores(),
+            jobs,
+        )
     else:
         threads = num_threads
     torch.set_num_threads(threads)
