@@ -67,7 +67,6 @@ from doi_torchrl.pipeline.runs import (
 )
 from doi_torchrl.pipeline.skills import DOI_KEYS
 from doi_torchrl.tasks import Task, make_task
-from doi_torchrl.tasks.base import TaskRunMetrics
 from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import DOITrainer
 
@@ -195,8 +194,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     for z, skill in enumerate(ev["per_skill"]):  # where each skill's η_z goes in D_O
         skill.update(column_diagnostics(offline, z))
     known = ("sf_l2_distance", "return_pct_expert", "base_height_std", "expert_return", "per_skill")
-    record_cls = RunMetrics if "base_height_std" in ev else TaskRunMetrics
-    record = record_cls(
+    record = RunMetrics(  # keys the task does not report (None) stay out of metrics.json
         epsilon=cfg.epsilon,
         num_skills=cfg.num_skills,
         diversity_scale=cfg.diversity_scale,

@@ -158,14 +158,19 @@ def test_run_metrics_round_trips_the_recipes_file_exactly(tmp_path):
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (lambda m: m.pop("sf_l2_distance"), r"missing required key 'sf_l2_distance'"),
+        (lambda m: m.pop("return_pct_expert"), r"missing required key 'return_pct_expert'"),
+        (lambda m: m.update(sf_l2_distance="x"), r"key 'sf_l2_distance' must be a number"),
         (lambda m: m.update(seed="abc"), r"key 'seed' must be an integer, got str 'abc'"),
         (lambda m: m.update(epsilon=True), r"key 'epsilon' must be a number"),
         (lambda m: m.update(multiplier=[0.1]), r"key 'multiplier' must be a list of 2 numbers"),
         (lambda m: m["per_skill"].pop(), r"key 'per_skill' must list num_skills=2 skills, got 1"),
         (
-            lambda m: m["per_skill"][1].pop("base_height"),
-            r"missing required key 'per_skill\[1\]\.base_height'",
+            lambda m: m["per_skill"][1].pop("return_pct_expert"),
+            r"missing required key 'per_skill\[1\]\.return_pct_expert'",
+        ),
+        (
+            lambda m: m["per_skill"][1].update(base_height=[0.2]),
+            r"key 'per_skill\[1\]\.base_height' must be a number",
         ),
         (
             lambda m: m["eta_mass_by_source"].update(random=[0.1, "x"]),
@@ -183,6 +188,46 @@ def test_run_metrics_names_the_file_and_the_key(tmp_path, change, message):
     path.write_text(json.dumps(raw))
     with pytest.raises(MetricsFileError, match=rf"run/metrics\.json: .*{message}"):
         RunMetrics.read(path)
+
+
+def _task_metrics(z: int = 2) -> dict:
+    """A metrics.json of a task without SOLO12's body quantities (a maze: success and routes
+    per skill, no ``sf_l2_distance``, ``base_height_std`` or per-skill ``base_height``)."""
+    raw = _doi_metrics(z)
+    for key in ("sf_l2_distance", "base_height_std"):
+        del raw[key]
+    raw["per_skill"] = [
+        {"skill": k, "return_pct_expert": 90.0, "success_rate": 1.0, "route_share": {"a": 1.0}}
+        for k in range(z)
+    ]
+    raw["success_rate"] = 1.0  # a task's own key, after the schema's
+    return raw
+
+
+def test_run_metrics_of_a_task_without_solo12_quantities_leaves_them_out(tmp_path):
+    from doi_torchrl.metrics import RunMetrics
+
+    raw = _task_metrics()
+    path = tmp_path / "metrics.json"
+    own = {"success_rate": raw["success_rate"]}  # the recipe passes a task's keys as extra
+    RunMetrics(**{k: v for k, v in raw.items() if k not in own}, extra=own).write(path)
+    assert path.read_text() == json.dumps(raw, indent=2) + "\n"  # nothing added, same order
+    m = RunMetrics.read(path)
+    assert m.sf_l2_distance is None and m.base_height_std is None and m.skill_heights == []
+    assert m.per_skill[1].extra == {"success_rate": 1.0, "route_share": {"a": 1.0}}
+    assert m.extra == {"success_rate": 1.0} and m.to_dict() == raw
+
+
+def test_task_run_metrics_is_a_deprecated_name_of_run_metrics():
+    import doi_torchrl.tasks.base as base
+    from doi_torchrl.metrics import RunMetrics
+
+    with pytest.warns(DeprecationWarning, match="use doi_torchrl.metrics.RunMetrics"):
+        from doi_torchrl.tasks.base import TaskRunMetrics
+    assert TaskRunMetrics is RunMetrics
+    assert "TaskRunMetrics" not in base.__all__
+    with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):
+        base.NoSuchName  # noqa: B018
 
 
 def test_unreadable_metrics_and_history_name_the_file(tmp_path):

@@ -195,6 +195,51 @@ def test_discovers_multirun_default_tree_and_wandb_runs(tmp_path):
     assert [g.epsilon for g in group_runs(runs)] == [1.0, 2.0, 4.0]
 
 
+def test_runs_without_solo12_quantities_are_tabled_and_plotted(tmp_path, capsys):
+    """A maze sweep: no ``sf_l2_distance``, ``base_height_std`` or per-skill ``base_height``
+    (in metrics.json, nor in a W&B run's summary); the table shows "–" for them, the figures
+    are drawn from what the runs report."""
+    root = tmp_path / "multirun" / "doi_pointmaze" / "2025-01-01_00-00-00"
+    for job, (eps, seed) in enumerate(((0.5, 0), (0.5, 1), (2.0, 0))):
+        folder = root / f"{job}-eps{eps}-z{Z}-s{seed}"
+        m = _write_run(folder, eps, seed)
+        for key in ("sf_l2_distance", "base_height_std"):
+            del m[key]
+        for s in m["per_skill"]:
+            for key in ("forward_velocity", "world_velocity", "base_height", "falls"):
+                del s[key]
+            s["success_rate"] = 1.0
+        (folder / "metrics.json").write_text(json.dumps(m))
+    m = _metrics(4.0, 2)
+    bare = tmp_path / "wandb" / "offline-run-20250101_000000-xyz" / "files"
+    bare.mkdir(parents=True)
+    summary = {f"eval/{k}": m[k] for k in ("eta_l1_distance", "return_pct_expert")}
+    summary |= {f"eval/return_pct_expert/{z}": 50.0 for z in range(Z)}
+    (bare / "wandb-summary.json").write_text(json.dumps(summary))
+    (bare / "config.yaml").write_text(
+        "epsilon:\n  value: 4.0\nnum_skills:\n  value: 3\nseed:\n  value: 2\n"
+        "diversity_scale:\n  value: 10.0\npreset:\n  value: {name: tiny}\n"
+    )
+    runs = discover_runs([root, tmp_path / "wandb"])
+    assert [r.skill_heights for r in runs] == [[], [], [], []]
+    assert all(np.isnan(r.metrics["sf_l2_distance"]) for r in runs)
+
+    out = tmp_path / "plots"
+    saved = _recipe().main([str(root), str(tmp_path / "wandb"), "--out", str(out)])
+    for name in PNGS:
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    rows = _table_rows((out / "table.md").read_text())
+    assert set(rows) == {"0.5", "2", "4"}
+    for cells in rows.values():
+        assert cells[3] == "–" and cells[5] == "–" and cells[6] == "–", cells  # not reported
+        assert cells[2] != "–" and cells[4] != "–"
+    group = next(g for g in saved["groups"] if g["epsilon"] == 0.5)
+    assert group["sf_l2_distance"] == {"mean": None, "std": None}
+    assert group["skill_heights_sorted"] == {"mean": [], "std": []}
+    assert group["runs"][0]["skill_heights"] == []
+    capsys.readouterr()
+
+
 def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
     main = _recipe().main
     empty = tmp_path / "empty_sweep"
@@ -207,15 +252,15 @@ def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
     root, _ = sweep
     bad = root / f"0-eps0.5-z{Z}-s0" / "metrics.json"
     m = json.loads(bad.read_text())
-    del m["sf_l2_distance"]
+    del m["return_pct_expert"]
     bad.write_text(json.dumps(m))
-    with pytest.raises(SweepError, match=r"0-eps0\.5-z3-s0/metrics\.json.*'sf_l2_distance'"):
+    with pytest.raises(SweepError, match=r"0-eps0\.5-z3-s0/metrics\.json.*'return_pct_expert'"):
         main([str(root)])
 
     other = tmp_path / "other" / "run"
     _write_run(other, 1.0, 0)
     m = _metrics(1.0, 0)
-    del m["per_skill"][1]["base_height"]
+    m["per_skill"][1]["base_height"] = "tall"
     (other / "metrics.json").write_text(json.dumps(m))
     with pytest.raises(SweepError, match=r"run/metrics\.json.*per_skill\[1\]\.base_height"):
         load_run(other)

@@ -22,6 +22,7 @@ pytest.importorskip("minari")
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 from doi_torchrl.config import ConfigError, validate_config  # noqa: E402
+from doi_torchrl.metrics import RunMetrics  # noqa: E402
 from doi_torchrl.tasks import feature_spec  # noqa: E402
 from test_recipe_doi import FAST, REPO, VOLATILE, recipe_env, tiny_data_dir  # noqa: E402
 
@@ -91,6 +92,9 @@ def test_minari_task_end_to_end(store, tmp_path):
     ):
         assert key in metrics, key
     assert "base_height_std" not in metrics  # a SOLO12 quantity
+    record = RunMetrics.read(out_dir / "metrics.json")  # the one schema reads every task's file
+    assert record.base_height_std is None and record.skill_heights == []
+    assert record.sf_l2_distance == metrics["sf_l2_distance"]
     assert len(metrics["per_skill"]) == 3
     for z, s in enumerate(metrics["per_skill"]):
         assert s["skill"] == z and {"return_pct_expert", "success_rate", "return"} <= set(s)
@@ -247,6 +251,11 @@ def test_pointmaze_task_end_to_end(tmp_path):
     metrics = json.loads((out_dir / "metrics.json").read_text())
     for key in ("epsilon", "eta_l1_distance", "return_pct_expert", "kl_estimate", "multiplier"):
         assert key in metrics, key
+    for key in ("sf_l2_distance", "base_height_std"):  # SOLO12's body quantities: left out
+        assert key not in metrics, key
+    assert not any("base_height" in s for s in metrics["per_skill"])
+    record = RunMetrics.read(out_dir / "metrics.json")
+    assert record.skill_heights == [] and record.extra["expert_success_rate"] == 1.0
     assert metrics["seed"] == 0 and metrics["episodes"] == 2
     assert metrics["expert_success_rate"] == 1.0  # the scripted expert reaches the goal
     assert metrics["expert_route_share"] == {"route_0": 0.5, "route_1": 0.5, "none": 0.0}

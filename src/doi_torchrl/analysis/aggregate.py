@@ -46,12 +46,16 @@ class SweepGroup:
         return [r.seed for r in self.runs]
 
     def stat(self, key: str) -> tuple[float, float]:
-        """Mean and sample std (ddof=1; 0 for one seed) of a final metric over seeds."""
+        """Mean and sample std (ddof=1; 0 for one seed) of a final metric over seeds (NaN when
+        a run does not report it)."""
         return mean_std([r.metrics[key] for r in self.runs])
 
     def sorted_heights(self) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and std over seeds of the k-th lowest skill height (metres), k = 0..Z-1."""
-        h = np.array([sorted(r.skill_heights) for r in self.runs])  # [seeds, Z]
+        """Mean and std over seeds of the k-th lowest skill height (metres), k = 0..Z-1, over
+        the runs that report skill heights (empty arrays when none does)."""
+        h = np.array([sorted(r.skill_heights) for r in self.runs if r.skill_heights])
+        if h.size == 0:
+            return np.zeros(0), np.zeros(0)
         std = h.std(axis=0, ddof=1) if len(h) > 1 else np.zeros(h.shape[1])
         return h.mean(axis=0), std
 

@@ -77,6 +77,8 @@ def plot_online(groups: Sequence[SweepGroup], path: str | os.PathLike) -> Path:
     ):
         _errorbar_vs_epsilon(ax, groups, key, factor)
         ax.set_ylabel(ylabel)
+        if all(not np.isfinite(g.stat(key)[0]) for g in groups):
+            ax.text(0.5, 0.5, "not reported by these runs", ha="center", transform=ax.transAxes)
     fig.suptitle("Online diversity and task performance (Fig. 3), mean ± std over seeds")
     return save_figure(fig, Path(path))
 
@@ -139,7 +141,7 @@ def plot_height_vs_return(groups: Sequence[SweepGroup], path: str | os.PathLike)
     marker = {s: markers[i % len(markers)] for i, s in enumerate(seeds)}
     for ax, setting in zip(axes[0], all_settings, strict=True):
         for g in (g for g in groups if g.setting == setting):
-            for r in g.runs:
+            for r in (r for r in g.runs if r.skill_heights):  # runs that report heights
                 ax.scatter(
                     100 * np.asarray(r.skill_heights),
                     r.skill_returns,

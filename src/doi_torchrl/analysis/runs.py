@@ -17,6 +17,7 @@ with a note; a DOI ``metrics.json`` missing a required key is an error.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -41,6 +42,8 @@ __all__ = [
 #: Keys a DOI ``metrics.json`` must hold (the schema's own list).
 REQUIRED_METRICS = RunMetrics.REQUIRED
 #: The final metrics a sweep compares: (metric key, table header, factor applied for display).
+#: A run that does not report one (a task without SOLO12's body quantities: ``sf_l2_distance``,
+#: ``base_height_std``) holds NaN for it.
 METRIC_COLUMNS = (
     ("eta_l1_distance", "η ℓ1", 1.0),
     ("sf_l2_distance", "SF ℓ2", 1.0),
@@ -64,8 +67,8 @@ class RunRecord:
     seed: int
     diversity_scale: float | None
     preset: str | None
-    metrics: dict[str, float]  # the four METRIC_COLUMNS keys
-    skill_heights: list[float]  # metres, skill order
+    metrics: dict[str, float]  # the four METRIC_COLUMNS keys, NaN where not reported
+    skill_heights: list[float]  # metres, skill order; [] where not reported
     skill_returns: list[float]  # % of the expert, skill order
     multiplier: list[float]  # final σ(μ_z), [] when not recorded
     kl_estimate: list[float]  # final φ_z, [] when not recorded
@@ -138,13 +141,17 @@ def load_run(run_dir: str | os.PathLike) -> RunRecord | None:
         seed=m.seed,
         diversity_scale=None if alpha is None else float(alpha),
         preset=_preset_name(preset),
-        metrics={k: float(getattr(m, k)) for k, _, _ in METRIC_COLUMNS},
+        metrics={k: _reported(getattr(m, k)) for k, _, _ in METRIC_COLUMNS},
         skill_heights=m.skill_heights,
         skill_returns=m.skill_returns,
         multiplier=[float(x) for x in m.multiplier or []],
         kl_estimate=[float(x) for x in m.kl_estimate or []],
         history=_read_history(run_dir / "history.json", m.num_skills),
     )
+
+
+def _reported(value: float | None) -> float:
+    return math.nan if value is None else float(value)
 
 
 def _wandb_config(path: Path) -> dict[str, Any]:
@@ -191,8 +198,10 @@ def load_wandb_run(files_dir: str | os.PathLike) -> RunRecord | None:
         raise SweepError(f"{summary_file}: expected a JSON object, got {type(summary).__name__}")
     z = int(_number(config["num_skills"], config_file, "num_skills"))
 
-    def get(key: str) -> float:
+    def get(key: str, required: bool = True) -> float:
         if key not in summary:
+            if not required:
+                return math.nan
             raise SweepError(f"{summary_file}: missing required key {key!r}")
         return _number(summary[key], summary_file, key)
 
@@ -210,8 +219,8 @@ def load_wandb_run(files_dir: str | os.PathLike) -> RunRecord | None:
         seed=int(_number(config["seed"], config_file, "seed")),
         diversity_scale=None if alpha is None else float(alpha),
         preset=_preset_name(config.get("preset")),
-        metrics={k: get(f"eval/{k}") for k, _, _ in METRIC_COLUMNS},
-        skill_heights=per_skill("eval/base_height"),
+        metrics={k: get(f"eval/{k}", k in REQUIRED_METRICS) for k, _, _ in METRIC_COLUMNS},
+        skill_heights=per_skill("eval/base_height", required=False),
         skill_returns=per_skill("eval/return_pct_expert"),
         multiplier=per_skill("train/multiplier", required=False),
         kl_estimate=per_skill("train/kl_estimate", required=False),

@@ -16,6 +16,8 @@ __all__ = ["markdown_table", "summary"]
 
 
 def _fmt(mean: float, std: float, digits: int) -> str:
+    if not math.isfinite(mean):  # not reported by these runs (e.g. SOLO12's body quantities)
+        return "–"
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
@@ -32,7 +34,7 @@ def markdown_table(groups: Sequence[SweepGroup]) -> str:
             mean, std = g.stat(key)
             row.append(_fmt(factor * mean, factor * std, 1 if key == "return_pct_expert" else 3))
         h_mean, _ = g.sorted_heights()
-        row.append(" / ".join(f"{100 * h:.1f}" for h in h_mean))
+        row.append(" / ".join(f"{100 * h:.1f}" for h in h_mean) or "–")
         lines.append("| " + " | ".join(row) + " |")
     if not multi and groups:
         lines.append("")

@@ -1,7 +1,7 @@
 """The files a recipe run leaves in its ``out_dir`` for other tools: ``metrics.json`` and
 ``history.json``, as typed records.
 
-* :class:`RunMetrics` is the ``metrics.json`` of ``recipes/doi_solo12.py`` (one DOI run);
+* :class:`RunMetrics` is the ``metrics.json`` of ``recipes/doi.py`` (one DOI run, any task);
 * :class:`SMODICERunMetrics` is the ``metrics.json`` of ``recipes/smodice_solo12.py`` (one
   SMODICE policy);
 * :class:`SkillMetrics` is one entry of ``RunMetrics.per_skill`` (what
@@ -180,14 +180,15 @@ class _JSONRecord:
 # ------------------------------------------------------------------------------ per skill
 @dataclasses.dataclass
 class SkillMetrics(_JSONRecord):
-    """One skill's evaluation: return as % of the expert's, velocities (m/s), mean base
-    height (m), falls (count over its rollouts) and mean episode length (steps); optionally
+    """One skill's evaluation: return as % of the expert's; SOLO12 adds velocities (m/s), mean
+    base height (m), falls (count over its rollouts) and mean episode length (steps); optionally
     where its weights η_z go in D_O: share per behaviour (``{behaviour: share}``), share on the
     transitions shortly before a fall, and the η_z-weighted mean base height of the data (m)
-    (:mod:`doi_torchrl.metrics.behavior`)."""
+    (:mod:`doi_torchrl.metrics.behavior`). A task's own entries (e.g. ``success_rate``) are
+    kept in ``extra``, after the schema's keys."""
 
     return_pct_expert: float
-    base_height: float
+    base_height: float | None = None
     skill: int | None = None
     forward_velocity: float | None = None
     world_velocity: float | None = None
@@ -198,7 +199,7 @@ class SkillMetrics(_JSONRecord):
     weighted_data_height: float | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
-    REQUIRED: ClassVar[tuple[str, ...]] = ("return_pct_expert", "base_height")
+    REQUIRED: ClassVar[tuple[str, ...]] = ("return_pct_expert",)
     _ORDER: ClassVar[tuple[str, ...]] = (
         "skill",
         "return_pct_expert",
@@ -217,7 +218,7 @@ class SkillMetrics(_JSONRecord):
         """Validate one ``per_skill`` entry; errors name ``key`` (e.g. ``per_skill[1]``)."""
         if not isinstance(d, Mapping):
             raise _fail(path, key, "a JSON object", d)
-        for name in ("return_pct_expert", "base_height"):
+        for name in cls.REQUIRED:
             if name not in d:
                 raise MetricsFileError(f"{_where(path)}missing required key '{key}.{name}'")
 
@@ -226,7 +227,7 @@ class SkillMetrics(_JSONRecord):
 
         return cls(
             return_pct_expert=_number(d["return_pct_expert"], path, f"{key}.return_pct_expert"),
-            base_height=_number(d["base_height"], path, f"{key}.base_height"),
+            base_height=opt("base_height", _number),
             skill=opt("skill", _integer),
             forward_velocity=opt("forward_velocity", _number),
             world_velocity=opt("world_velocity", _number),
@@ -242,21 +243,23 @@ class SkillMetrics(_JSONRecord):
 # ------------------------------------------------------------------------------ DOI run
 @dataclasses.dataclass
 class RunMetrics(_JSONRecord):
-    """``metrics.json`` of one DOI run (``recipes/doi_solo12.py``).
+    """``metrics.json`` of one DOI run (``recipes/doi.py``, any task).
 
-    Required: the run's setting (``epsilon``, ``num_skills``, ``seed``), the four final metrics
-    and ``per_skill``. Everything else the recipe writes is optional here, so that files of
-    older runs (without e.g. ``extraction``) still read.
+    Required: the run's setting (``epsilon``, ``num_skills``, ``seed``), ``eta_l1_distance``,
+    ``return_pct_expert`` and ``per_skill``. Everything else the recipe writes is optional here,
+    so that files of older runs (without e.g. ``extraction``) still read, and so that tasks
+    without SOLO12's body quantities (``sf_l2_distance``, ``base_height_std``, each skill's
+    ``base_height``) leave them out.
 
     Attributes:
         epsilon: the KL budget ε.
         num_skills: |Z|.
         seed: the run's seed.
         eta_l1_distance: offline diversity, mean pairwise ``E_{D_O}|η_zi − η_zj|`` (0 … 2).
-        sf_l2_distance: online diversity, mean pairwise successor-feature distance.
         return_pct_expert: mean over skills of the return as % of the expert's.
-        base_height_std: std over skills of each skill's mean base height (m).
         per_skill: one :class:`SkillMetrics` per skill, in skill order.
+        sf_l2_distance: online diversity, mean pairwise successor-feature distance.
+        base_height_std: std over skills of each skill's mean base height (m) (SOLO12).
         diversity_scale: α.
         preset: the preset's name.
         kl_estimate: φ_z on the whole dataset, ``[Z]``.
@@ -282,10 +285,10 @@ class RunMetrics(_JSONRecord):
     num_skills: int
     seed: int
     eta_l1_distance: float
-    sf_l2_distance: float
     return_pct_expert: float
-    base_height_std: float
     per_skill: list[SkillMetrics]
+    sf_l2_distance: float | None = None
+    base_height_std: float | None = None
     diversity_scale: float | None = None
     preset: str | None = None
     kl_estimate: list[float] | None = None
@@ -312,9 +315,7 @@ class RunMetrics(_JSONRecord):
         "num_skills",
         "seed",
         "eta_l1_distance",
-        "sf_l2_distance",
         "return_pct_expert",
-        "base_height_std",
         "per_skill",
     )
     #: The order the recipe writes the keys in.
@@ -373,9 +374,9 @@ class RunMetrics(_JSONRecord):
             num_skills=z,
             seed=_integer(d["seed"], path, "seed"),
             eta_l1_distance=_number(d["eta_l1_distance"], path, "eta_l1_distance"),
-            sf_l2_distance=_number(d["sf_l2_distance"], path, "sf_l2_distance"),
             return_pct_expert=_number(d["return_pct_expert"], path, "return_pct_expert"),
-            base_height_std=_number(d["base_height_std"], path, "base_height_std"),
+            sf_l2_distance=opt("sf_l2_distance", _number),
+            base_height_std=opt("base_height_std", _number),
             per_skill=[
                 SkillMetrics.from_dict(s, path=path, key=f"per_skill[{i}]")
                 for i, s in enumerate(per_skill)
@@ -403,7 +404,10 @@ class RunMetrics(_JSONRecord):
 
     @property
     def skill_heights(self) -> list[float]:
-        """Each skill's mean base height (m), skill order."""
+        """Each skill's mean base height (m), skill order; ``[]`` when a skill has none (a task
+        without SOLO12's body quantities)."""
+        if any(s.base_height is None for s in self.per_skill):
+            return []
         return [float(s.base_height) for s in self.per_skill]
 
     @property

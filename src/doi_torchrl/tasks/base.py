@@ -13,15 +13,16 @@ of key ``x``.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 from doi_torchrl.data import OfflineDataset
 from doi_torchrl.metrics import RunMetrics
 
-__all__ = ["FeatureSpec", "Task", "TaskEvaluation", "TaskRunMetrics", "feature_spec"]
+__all__ = ["FeatureSpec", "Task", "TaskEvaluation", "feature_spec"]
 
 FeatureSpec = Sequence[tuple[str, Sequence[int] | None]]
 
@@ -121,20 +122,13 @@ class Task:
     offline_path: Any = None
 
 
-@dataclass
-class TaskRunMetrics(RunMetrics):
-    """:class:`~doi_torchrl.metrics.RunMetrics` of a task without SOLO12's body quantities:
-    ``sf_l2_distance`` and ``base_height_std`` (and each skill's ``base_height``) may be absent;
-    ``per_skill`` entries are written as the task gives them."""
-
-    REQUIRED: ClassVar[tuple[str, ...]] = (
-        "epsilon",
-        "num_skills",
-        "seed",
-        "eta_l1_distance",
-        "return_pct_expert",
-        "per_skill",
-    )
-
-    def __post_init__(self) -> None:
-        self.per_skill = [dict(s) for s in self.per_skill]
+def __getattr__(name: str) -> Any:
+    if name == "TaskRunMetrics":  # deprecated alias: RunMetrics reads and writes every task's file
+        warnings.warn(
+            "doi_torchrl.tasks.base.TaskRunMetrics is deprecated; use "
+            "doi_torchrl.metrics.RunMetrics (SOLO12's body quantities are optional there)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return RunMetrics
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
