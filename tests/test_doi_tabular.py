@@ -35,16 +35,10 @@ def test_value_phase_reaches_exact_dual(problem):
     td = problem.td
     with torch.no_grad():
         reward = loss._residual(td)[3]  # [B, Z], constant in V
-    opt = torch.optim.Adam(loss.module_parameters()["value"], lr=0.1)
-    for _ in range(1500):
-        opt.zero_grad()
-        loss.compute(td, ("value",))["loss_value"].backward()
-        opt.step()
+    tb.fit_values(loss, td)
     eta = loss.skill_weights(td)
-    s, a = problem.mdp.next_state.shape
     for k in range(z):
-        r = np.zeros((s, a))
-        r[td["state"].numpy(), td["action_index"].numpy()] = reward[:, k].double().numpy()
+        r = tb.pair_table(problem.mdp, td, reward[:, k])
         exact = tb.exact_dual(problem.mdp, r, problem.d_o, "kl")
         got = tb.aggregate_occupancy(problem.mdp, td, eta[:, k])
         assert tb.total_variation(got, exact.occupancy) < 0.02, k

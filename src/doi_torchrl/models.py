@@ -22,6 +22,7 @@ from torch import nn
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
 __all__ = [
+    "AbsorbingInput",
     "DeployablePolicy",
     "ExportedPolicy",
     "FeatureProjection",
@@ -75,6 +76,21 @@ def _stats(stats: tuple[torch.Tensor, torch.Tensor] | None, dim: int) -> Standar
     return Standardize(mean, std)
 
 
+class AbsorbingInput(nn.Module):
+    """``(obs, flag) -> net([standardise(obs) · (1 − flag), flag])``: a network input that tells
+    the absorbing state s_abs (``flag`` 1, :func:`doi_torchrl.data.add_absorbing_states`) from
+    every real state; on s_abs the observation part is 0, so the flag alone sets its output."""
+
+    def __init__(self, standardize: nn.Module, net: nn.Module) -> None:
+        super().__init__()
+        self.standardize = standardize
+        self.net = net
+
+    def forward(self, obs: torch.Tensor, flag: torch.Tensor) -> torch.Tensor:
+        flag = flag.to(obs.dtype)
+        return self.net(torch.cat([self.standardize(obs) * (1.0 - flag), flag], dim=-1))
+
+
 def make_value_network(
     obs_dim: int,
     num_skills: int = 1,
@@ -82,10 +98,19 @@ def make_value_network(
     stats: tuple[torch.Tensor, torch.Tensor] | None = None,
     obs_key: NestedKey = "observation",
     hidden: Sequence[int] = (256, 256),
+    absorbing_key: NestedKey | None = None,
 ) -> TensorDictModule:
-    """V(s): reads ``obs_key`` and writes ``"state_value"`` ``[B, num_skills]`` in one pass."""
-    net = nn.Sequential(_stats(stats, obs_dim), mlp(obs_dim, num_skills, hidden))
-    return TensorDictModule(net, in_keys=[obs_key], out_keys=["state_value"])
+    """V(s): reads ``obs_key`` and writes ``"state_value"`` ``[B, num_skills]`` in one pass.
+
+    ``absorbing_key`` (e.g. ``"absorbing"``): also read the absorbing-state flag ``[B, 1]``
+    (:class:`AbsorbingInput`), so that V(s_abs) is a value of its own; the losses then read it
+    at the root, under ``"next"`` and under ``"initial"`` through the network's in_keys.
+    ``None`` (default): the observation only."""
+    if absorbing_key is None:
+        net = nn.Sequential(_stats(stats, obs_dim), mlp(obs_dim, num_skills, hidden))
+        return TensorDictModule(net, in_keys=[obs_key], out_keys=["state_value"])
+    net = AbsorbingInput(_stats(stats, obs_dim), mlp(obs_dim + 1, num_skills, hidden))
+    return TensorDictModule(net, in_keys=[obs_key, absorbing_key], out_keys=["state_value"])
 
 
 class _SkillActorNet(nn.Module):

@@ -9,7 +9,12 @@ Notation (paper §2-3). The normalised discounted occupancy of a policy π is
 
     Σ_a d(s, a) = (1-γ) μ0(s) + γ Σ_{s', a'} 1[next(s', a') = s] (1 - terminal(s', a')) d(s', a')
 
-A terminal pair (s', a') sends its mass to an absorbing state outside the MDP (no flow back).
+A terminal pair (s', a') sends its mass out of the MDP (no flow back, value 0): with terminal
+pairs in d_O's support the KL dual below has no minimiser. :func:`absorbing_mdp` builds the
+augmented MDP instead, where every terminal pair leads to an extra absorbing state s_abs that
+loops on itself; it has no terminal pair, so its dual has an exact solution, and
+:func:`absorbing_transitions_tensordict` gives its data as
+:func:`doi_torchrl.data.add_absorbing_states` of the MDP's transitions.
 
 The dual of ``max_d E_d[R] - D_f(d || d_O)`` subject to the flow constraints (eq. 11 for KL) is
 
@@ -36,6 +41,12 @@ from tensordict import TensorDict
 __all__ = [
     "DEFAULT_LOG_RATIO_FLOOR",
     "DOIProblem",
+    "absorbing_counts",
+    "absorbing_mdp",
+    "absorbing_transitions_tensordict",
+    "doi_problem",
+    "falling_chain_mdp",
+    "transitions_into_absorbing",
     "ExactSolution",
     "FullBatchSampler",
     "TabularMDP",
@@ -53,11 +64,14 @@ __all__ = [
     "multimodal_expert",
     "multimodal_expert_policy",
     "multimodal_mdp",
+    "fit_values",
+    "pair_table",
     "policy_occupancy",
     "run_tabular_doi",
     "smodice_reward",
     "state_marginal",
     "tabular_doi_loss",
+    "tabular_value_network",
     "total_variation",
     "transitions_tensordict",
 ]
@@ -76,7 +90,8 @@ class TabularMDP:
         initial_distribution: ``[S]`` μ0, non-negative, sums to 1.
         gamma: discount γ in (0, 1).
         terminal: ``[S, A]`` bool or ``None`` (no terminal pair). A terminal pair ends the
-            episode: its mass flows to an absorbing state outside the MDP (value 0).
+            episode: its mass leaves the MDP (value 0); :func:`absorbing_mdp` redirects it
+            into an absorbing state of an augmented MDP instead.
         mode: ``[S]`` int or ``None``; for :func:`multimodal_mdp` the branch of each state
             (``-1`` for the shared start state). Only metadata.
     """
@@ -308,7 +323,7 @@ def policy_occupancy(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
 def bellman_flow_violation(mdp: TabularMDP, d: np.ndarray) -> float:
     """Max over states of ``|Σ_a d(s,a) - (1-γ) μ0(s) - γ Σ 1[next(s',a')=s](1-term) d(s',a')|``.
 
-    Terminal pairs carry no flow (their mass leaves to the absorbing state).
+    Terminal pairs carry no flow (their mass leaves the MDP).
     """
     d = np.asarray(d, dtype=np.float64)
     if d.shape != mdp.next_state.shape:
@@ -579,6 +594,138 @@ def aggregate_occupancy(
     return d
 
 
+def pair_table(mdp: TabularMDP, td: TensorDict, values: torch.Tensor) -> np.ndarray:
+    """``[S, A]`` table of a per-row quantity ``values`` ``[N]`` (e.g. a reward that is a
+    function of the pair) over the rows of ``td`` (``"state"``, ``"action_index"``); pairs
+    without rows are 0."""
+    table = np.zeros(mdp.next_state.shape)
+    v = torch.as_tensor(values).detach().reshape(-1).double().cpu().numpy()
+    table[td["state"].cpu().numpy(), td["action_index"].cpu().numpy()] = v
+    return table
+
+
+def fit_values(loss, td: TensorDict, steps: int = 1500, lr: float = 0.1) -> None:
+    """Full-batch Adam on the value loss alone (``loss_value``) of a
+    :class:`~doi_torchrl.objectives.SMODICELoss` or :class:`~doi_torchrl.objectives.DOILoss`
+    on ``td``: with a tabular V and everything else fixed this reaches the exact dual."""
+    from doi_torchrl.objectives import DOILoss
+
+    if isinstance(loss, DOILoss):
+        params = loss.module_parameters()["value"]
+
+        def value_loss():
+            return loss.compute(td, ("value",))["loss_value"]
+
+    else:
+        params = list(loss.parameters())
+
+        def value_loss():
+            return loss(td)["loss_value"]
+
+    opt = torch.optim.Adam(params, lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        value_loss().backward()
+        opt.step()
+
+
+# --------------------------------------------------------------------- absorbing states
+def falling_chain_mdp(num_states: int = 4, gamma: float = 0.9) -> TabularMDP:
+    """:func:`chain_mdp` with a fourth action, "fall", terminal in every state (a fall ends
+    the episode wherever it happens). Actions: left, right, stay, fall; starts in 0."""
+    chain = chain_mdp(num_states, gamma)
+    s = np.arange(num_states)
+    next_state = np.concatenate([chain.next_state, s[:, None]], axis=1)
+    terminal = np.zeros(next_state.shape, dtype=bool)
+    terminal[:, 3] = True
+    return TabularMDP(next_state, chain.initial_distribution, gamma, terminal)
+
+
+def absorbing_mdp(mdp: TabularMDP) -> TabularMDP:
+    """The augmented MDP: states ``0 … S-1`` and the absorbing state ``S`` (s_abs); every
+    terminal pair leads to s_abs, every action in s_abs stays there, and nothing is terminal.
+
+    Its occupancies satisfy the ordinary flow constraints (total mass 1): s_abs holds
+    ``γ/(1−γ)`` times the mass that enters it per step, the mass a terminating policy loses in
+    ``mdp``. μ0 is 0 on s_abs; ``mode`` (if any) labels s_abs ``-1``.
+    """
+    s, a = mdp.num_states, mdp.num_actions
+    next_state = np.where(mdp.terminal_mask, s, mdp.next_state)
+    next_state = np.concatenate([next_state, np.full((1, a), s)], axis=0)
+    mu0 = np.concatenate([mdp.initial_distribution, [0.0]])
+    mode = None if mdp.mode is None else np.concatenate([mdp.mode, [-1]])
+    return TabularMDP(next_state, mu0, mdp.gamma, None, mode)
+
+
+def absorbing_counts(mdp: TabularMDP, counts: np.ndarray | None = None) -> np.ndarray:
+    """``[S+1, A]`` counts of :func:`absorbing_transitions_tensordict`'s rows: ``counts``
+    (default one per pair) plus, on (s_abs, action 0), one row per terminated transition."""
+    if counts is None:
+        counts = np.ones(mdp.next_state.shape, dtype=np.int64)
+    counts = np.asarray(counts)
+    extra = np.zeros((1, mdp.num_actions), dtype=counts.dtype)
+    extra[0, 0] = counts[mdp.terminal_mask].sum()
+    return np.concatenate([counts, extra], axis=0)
+
+
+def absorbing_transitions_tensordict(
+    mdp: TabularMDP,
+    counts: np.ndarray | None = None,
+    *,
+    reward: np.ndarray | None = None,
+    device: torch.device | str | None = None,
+) -> TensorDict:
+    """:func:`transitions_tensordict` of ``mdp`` passed through
+    :func:`~doi_torchrl.data.add_absorbing_states`: its N rows, then one self-loop row of
+    s_abs per terminated row, with the flags ``"absorbing"`` / ``("next", "absorbing")``.
+
+    ``"state"`` / ``("next", "state")`` index the states of :func:`absorbing_mdp` (``S`` for
+    s_abs, whose one-hot ``"observation"`` is all zeros), ``"action_index"`` is 0 on the
+    appended rows, ``reward`` (optional) is ``[S+1, A]`` on the augmented MDP, and
+    ``"initial"`` holds ``N + K`` initial states in proportion to μ0 (never s_abs). The rows'
+    distribution is :func:`absorbing_counts` (:func:`empirical_distribution` of it is d_O of
+    the augmented MDP).
+    """
+    from doi_torchrl.data.absorbing import add_absorbing_states
+
+    s_n = mdp.num_states
+    base = transitions_tensordict(mdp, counts).exclude("initial")
+    td = add_absorbing_states(base)
+    flag = td["absorbing"].squeeze(-1) > 0
+    next_flag = td["next", "absorbing"].squeeze(-1) > 0
+    td["state"] = torch.where(flag, s_n, td["state"])
+    td["action_index"] = torch.where(flag, 0, td["action_index"])
+    td["next", "state"] = torch.where(next_flag, s_n, td["next", "state"])
+    aug = absorbing_mdp(mdp)
+    total = td.shape[0]
+    if reward is not None:
+        reward = np.asarray(reward, dtype=np.float64)
+        if reward.shape != aug.next_state.shape:
+            raise ValueError(f"reward must be {list(aug.next_state.shape)}, got {reward.shape}")
+        r = torch.as_tensor(reward, dtype=torch.get_default_dtype())
+        td["next", "reward"] = r[td["state"], td["action_index"]].unsqueeze(-1)
+    init_state = torch.as_tensor(
+        np.repeat(np.arange(s_n + 1), initial_state_counts(aug, total)), dtype=torch.int64
+    )
+    init_obs = torch.nn.functional.one_hot(init_state, s_n + 1)[:, :s_n]
+    td["initial"] = TensorDict(
+        {
+            "observation": init_obs.to(td["observation"].dtype),
+            "absorbing": (init_state == s_n).unsqueeze(-1).to(td["absorbing"].dtype),
+            "state": init_state,
+        },
+        batch_size=[total],
+    )
+    return td.to(device) if device is not None else td
+
+
+def transitions_into_absorbing(mdp: TabularMDP, occupancy: np.ndarray) -> float:
+    """The occupancy ``[S+1, A]`` of the augmented MDP on the pairs that enter s_abs from a
+    real state (the terminal pairs of ``mdp``): the weight of falling."""
+    occupancy = np.asarray(occupancy)
+    return float(occupancy[: mdp.num_states][mdp.terminal_mask].sum())
+
+
 # --------------------------------------------------------------------- DOI on a tabular MDP
 class FullBatchSampler:
     """A sampler (``sample()``, as :class:`~doi_torchrl.trainers.DOITrainer` expects) that
@@ -609,31 +756,66 @@ def multimodal_doi_problem(num_modes: int = 3, length: int = 3, gamma: float = 0
     expert ratios of :func:`multimodal_expert` as ``"expert_log_weight"`` (float32, ``log``
     of η clamped at 1e-30 where η is 0)."""
     mdp = multimodal_mdp(num_modes, length=length, gamma=gamma)
-    td = transitions_tensordict(mdp)
-    d_o = empirical_distribution(np.ones(mdp.next_state.shape))
-    expert = exact_dual(mdp, smodice_reward(multimodal_expert(mdp), d_o), d_o, "kl")
+    return doi_problem(mdp, transitions_tensordict(mdp), multimodal_expert(mdp))
+
+
+def doi_problem(mdp: TabularMDP, td: TensorDict, expert_states: np.ndarray) -> DOIProblem:
+    """A :class:`DOIProblem` on ``td`` (rows of :func:`transitions_tensordict` or
+    :func:`absorbing_transitions_tensordict` of ``mdp``, whose ``"state"`` / ``"action_index"``
+    index ``mdp``'s pairs): d_O is the rows' distribution, and ``"expert_log_weight"`` the
+    exact SMODICE (KL) ratios of the expert state occupancy ``expert_states`` ``[S]``
+    (float32, ``log`` of η clamped at 1e-30 where η is 0)."""
+    idx = (td["state"] * mdp.num_actions + td["action_index"]).numpy()
+    counts = np.bincount(idx, minlength=mdp.num_states * mdp.num_actions)
+    d_o = empirical_distribution(counts.reshape(mdp.next_state.shape))
+    expert = exact_dual(mdp, smodice_reward(expert_states, d_o), d_o, "kl")
     eta = torch.as_tensor(expert.eta, dtype=torch.float32)[td["state"], td["action_index"]]
     td["expert_log_weight"] = torch.log(eta.clamp_min(1e-30)).unsqueeze(-1)
     return DOIProblem(mdp, td, d_o, expert)
 
 
+def tabular_value_network(td: TensorDict, num_values: int = 1):
+    """V as a table: a bias-free ``Linear`` initialised at 0 on the one-hot ``"observation"``,
+    writing ``"state_value"`` ``[B, num_values]``. Where ``td`` holds the absorbing flag
+    (:func:`absorbing_transitions_tensordict`) it reads ``["observation", "absorbing"]`` through
+    :class:`~doi_torchrl.models.AbsorbingInput`, so s_abs has a value of its own."""
+    from tensordict.nn import TensorDictModule
+
+    from doi_torchrl.models import AbsorbingInput
+
+    s = td["observation"].shape[-1]
+    if "absorbing" not in td.keys():
+        v_net = torch.nn.Linear(s, num_values, bias=False)
+        torch.nn.init.zeros_(v_net.weight)
+        return TensorDictModule(v_net, ["observation"], ["state_value"])
+    v_net = torch.nn.Linear(s + 1, num_values, bias=False)
+    torch.nn.init.zeros_(v_net.weight)
+    net = AbsorbingInput(torch.nn.Identity(), v_net)
+    return TensorDictModule(net, ["observation", "absorbing"], ["state_value"])
+
+
 def tabular_doi_loss(problem: DOIProblem, num_skills: int, seed: int, **kwargs):
-    """A :class:`~doi_torchrl.objectives.DOILoss` with tabular networks and no actor: V is a
-    bias-free ``Linear(S, Z)`` on the one-hot state, initialised at 0; the skill discriminator a
-    bias-free logit table ``Linear(S, Z)`` with torch's default (seeded) initialisation, which
+    """A :class:`~doi_torchrl.objectives.DOILoss` with tabular networks and no actor: V is
+    :func:`tabular_value_network` (one column per skill, initialised at 0); the skill
+    discriminator a bias-free logit table ``Linear(S, Z)`` on the one-hot state (plus the
+    absorbing flag where the data has it) with torch's default (seeded) initialisation, which
     is what breaks the symmetry between skills. ``kwargs`` go to ``DOILoss`` (``epsilon``,
     ``diversity_scale``, ...); γ is the MDP's."""
     from tensordict.nn import TensorDictModule
 
+    from doi_torchrl.models import AbsorbingInput
     from doi_torchrl.objectives import DOILoss
 
     torch.manual_seed(seed)
-    s = problem.mdp.num_states
-    v_net = torch.nn.Linear(s, num_skills, bias=False)
-    torch.nn.init.zeros_(v_net.weight)
-    value = TensorDictModule(v_net, ["observation"], ["state_value"])
-    q_net = torch.nn.Linear(s, num_skills, bias=False)
-    disc = TensorDictModule(q_net, ["observation"], ["logits"])
+    td = problem.td
+    s = td["observation"].shape[-1]
+    value = tabular_value_network(td, num_skills)
+    if "absorbing" not in td.keys():
+        q_net = torch.nn.Linear(s, num_skills, bias=False)
+        disc = TensorDictModule(q_net, ["observation"], ["logits"])
+    else:
+        q_net = AbsorbingInput(torch.nn.Identity(), torch.nn.Linear(s + 1, num_skills, bias=False))
+        disc = TensorDictModule(q_net, ["observation", "absorbing"], ["logits"])
     return DOILoss(value, None, disc, num_skills=num_skills, gamma=problem.mdp.gamma, **kwargs)
 
 

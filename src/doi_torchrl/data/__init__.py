@@ -16,12 +16,15 @@ Public names:
   ``state_dict``); :func:`compute_normalization` computes them from any dataset.
 - :class:`TransitionSampler`, :class:`SubsetSampler` — the sampling machinery (TorchRL replay
   buffers over the memory-mapped TensorDict, no copy).
+- :func:`add_absorbing_states`, :class:`AddAbsorbingStates` — termination rewritten as entering
+  an absorbing state (a function and a TorchRL transform for replay buffers).
 - :func:`chunks` — iterate a dataset in contiguous chunks (for whole-dataset quantities).
 - :class:`DatasetCard`, :class:`Source` — the ``metadata.json`` card; :func:`canonicalize`,
   :func:`validate_tensordict` — the layout functions; key constants (``REWARD``,
   ``TERMINATED``, ``EXPERT_LOG_WEIGHT`` ...).
 """
 
+from .absorbing import ABSORBING, NEXT_ABSORBING, AddAbsorbingStates, add_absorbing_states
 from .card import FORMAT_VERSION, METADATA_FILE, DatasetCard, Source, package_versions
 from .chunking import chunks
 from .dataset import OfflineDataset
@@ -50,6 +53,10 @@ from .normalization import ObservationNormalizer, compute_normalization
 from .sampling import SubsetSampler, TransitionSampler
 
 __all__ = [
+    "ABSORBING",
+    "NEXT_ABSORBING",
+    "AddAbsorbingStates",
+    "add_absorbing_states",
     "BEHAVIOR",
     "BEHAVIORS",
     "DONE",

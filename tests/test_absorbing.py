@@ -1,0 +1,214 @@
+"""Absorbing states: the data transform, and the duals on it against the exact augmented MDP."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from doi_torchrl import tabular as tb
+from doi_torchrl.data import AddAbsorbingStates, add_absorbing_states
+from doi_torchrl.objectives import SMODICELoss
+
+
+def _episodes(lengths=(3, 2, 4), terminated=(True, False, True)):
+    """Contiguous episodes with the collector's keys; the flagged ones end in a termination."""
+    n = sum(lengths)
+    episode = torch.repeat_interleave(torch.arange(len(lengths)), torch.tensor(lengths))
+    is_init = torch.zeros(n, 1, dtype=torch.bool)
+    term = torch.zeros(n, 1, dtype=torch.bool)
+    trunc = torch.zeros(n, 1, dtype=torch.bool)
+    start = 0
+    for length, t in zip(lengths, terminated, strict=True):
+        is_init[start] = True
+        (term if t else trunc)[start + length - 1] = True
+        start += length
+    obs = torch.arange(n * 3, dtype=torch.float32).reshape(n, 3) + 1.0
+    height = torch.rand(n, 1) + 0.1
+    return TensorDict(
+        {
+            "observation": obs,
+            "base_height": height,
+            "action": torch.rand(n, 2) + 0.5,
+            "is_init": is_init,
+            "episode": episode,
+            "source": episode % 2,
+            "behavior": torch.arange(n) % 5,
+            "next": {
+                "observation": obs + 100.0,
+                "base_height": height + 1.0,
+                "terminated": term,
+                "truncated": trunc,
+                "done": term | trunc,
+                "reward": torch.ones(n, 1),
+            },
+        },
+        [n],
+    )
+
+
+def test_rows_order_flags_and_labels():
+    td = _episodes()
+    n, term = td.shape[0], td["next", "terminated"].squeeze(-1)
+    out = add_absorbing_states(td)
+    k = int(term.sum())
+    assert out.shape == (n + k,) and k == 2
+    head, tail = out[:n], out[n:]
+    # the original rows, in their order; only the terminated rows' next state is rewritten
+    for key in ("observation", "base_height", "action", "is_init", "episode", "source"):
+        torch.testing.assert_close(head[key], td[key])
+    keep = ~term
+    torch.testing.assert_close(head["next", "observation"][keep], td["next", "observation"][keep])
+    assert (head["next", "observation"][term] == 0).all()
+    assert (head["next", "base_height"][term] == 0).all()
+    torch.testing.assert_close(head["next", "absorbing"].squeeze(-1), term.float())
+    assert (head["absorbing"] == 0).all()
+    torch.testing.assert_close(head["next", "reward"], td["next", "reward"])
+    # nothing terminates any more; done is the time limit alone
+    assert not out["next", "terminated"].any()
+    torch.testing.assert_close(out["next", "done"], out["next", "truncated"])
+    torch.testing.assert_close(head["next", "truncated"], td["next", "truncated"])
+    # the self-loops: one per terminated episode, in their order, labels of the episode
+    assert (tail["absorbing"] == 1).all() and (tail["next", "absorbing"] == 1).all()
+    for key in (
+        "observation",
+        "base_height",
+        "action",
+        ("next", "observation"),
+        ("next", "reward"),
+    ):
+        assert (tail[key] == 0).all(), key
+    assert not tail["is_init"].any() and not tail["next", "done"].any()
+    torch.testing.assert_close(tail["episode"], td["episode"][term])
+    torch.testing.assert_close(tail["source"], td["source"][term])
+    torch.testing.assert_close(tail["behavior"], td["behavior"][term])
+    assert out["absorbing"].dtype == torch.float32 and out["absorbing"].shape == (n + k, 1)
+    assert td["next", "terminated"].sum() == k  # the input is not written to
+
+
+def test_state_keys_at_the_root_only_are_zeroed_on_s_abs():
+    td = _episodes().exclude(("next", "base_height"))
+    out = add_absorbing_states(td, state_keys=["base_height"])
+    assert (out[td.shape[0] :]["base_height"] == 0).all()
+    kept = add_absorbing_states(td)  # not named: a label, copied like the episode id
+    assert (kept[td.shape[0] :]["base_height"] > 0).all()
+
+
+def test_no_termination_adds_nothing_but_the_flags():
+    td = _episodes(terminated=(False, False, False))
+    out = add_absorbing_states(td)
+    assert out.shape == td.shape
+    assert (out["absorbing"] == 0).all() and (out["next", "absorbing"] == 0).all()
+    torch.testing.assert_close(out["next", "observation"], td["next", "observation"])
+
+
+def test_refusals_name_the_key_and_shape():
+    td = _episodes()
+    bad = td.clone()
+    bad["next", "terminated"] = bad["next", "terminated"].float()
+    with pytest.raises(ValueError, match=r"\('next', 'terminated'\).*\[9, 1\] bool.*float32"):
+        add_absorbing_states(bad)
+    with pytest.raises(KeyError, match=r"terminated.*missing; present: action, base_height"):
+        add_absorbing_states(td.exclude(("next", "terminated")))
+    with pytest.raises(ValueError, match="'absorbing' is already present"):
+        add_absorbing_states(add_absorbing_states(td))
+    with pytest.raises(ValueError, match="batch size"):
+        add_absorbing_states(td.reshape(3, 3))
+    with pytest.raises(ValueError, match="'initial'"):
+        add_absorbing_states(tb.transitions_tensordict(tb.falling_chain_mdp()))
+    with pytest.raises(KeyError, match="state key 'height'"):
+        add_absorbing_states(td, state_keys=["height"])
+
+
+def test_replay_buffer_extend_stores_the_augmented_rows():
+    td = _episodes()
+    rb = ReplayBuffer(storage=LazyTensorStorage(64), transform=AddAbsorbingStates())
+    rb.extend(td)
+    assert len(rb) == td.shape[0] + 2
+    stored = rb.storage[: len(rb)]
+    torch.testing.assert_close(stored["absorbing"], add_absorbing_states(td)["absorbing"])
+    assert not stored["next", "terminated"].any()
+
+
+# ------------------------------------------------------------------ the exact anchor
+def _falling_expert(mdp, fall: float):
+    """State occupancy ``[S+1]`` on the augmented MDP of an expert walking right that, in the
+    last state, falls with probability ``fall`` (``fall=0``: it never falls, as on SOLO12)."""
+    aug = tb.absorbing_mdp(mdp)
+    s = mdp.num_states
+    pol = np.zeros(aug.next_state.shape)
+    pol[:s, 1] = 1.0
+    pol[s - 1] = [0.0, 0.0, 1.0 - fall, fall]
+    pol[s, 0] = 1.0
+    return tb.state_marginal(tb.policy_occupancy(aug, pol))
+
+
+def test_augmented_mdp_has_an_exact_kl_dual():
+    mdp = tb.falling_chain_mdp(4, 0.9)
+    counts = np.ones(mdp.next_state.shape, dtype=np.int64)
+    d_o = tb.empirical_distribution(counts)
+    with pytest.raises(ValueError, match="terminal"):  # the terminal form has no minimiser
+        tb.exact_dual(mdp, np.zeros(mdp.next_state.shape), d_o, "kl")
+    aug = tb.absorbing_mdp(mdp)
+    d_o_aug = tb.empirical_distribution(tb.absorbing_counts(mdp, counts))
+    sol = tb.exact_dual(aug, tb.smodice_reward(_falling_expert(mdp, 0.3), d_o_aug), d_o_aug)
+    assert tb.bellman_flow_violation(aug, sol.occupancy) < 1e-8
+    assert sol.occupancy.sum() == pytest.approx(1.0, abs=1e-8)
+    # s_abs keeps γ/(1-γ) times the mass that enters it
+    into = tb.transitions_into_absorbing(mdp, sol.occupancy)
+    assert sol.occupancy[-1].sum() == pytest.approx(0.9 / 0.1 * into, rel=1e-6)
+    td = tb.absorbing_transitions_tensordict(mdp, counts)
+    assert td.shape[0] == counts.sum() + mdp.num_states  # one fall per state
+    np.testing.assert_allclose(tb.aggregate_occupancy(aug, td, torch.ones(td.shape[0])), d_o_aug)
+
+
+@pytest.mark.parametrize("fall", [0.3, 0.0])
+def test_smodice_on_augmented_data_reaches_the_exact_dual(fall):
+    """SMODICELoss on add_absorbing_states of the tabular data reaches the exact dual of the
+    augmented MDP: TV < 0.02, flow < 0.01, weight into s_abs within 0.002 of the exact."""
+    mdp = tb.falling_chain_mdp(4, 0.9)
+    aug = tb.absorbing_mdp(mdp)
+    d_o = tb.empirical_distribution(tb.absorbing_counts(mdp))
+    reward = tb.smodice_reward(_falling_expert(mdp, fall), d_o)
+    exact = tb.exact_dual(aug, reward, d_o, "kl")
+    td = tb.absorbing_transitions_tensordict(mdp, reward=reward)
+    loss = SMODICELoss(tb.tabular_value_network(td), gamma=mdp.gamma)
+    tb.fit_values(loss, td)
+    got = tb.aggregate_occupancy(aug, td, loss.importance_weights(td))
+    assert tb.total_variation(got, exact.occupancy) < 0.02
+    assert tb.bellman_flow_violation(aug, got) < 0.01
+    into, exact_into = (tb.transitions_into_absorbing(mdp, d) for d in (got, exact.occupancy))
+    assert abs(into - exact_into) < 2e-3
+    if fall == 0.0:  # an expert that never falls: c(s_abs) at the floor, no weight on falling
+        assert exact_into < 1e-3
+    else:
+        assert exact_into > 0.03
+
+
+def test_doi_value_phase_on_augmented_data_reaches_the_exact_dual():
+    """DOILoss (q and λ fixed, V_z trained) on the augmented data: per skill the exact dual of
+    the augmented MDP with that skill's reward (TV < 0.02, flow < 0.01, weight into s_abs
+    within 0.002)."""
+    mdp = tb.falling_chain_mdp(4, 0.9)
+    aug = tb.absorbing_mdp(mdp)
+    td = tb.absorbing_transitions_tensordict(mdp)
+    problem = tb.doi_problem(aug, td, _falling_expert(mdp, 0.3))
+    z = 2
+    loss = tb.tabular_doi_loss(
+        problem, z, seed=0, epsilon=1.0, diversity_scale=10.0, fixed_multiplier=[0.3, 0.7]
+    )
+    with torch.no_grad():
+        loss.discriminator_loss.discriminator_params["module", "net", "weight"].mul_(4.0)
+        reward = loss._residual(td)[3]  # [B, Z], constant in V
+    assert reward[:, 0].std() > 0.1  # the diversity reward differs between rows
+    tb.fit_values(loss, td)
+    eta = loss.skill_weights(td)
+    for k in range(z):
+        exact = tb.exact_dual(aug, tb.pair_table(aug, td, reward[:, k]), problem.d_o, "kl")
+        got = tb.aggregate_occupancy(aug, td, eta[:, k])
+        assert tb.total_variation(got, exact.occupancy) < 0.02, k
+        assert tb.bellman_flow_violation(aug, got) < 0.01, k
+        into = tb.transitions_into_absorbing(mdp, got)
+        assert abs(into - tb.transitions_into_absorbing(mdp, exact.occupancy)) < 2e-3, k
