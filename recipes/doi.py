@@ -65,7 +65,6 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
-from doi_torchrl.pipeline.skills import DOI_KEYS
 from doi_torchrl.tasks import Task, make_task
 from doi_torchrl.tasks.base import TaskRunMetrics
 from doi_torchrl.threads import apply_thread_policy
@@ -144,9 +143,9 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     sampler = TransitionSampler(
         data.offline_td,
         P.batch_size,
-        keys=list(DOI_KEYS),
+        keys=data.doi_keys,
         initial_indices=data.initial_indices,
-        initial_keys=["observation"],
+        initial_keys=data.initial_keys,
         seed=cfg.seed,
         device=device,
     )
@@ -230,6 +229,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
         device=str(device),
         expert_eta_mass_by_behavior=ratios.info.get("expert_eta_mass_by_behavior"),
         expert_eta_mass_before_fall=ratios.info.get("expert_eta_mass_before_fall"),
+        expert_eta_mass_absorbing=ratios.info.get("expert_eta_mass_absorbing"),
         extra={k: v for k, v in ev.items() if k not in known},
     )
     plots = {

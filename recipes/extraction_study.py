@@ -88,8 +88,9 @@ def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
     )
     loss.load_state_dict(state["loss"])
     log_eta = dataset_skill_log_weights(loss, data.offline_td, device=device)
-    eta = log_eta.exp()
-    height = data.offline_td["base_height"].reshape(-1, 1)
+    n = data.transitions_td.shape[0]  # D_O's transitions (then any absorbing-state rows)
+    eta = log_eta[:n].exp()
+    height = data.transitions_td["base_height"].reshape(-1, 1)
     data_heights = (eta * height).sum(0) / eta.sum(0)
     rows = []
     for name, variant in variants.items():

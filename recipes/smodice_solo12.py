@@ -101,6 +101,7 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
         device=str(device),
         expert_eta_mass_by_behavior=ratios.info.get("expert_eta_mass_by_behavior"),
         expert_eta_mass_before_fall=ratios.info.get("expert_eta_mass_before_fall"),
+        expert_eta_mass_absorbing=ratios.info.get("expert_eta_mass_absorbing"),
     )
     plots = {
         "eta_by_source": plot_source_mass(

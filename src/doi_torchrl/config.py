@@ -103,6 +103,11 @@ class DataConfig:
     expert_features: list[Any] = field(
         default_factory=lambda: [["base_linvel", [0, 1]], ["base_angvel", [2]]]
     )
+    # where D_O has terminated transitions (falls, the maze's goal), SMODICE and DOI run on it
+    # with absorbing states: each termination enters s_abs, which loops on itself, and V, c(s)
+    # and q(z|s) read its flag (doi_torchrl.data.add_absorbing_states); false: terminations
+    # bootstrap to value 0 (the KL dual then has no exact minimiser)
+    absorbing_states: bool = True
 
     def errors(self) -> list[str]:
         errors = []

@@ -161,13 +161,14 @@ def behavior_diagnostics(
 def column_diagnostics(diagnostics: dict[str, Any], k: int) -> dict[str, Any]:
     """Column ``k`` of :func:`behavior_diagnostics`' result (one skill's entries):
     ``{"eta_mass_by_behavior": {name: share}, "eta_mass_before_fall": share,
-    "weighted_data_height": m}``, each only where ``diagnostics`` has it."""
+    "weighted_data_height": m}`` and ``"eta_mass_absorbing"`` (the share on absorbing-state
+    rows, where a report adds it), each only where ``diagnostics`` has it."""
     out: dict[str, Any] = {}
     if "eta_mass_by_behavior" in diagnostics:
         out["eta_mass_by_behavior"] = {
             name: v[k] for name, v in diagnostics["eta_mass_by_behavior"].items()
         }
-    for key in ("eta_mass_before_fall", "weighted_data_height"):
+    for key in ("eta_mass_before_fall", "weighted_data_height", "eta_mass_absorbing"):
         if key in diagnostics:
             out[key] = diagnostics[key][k]
     return out

@@ -183,8 +183,10 @@ class SkillMetrics(_JSONRecord):
     """One skill's evaluation: return as % of the expert's, velocities (m/s), mean base
     height (m), falls (count over its rollouts) and mean episode length (steps); optionally
     where its weights η_z go in D_O: share per behaviour (``{behaviour: share}``), share on the
-    transitions shortly before a fall, and the η_z-weighted mean base height of the data (m)
-    (:mod:`doi_torchrl.metrics.behavior`)."""
+    transitions shortly before a fall, the η_z-weighted mean base height of the data (m)
+    (:mod:`doi_torchrl.metrics.behavior`), and, with absorbing states, the share of η_z on the
+    absorbing-state rows (``eta_mass_absorbing``; the other shares are over D_O's transitions,
+    renormalised on them)."""
 
     return_pct_expert: float
     base_height: float
@@ -196,6 +198,7 @@ class SkillMetrics(_JSONRecord):
     eta_mass_by_behavior: dict[str, float] | None = None
     eta_mass_before_fall: float | None = None
     weighted_data_height: float | None = None
+    eta_mass_absorbing: float | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     REQUIRED: ClassVar[tuple[str, ...]] = ("return_pct_expert", "base_height")
@@ -210,6 +213,7 @@ class SkillMetrics(_JSONRecord):
         "eta_mass_by_behavior",
         "eta_mass_before_fall",
         "weighted_data_height",
+        "eta_mass_absorbing",
     )
 
     @classmethod
@@ -235,6 +239,7 @@ class SkillMetrics(_JSONRecord):
             eta_mass_by_behavior=opt("eta_mass_by_behavior", _number_map),
             eta_mass_before_fall=opt("eta_mass_before_fall", _number),
             weighted_data_height=opt("weighted_data_height", _number),
+            eta_mass_absorbing=opt("eta_mass_absorbing", _number),
             extra={k: v for k, v in d.items() if k not in cls._ORDER},
         )
 
@@ -274,6 +279,8 @@ class RunMetrics(_JSONRecord):
         total_time_s: seconds for the whole run.
         expert_eta_mass_by_behavior: share of η_Ẽ per behaviour, ``{behaviour: [1]}``.
         expert_eta_mass_before_fall: share of η_Ẽ shortly before a fall, ``[1]``.
+        expert_eta_mass_absorbing: share of η_Ẽ on the absorbing-state rows, ``[1]`` (runs with
+            absorbing states only; every other share is over D_O's transitions).
         extra: keys not in this schema, kept as read.
         path: the file this record was read from (not written).
     """
@@ -303,6 +310,7 @@ class RunMetrics(_JSONRecord):
     total_time_s: float | None = None
     expert_eta_mass_by_behavior: dict[str, list[float]] | None = None
     expert_eta_mass_before_fall: list[float] | None = None
+    expert_eta_mass_absorbing: list[float] | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
     path: Path | None = dataclasses.field(default=None, compare=False, repr=False)
 
@@ -344,6 +352,7 @@ class RunMetrics(_JSONRecord):
         "total_time_s",
         "expert_eta_mass_by_behavior",
         "expert_eta_mass_before_fall",
+        "expert_eta_mass_absorbing",
     )
 
     def __post_init__(self) -> None:
@@ -397,6 +406,7 @@ class RunMetrics(_JSONRecord):
             total_time_s=opt("total_time_s", _number),
             expert_eta_mass_by_behavior=opt("expert_eta_mass_by_behavior", _source_mass, None),
             expert_eta_mass_before_fall=opt("expert_eta_mass_before_fall", _vector, None),
+            expert_eta_mass_absorbing=opt("expert_eta_mass_absorbing", _vector, None),
             extra=cls._extra(d),
             path=None if path is None else Path(path),
         )
@@ -441,6 +451,7 @@ class SMODICERunMetrics(_JSONRecord):
     total_time_s: float | None = None
     expert_eta_mass_by_behavior: dict[str, list[float]] | None = None
     expert_eta_mass_before_fall: list[float] | None = None
+    expert_eta_mass_absorbing: list[float] | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
     path: Path | None = dataclasses.field(default=None, compare=False, repr=False)
 
@@ -459,6 +470,7 @@ class SMODICERunMetrics(_JSONRecord):
         "total_time_s",
         "expert_eta_mass_by_behavior",
         "expert_eta_mass_before_fall",
+        "expert_eta_mass_absorbing",
     )
 
     @classmethod
@@ -484,6 +496,7 @@ class SMODICERunMetrics(_JSONRecord):
             total_time_s=opt("total_time_s", _number),
             expert_eta_mass_by_behavior=opt("expert_eta_mass_by_behavior", _source_mass, None),
             expert_eta_mass_before_fall=opt("expert_eta_mass_before_fall", _vector, None),
+            expert_eta_mass_absorbing=opt("expert_eta_mass_absorbing", _vector, None),
             extra=cls._extra(d),
             path=None if path is None else Path(path),
         )

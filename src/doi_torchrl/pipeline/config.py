@@ -60,8 +60,9 @@ def expert_cache_dir(data_dir: Path) -> Path:
     return EXTERNAL_EXPERT_CACHE / hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
 
 
-def task_data(task: Any) -> TaskData:
-    """The working copy of a :class:`~doi_torchrl.tasks.Task`'s datasets (with its statistics)."""
+def task_data(task: Any, *, absorbing_states: bool = False) -> TaskData:
+    """The working copy of a :class:`~doi_torchrl.tasks.Task`'s datasets (with its statistics);
+    ``absorbing_states``: as :func:`~doi_torchrl.pipeline.data.build_task_data`."""
     data = build_task_data(
         task.expert,
         task.offline,
@@ -71,6 +72,7 @@ def task_data(task: Any) -> TaskData:
         env_options=dict(task.env_options),
         expert_path=task.expert_path,
         offline_path=task.offline_path,
+        absorbing_states=absorbing_states,
     )
     data.task = task
     if task.stats is not None:
@@ -86,8 +88,9 @@ def expert_stage(
     skill_features: bool = True,
     task: Any = None,
 ) -> tuple[TaskData, ExpertRatios]:
-    """The task's datasets with the projections Π, then c(s) and SMODICE's log η_Ẽ (cached in
-    the task's ``cache_dir``), written into the offline working copy as ``"expert_log_weight"``.
+    """The task's datasets with the projections Π (with absorbing states where D_O terminates,
+    unless ``cfg.absorbing_states`` is false), then c(s) and SMODICE's log η_Ẽ (cached in the
+    task's ``cache_dir``), written into the offline working copy as ``"expert_log_weight"``.
 
     ``task``: a :class:`~doi_torchrl.tasks.Task` (default: the SOLO12 task of ``cfg``)."""
     if task is None:
@@ -97,7 +100,7 @@ def expert_stage(
     elif not skill_features:
         task = dataclasses.replace(task, skill_features=[])
     p = cfg.preset
-    data = task_data(task)
+    data = task_data(task, absorbing_states=cfg.absorbing_states)
     ratios = train_expert_ratios(
         data,
         batch_size=p.batch_size,
@@ -151,7 +154,8 @@ def train_policy(
     logger: Any = None,
 ) -> torch.nn.Module:
     """Weighted BC of a fresh π(a|s, z) on fixed log-weights ``[N, Z]`` (Lemma 3.2), as
-    ``extraction`` says.
+    ``extraction`` says. ``log_weights`` may hold the working copy's s_abs rows after D_O's N
+    transitions (``[N + K, Z]``): BC reads rows ``[:N]``, renormalised over them.
 
     ``extraction.select > 1``: fit ``select`` policies (seeds ``seed + 1000 k``) on a random
     ``1 − held_out`` of D_O and keep the one with the highest held-out η-weighted log-likelihood
@@ -160,6 +164,10 @@ def train_policy(
     """
     from doi_torchrl.trainers.extraction import held_out_log_likelihood
 
+    # D_O's transitions only: the s_abs rows of a working copy with absorbing states have no
+    # action to imitate (weight 0, never sampled)
+    transitions = data.transitions_td
+    log_weights = log_weights[: transitions.shape[0]]
     mode, temperature, phase_clock = extraction.mode, extraction.temperature, extraction.phase_clock
     select, held_out = extraction.select, extraction.held_out
     if select <= 1:
@@ -183,9 +191,7 @@ def train_policy(
             seed + 1000 * k,
             logger,
         )
-        scores.append(
-            held_out_log_likelihood(actor, data.offline_td, log_weights, rows, device=device)
-        )
+        scores.append(held_out_log_likelihood(actor, transitions, log_weights, rows, device=device))
         if scores[-1] > best_score:
             best, best_score = actor, scores[-1]
     best.selection_scores = scores  # held-out log-likelihood of every candidate
@@ -199,7 +205,7 @@ def _fit_policy(cfg, data, log_weights, device, mode, temperature, phase_clock, 
     actor = actor_from_config(cfg, data, log_weights.shape[1], phase_clock=phase_clock)
     actor = actor.to(device)
     sampler = SkillWeightedSampler(
-        data.offline_td,
+        data.transitions_td,
         log_weights,
         cfg.preset.batch_size,
         keys=["observation", "action"],

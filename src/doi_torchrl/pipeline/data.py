@@ -10,6 +10,16 @@ discriminators read, plus two projected feature keys
 * ``"skill_features"``: what the skill discriminator q(z|s) reads, standardised with D_O's.
 
 Only the first state of a transition is projected: R_E(s) and log q(z|s) are functions of s.
+
+With ``absorbing_states`` (the recipes' default) and terminations in D_O, the working copy is
+:func:`~doi_torchrl.data.add_absorbing_states` of D_O: its N transitions, then one self-loop
+row of the absorbing state s_abs per terminated episode, with the flag ``"absorbing"``
+(docs/algorithm.md, "Pitfalls"). V, c(s) and q(z|s) read the flag (both projections get it as
+one more, unstandardised, feature and are 0 elsewhere on s_abs). Where D_E's episodes terminate
+too (the PointMaze expert stops at the goal) D_E gets its own s_abs rows the same way, so that
+c(s) compares like with like: one s_abs row per terminated episode in both datasets. All
+statistics are those of the real rows, and every per-transition output reads rows ``[:N]``
+(:attr:`TaskData.transitions_td`).
 The SOLO12 task's loader (:func:`doi_torchrl.tasks.solo12.load_solo12_data`, also importable
 from here) is one user of it.
 """
@@ -24,6 +34,7 @@ import torch
 from tensordict import TensorDict
 
 from doi_torchrl.data import OfflineDataset, validate_pair
+from doi_torchrl.data.absorbing import ABSORBING, NEXT_ABSORBING, add_absorbing_states
 from doi_torchrl.data.layout import (
     ACTION,
     EXPERT_LOG_WEIGHT,
@@ -36,6 +47,7 @@ from doi_torchrl.data.normalization import mean_std
 from doi_torchrl.models import FeatureProjection
 
 __all__ = [
+    "ABSORBING_KEYS",
     "DOI_KEYS",
     "EXPERT_FEATURES_KEY",
     "OFFLINE_KEYS",
@@ -45,6 +57,7 @@ __all__ = [
     "TaskData",
     "build_task_data",
     "projection",
+    "with_absorbing",
 ]
 
 #: The SOLO12 task's names, importable from here as before (defined in doi_torchrl.tasks.solo12).
@@ -64,12 +77,19 @@ FeatureSpec = Sequence[tuple[str, Sequence[int] | None]]
 #: Where the working copies hold the projected features.
 EXPERT_FEATURES_KEY = "expert_features"
 SKILL_FEATURES_KEY = "skill_features"
-#: What the value pass reads: s, s' and the absorbing flag (the layout's own keys).
+#: What the value pass reads: s, s' and the termination flag (the layout's own keys).
 VALUE_KEYS = (OBSERVATION, ("next", OBSERVATION), TERMINATED)
 #: Keys of the offline working copy taken from D_O (besides the projected features).
 OFFLINE_KEYS = (*VALUE_KEYS, ACTION, IS_INIT, SOURCE)
 #: What DOILoss reads of the working copy (after the expert stage added log η_Ẽ).
 DOI_KEYS = (*VALUE_KEYS, SKILL_FEATURES_KEY, EXPERT_LOG_WEIGHT)
+#: The absorbing-state flags a working copy with absorbing states adds to both.
+ABSORBING_KEYS = (ABSORBING, NEXT_ABSORBING)
+
+
+def with_absorbing(keys: Sequence, td: TensorDict) -> list:
+    """``keys`` plus :data:`ABSORBING_KEYS` where ``td`` holds absorbing states."""
+    return [*keys, *ABSORBING_KEYS] if ABSORBING in td.keys() else list(keys)
 
 
 def projection(spec: FeatureSpec, out_key: str, stats=None) -> FeatureProjection:
@@ -95,6 +115,40 @@ class TaskData:
     sf_stats: tuple[torch.Tensor, torch.Tensor] | None = None
     source_names: list[str] = field(default_factory=list)
     task: Any = None
+    #: N, the transitions of D_O: the working copy's first N rows (then the s_abs rows)
+    num_transitions: int | None = None
+
+    @property
+    def absorbing(self) -> bool:
+        """Whether the working copy holds absorbing states (rows ``[N:]``, flag set)."""
+        return ABSORBING in self.offline_td.keys()
+
+    @property
+    def absorbing_key(self) -> str | None:
+        """The flag the value networks read (``None`` without absorbing states)."""
+        return ABSORBING if self.absorbing else None
+
+    @property
+    def value_keys(self) -> list:
+        """What the value pass reads: :data:`VALUE_KEYS` (plus the flags)."""
+        return with_absorbing(VALUE_KEYS, self.offline_td)
+
+    @property
+    def doi_keys(self) -> list:
+        """What DOILoss reads: :data:`DOI_KEYS` (plus the flags)."""
+        return with_absorbing(DOI_KEYS, self.offline_td)
+
+    @property
+    def initial_keys(self) -> list:
+        """The keys of the ``"initial"`` sub-batch (s0 ~ μ0; never s_abs)."""
+        return [OBSERVATION, ABSORBING] if self.absorbing else [OBSERVATION]
+
+    @property
+    def transitions_td(self) -> TensorDict:
+        """The rows of D_O's N transitions (the whole working copy without absorbing states)."""
+        if not self.absorbing:
+            return self.offline_td
+        return self.offline_td[: self.num_transitions]
 
     @property
     def obs_dim(self) -> int:
@@ -123,10 +177,13 @@ def build_task_data(
     env_options: dict[str, Any] | None = None,
     expert_path: Any = None,
     offline_path: Any = None,
+    absorbing_states: bool = False,
 ) -> TaskData:
     """The working copy of ``expert`` (D_E) and ``offline`` (D_O) with the projected features.
 
     ``keep_keys``: further keys of both datasets to keep (a task's evaluation statistics).
+    ``absorbing_states``: where D_O has terminated transitions, augment it (and a terminating
+    D_E) with absorbing states (module docstring); without terminations nothing changes.
     Refuses (naming the key and the files) feature keys missing from or shaped differently in
     the two datasets and flat observations of different widths. D_O without ``"source"`` is
     one source named ``"offline"``.
@@ -151,22 +208,31 @@ def build_task_data(
         source_names = [f"source_{i}" for i in range(int(offline_td[SOURCE].max()) + 1)]
     expert_src = expert.td.select(OBSERVATION, *state_keys, strict=True)
     expert_td = expert_src.to_tensordict()
+    n = offline_td.shape[0]
+    absorbing = absorbing_states and bool(offline_td.get(TERMINATED).any())
+    if absorbing:
+        offline_td = add_absorbing_states(offline_td, state_keys=state_keys)
+        expert_td = _expert_absorbing(expert, expert_td, state_keys)
+    n_expert = expert.td.shape[0]
 
     # c(s) reads Π_E(s) standardised with the expert's statistics, for both datasets
     expert_proj = projection(expert_features, "_")
     exp_raw = expert_proj.project(expert_td)
-    exp_mean, exp_std = exp_stats = mean_std(exp_raw)
-    expert_td.set(EXPERT_FEATURES_KEY, (exp_raw - exp_mean) / exp_std)
-    offline_td.set(EXPERT_FEATURES_KEY, (expert_proj.project(offline_td) - exp_mean) / exp_std)
+    exp_mean, exp_std = exp_stats = mean_std(exp_raw[:n_expert] if absorbing else exp_raw)
+    expert_td.set(EXPERT_FEATURES_KEY, _flagged((exp_raw - exp_mean) / exp_std, expert_td))
+    offline_td.set(
+        EXPERT_FEATURES_KEY,
+        _flagged((expert_proj.project(offline_td) - exp_mean) / exp_std, offline_td),
+    )
     skill_stats = None
     if skill_features:  # the single-policy SMODICE baseline has no skill discriminator
         q_raw = projection(skill_features, "_").project(offline_td)
-        q_mean, q_std = skill_stats = mean_std(q_raw)
-        offline_td.set(SKILL_FEATURES_KEY, (q_raw - q_mean) / q_std)
+        q_mean, q_std = skill_stats = mean_std(q_raw[:n] if absorbing else q_raw)
+        offline_td.set(SKILL_FEATURES_KEY, _flagged((q_raw - q_mean) / q_std, offline_td))
 
     # Recomputed rather than read from the cards: the cards' float64 chunked statistics differ
     # from these by up to one float32 ulp, which would change every trained network's bits.
-    obs_stats = mean_std(offline_td[OBSERVATION])
+    obs_stats = mean_std(offline_td[OBSERVATION][:n] if absorbing else offline_td[OBSERVATION])
     return TaskData(
         expert=expert,
         offline=offline,
@@ -177,4 +243,27 @@ def build_task_data(
         expert_feature_stats=exp_stats,
         skill_feature_stats=skill_stats,
         source_names=source_names,
+        num_transitions=n,
     )
+
+
+def _expert_absorbing(
+    expert: OfflineDataset, expert_td: TensorDict, state_keys: Sequence[str]
+) -> TensorDict:
+    """D_E's states with one s_abs row per terminated expert episode (flag ``"absorbing"``;
+    none where D_E holds no terminations, the flag is then 0 on every row)."""
+    src = expert.td
+    if TERMINATED not in src.keys(True) or ("next", OBSERVATION) not in src.keys(True):
+        expert_td.set(ABSORBING, torch.zeros(expert_td.shape[0], 1))
+        return expert_td
+    full = src.select(OBSERVATION, ("next", OBSERVATION), TERMINATED, *state_keys).to_tensordict()
+    return add_absorbing_states(full, state_keys=state_keys).exclude("next")
+
+
+def _flagged(features: torch.Tensor, td: TensorDict) -> torch.Tensor:
+    """``[features · (1 − flag), flag]`` where ``td`` holds absorbing states, else ``features``:
+    the discriminators see s_abs as the flag alone."""
+    if ABSORBING not in td.keys():
+        return features
+    flag = td.get(ABSORBING).to(features.dtype)
+    return torch.cat([features * (1.0 - flag), flag], dim=-1)

@@ -35,6 +35,7 @@ __all__ = [
     "EXPERT_BEHAVIOR_KEYS",
     "ExpertRatios",
     "PairedSampler",
+    "absorbing_mass",
     "expert_behavior_mass",
     "train_expert_ratios",
 ]
@@ -123,6 +124,8 @@ def train_expert_ratios(
         seed=seed,
         expert_feature_stats=[t.tolist() for t in data.expert_feature_stats],
     )
+    if data.absorbing:  # another dual (data without terminations keep their cached ratios)
+        settings["absorbing_states"] = True
     cache = None
     if cache_dir is not None:
         cache = Path(cache_dir) / f"expert_ratios-{_cache_key(data, settings)}.pt"
@@ -158,21 +161,22 @@ def train_expert_ratios(
     td.set(("next", "smodice_reward"), reward)  # R_E(s) of the transition's first state
 
     # --- SMODICE expert ratios (eq. 11-12 with R = R_E) ---
-    value = make_value_network(data.obs_dim, 1, stats=data.observation_stats, hidden=hidden)
+    value = make_value_network(
+        data.obs_dim,
+        1,
+        stats=data.observation_stats,
+        hidden=hidden,
+        absorbing_key=data.absorbing_key,
+    )
     smodice = SMODICELoss(value, divergence="kl", gamma=gamma)
     smodice.set_keys(reward="smodice_reward")
-    keys = [
-        "observation",
-        ("next", "observation"),
-        ("next", "terminated"),
-        ("next", "smodice_reward"),
-    ]
+    keys = [*data.value_keys, ("next", "smodice_reward")]
     sampler = TransitionSampler(
         td,
         batch_size,
         keys=keys,
         initial_indices=data.initial_indices,
-        initial_keys=["observation"],
+        initial_keys=data.initial_keys,
         seed=seed + 2,
         device=device,
     )
@@ -189,30 +193,53 @@ def train_expert_ratios(
 
     log_w = precompute_expert_log_weights(smodice, td.select(*keys), device=device, write=False)
     td.del_(("next", "smodice_reward"))
-    eta = log_w.exp()
+    # per-transition diagnostics over D_O's N transitions (the s_abs rows follow them)
+    n = data.transitions_td.shape[0]
+    eta, reward_n, source = log_w[:n].exp(), reward[:n], td["source"][:n]
     info = {
         "discriminator_accuracy": disc_hist.get("accuracy", [float("nan")])[-1],
         "smodice_loss": smodice_hist.get("loss_value", [float("nan")])[-1],
         "reward_mean_expert_rows": float(
-            reward[td["source"] == data.source_names.index("expert")].mean()
+            reward_n[source == data.source_names.index("expert")].mean()
         )
         if "expert" in data.source_names
         else None,
-        "reward_mean": float(reward.mean()),
-        "eta_mass_by_source": source_mass(eta, td["source"], data.source_names),
+        "reward_mean": float(reward_n.mean()),
+        "eta_mass_by_source": source_mass(eta, source, data.source_names),
         "effective_sample_size": float(eta.sum() ** 2 / (eta.pow(2).sum() * eta.shape[0])),
     }
     if cache is not None:
         atomic_save({"log_weights": log_w, "reward": reward, "info": info}, cache)
-    return ExpertRatios(log_w, reward, {**info, **expert_behavior_mass(eta, data)})
+    return ExpertRatios(log_w, reward, {**info, **expert_behavior_mass(log_w.exp(), data)})
 
 
-#: The behaviour diagnostics of η_Ẽ in ``ExpertRatios.info`` (left out for data without labels).
-EXPERT_BEHAVIOR_KEYS = ("expert_eta_mass_by_behavior", "expert_eta_mass_before_fall")
+#: The behaviour diagnostics of η_Ẽ in ``ExpertRatios.info`` (left out for data without labels;
+#: ``expert_eta_mass_absorbing`` only with absorbing states).
+EXPERT_BEHAVIOR_KEYS = (
+    "expert_eta_mass_by_behavior",
+    "expert_eta_mass_before_fall",
+    "expert_eta_mass_absorbing",
+)
+
+
+def absorbing_mass(eta: torch.Tensor, data: TaskData) -> list[float] | None:
+    """Each column's share of its mass on the s_abs rows ``[N:]`` of the working copy
+    (``eta`` ``[N + K, K']``); ``None`` without absorbing states."""
+    if not data.absorbing:
+        return None
+    n = data.transitions_td.shape[0]
+    total = eta.sum(0).clamp_min(1e-30)
+    return (eta[n:].sum(0) / total).tolist()
 
 
 def expert_behavior_mass(eta: torch.Tensor, data: TaskData) -> dict[str, Any]:
-    """η_Ẽ's mass by behaviour and before falls (:mod:`doi_torchrl.metrics.behavior`), keyed
-    as in :data:`EXPERT_BEHAVIOR_KEYS`; computed, never cached, so cached ratios get them too."""
-    diag = behavior_diagnostics(eta, data.offline.td, height_key=None)
-    return {f"expert_{k}": v for k, v in diag.items()}
+    """η_Ẽ's mass by behaviour and before falls (:mod:`doi_torchrl.metrics.behavior`) over D_O's
+    N transitions (renormalised on them), and its mass on the s_abs rows, keyed as in
+    :data:`EXPERT_BEHAVIOR_KEYS`; computed, never cached, so cached ratios get them too."""
+    n = data.transitions_td.shape[0]
+    diag = behavior_diagnostics(eta[:n], data.offline.td, height_key=None)
+    out = {f"expert_{k}": v for k, v in diag.items()}
+    absorbing = absorbing_mass(eta, data)
+    if absorbing is not None:
+        out["expert_eta_mass_absorbing"] = absorbing
+    return out

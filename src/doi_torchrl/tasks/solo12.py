@@ -190,7 +190,7 @@ def _solo12_videos(cfg, data, actor, num_skills: int, out_dir: Path, evaluation)
 
 def _sf_stats(data: TaskData) -> None:
     """The evaluation's successor features are standardised with D_O's statistics."""
-    data.sf_stats = mean_std(sf_feature_values(data.offline_td))
+    data.sf_stats = mean_std(sf_feature_values(data.transitions_td))
 
 
 def solo12_make_env(env_options: dict[str, Any], device: Any):
