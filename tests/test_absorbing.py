@@ -212,3 +212,147 @@ def test_doi_value_phase_on_augmented_data_reaches_the_exact_dual():
         assert tb.bellman_flow_violation(aug, got) < 0.01, k
         into = tb.transitions_into_absorbing(mdp, got)
         assert abs(into - tb.transitions_into_absorbing(mdp, exact.occupancy)) < 2e-3, k
+
+
+# ------------------------------------------------------------------ the pipeline's working copy
+def _pair(expert_terminates: bool = True):
+    from data_fixtures import make_dataset
+
+    expert = make_dataset(4, 8, expert=True, seed=1)
+    if not expert_terminates:
+        expert.td.set(("next", "terminated"), torch.zeros_like(expert.td["next", "terminated"]))
+    return expert, make_dataset(6, 10, seed=0)
+
+
+def _task_data(absorbing: bool, expert_terminates: bool = True):
+    from doi_torchrl.pipeline.data import build_task_data
+
+    expert, offline = _pair(expert_terminates)
+    return build_task_data(
+        expert, offline, [("pos", None)], [("vel", [0, 2])], absorbing_states=absorbing
+    )
+
+
+def test_working_copy_with_absorbing_states():
+    off, on = _task_data(False), _task_data(True)
+    n = off.offline_td.shape[0]
+    k = int(off.offline_td["next", "terminated"].sum())  # 3 of 6 episodes end in a fall
+    assert k == 3 and on.num_transitions == n and on.offline_td.shape == (n + k,)
+    assert on.absorbing and not off.absorbing and off.absorbing_key is None
+    assert on.transitions_td.shape == (n,) and off.transitions_td is off.offline_td
+    torch.testing.assert_close(on.offline_td["observation"][:n], off.offline_td["observation"])
+    # statistics of the real rows: the networks standardise exactly as without absorbing states
+    for a, b in zip(on.observation_stats, off.observation_stats, strict=True):
+        torch.testing.assert_close(a, b)
+    for a, b in zip(on.expert_feature_stats, off.expert_feature_stats, strict=True):
+        torch.testing.assert_close(a, b)
+    # both projections gain the flag as their last feature; s_abs is the flag alone
+    flag = on.offline_td["absorbing"]
+    for key in ("expert_features", "skill_features"):
+        feats = on.offline_td[key]
+        assert feats.shape[-1] == off.offline_td[key].shape[-1] + 1, key
+        torch.testing.assert_close(feats[:, -1:], flag)
+        torch.testing.assert_close(feats[:n, :-1], off.offline_td[key])
+        assert (feats[n:, :-1] == 0).all(), key
+    # the terminating expert gets its own s_abs rows (2 of its 4 episodes end terminated)
+    n_e = off.expert_td.shape[0]
+    assert on.expert_td.shape == (n_e + 2,)
+    assert on.expert_td["expert_features"][n_e:, -1].eq(1).all()
+    assert on.expert_td["expert_features"][:n_e, -1].eq(0).all()
+    # the value pass and the initial states read the flag; s0 is never s_abs
+    assert "absorbing" in on.value_keys and ("next", "absorbing") in on.doi_keys
+    assert on.initial_keys == ["observation", "absorbing"] and off.initial_keys == ["observation"]
+    assert int(on.initial_indices.max()) < n
+    assert not on.offline_td["next", "terminated"].any()
+
+
+def test_an_expert_that_never_terminates_gets_no_absorbing_rows():
+    data = _task_data(True, expert_terminates=False)
+    assert data.expert_td.shape[0] == data.expert.td.shape[0]
+    assert data.expert_td["expert_features"][:, -1].eq(0).all()  # c(s) learns s_abs is not expert
+
+
+def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path):
+    from doi_torchrl.pipeline.expert import train_expert_ratios
+
+    def ratios(data):
+        return train_expert_ratios(
+            data,
+            batch_size=16,
+            disc_steps=3,
+            smodice_steps=3,
+            gamma=0.9,
+            hidden=(8,),
+            disc_hidden=(8,),
+            cache_dir=tmp_path,
+            progress=False,
+        )
+
+    on, off = _task_data(True), _task_data(False)
+    r_on, r_off = ratios(on), ratios(off)
+    assert len(list(tmp_path.glob("expert_ratios-*.pt"))) == 2  # one cache entry per setting
+    n = on.num_transitions
+    assert r_on.log_weights.shape == (n + 3, 1) and r_off.log_weights.shape == (n, 1)
+    share = r_on.info["expert_eta_mass_absorbing"]
+    eta = r_on.log_weights.exp()
+    assert share == pytest.approx([float(eta[n:].sum() / eta.sum())])
+    assert "expert_eta_mass_absorbing" not in r_off.info
+    masses = r_on.info["eta_mass_by_source"]  # over D_O's N transitions, renormalised
+    assert sum(v[0] for v in masses.values()) == pytest.approx(1.0)
+    cached = ratios(_task_data(True))  # read back from its own cache entry
+    torch.testing.assert_close(cached.log_weights, r_on.log_weights)
+
+
+def test_policy_extraction_never_reads_absorbing_rows(monkeypatch):
+    from types import SimpleNamespace
+
+    import doi_torchrl.trainers.extraction as extraction
+    from doi_torchrl.config import ExtractionConfig
+    from doi_torchrl.pipeline.config import train_policy
+
+    data = _task_data(True)
+    n, total = data.num_transitions, data.offline_td.shape[0]
+    seen = []
+    monkeypatch.setattr(
+        extraction, "extract_policy", lambda actor, sampler, *a, **k: seen.append(sampler)
+    )
+    cfg = SimpleNamespace(
+        preset=SimpleNamespace(hidden=[8], batch_size=8, bc_steps=1, lr=1e-3), progress=False
+    )
+    log_w = torch.zeros(total, 2)
+    log_w[n:] = 30.0  # all the mass on s_abs: extraction must still ignore it
+    train_policy(cfg, data, log_w, "cpu", ExtractionConfig(select=1))
+    (sampler,) = seen
+    assert sampler.data.shape == (n,) and sampler.weights.shape == (n, 2)
+    torch.testing.assert_close(sampler.weights.mean(0), torch.ones(2))
+
+
+def test_metrics_schema_reads_and_checks_the_absorbing_mass():
+    from doi_torchrl.metrics import RunMetrics, SMODICERunMetrics
+    from doi_torchrl.metrics.run import MetricsFileError
+
+    skill = {"return_pct_expert": 90.0, "base_height": 0.25, "eta_mass_absorbing": 0.01}
+    d = {
+        "epsilon": 1.0,
+        "num_skills": 1,
+        "seed": 0,
+        "eta_l1_distance": 0.0,
+        "sf_l2_distance": 0.0,
+        "return_pct_expert": 90.0,
+        "base_height_std": 0.0,
+        "per_skill": [skill],
+        "expert_eta_mass_absorbing": [0.002],
+    }
+    record = RunMetrics.from_dict(d)
+    assert record.expert_eta_mass_absorbing == [0.002]
+    assert record.per_skill[0].eta_mass_absorbing == 0.01
+    assert record.to_dict()["per_skill"][0]["eta_mass_absorbing"] == 0.01
+    assert list(record.to_dict())[-1] == "expert_eta_mass_absorbing"
+    with pytest.raises(MetricsFileError, match=r"per_skill\[0\]\.eta_mass_absorbing"):
+        RunMetrics.from_dict({**d, "per_skill": [{**skill, "eta_mass_absorbing": "x"}]})
+    smodice = SMODICERunMetrics.from_dict(
+        {"seed": 0, "return_pct_expert": 95.0, "expert_eta_mass_absorbing": [0.0]}
+    )
+    assert smodice.to_dict()["expert_eta_mass_absorbing"] == [0.0]
+    old = RunMetrics.from_dict({k: v for k, v in d.items() if k != "expert_eta_mass_absorbing"})
+    assert "expert_eta_mass_absorbing" not in old.to_dict()

@@ -205,7 +205,11 @@ def test_recipe_reports_behaviour_mass_and_runs_on_unlabelled_data(
     recipe.run(compose_cfg(tiny_overrides(data_dir, out, "logger=none", *FAST)))
     metrics = json.loads((out / "metrics.json").read_text())
     keys = list(metrics)
-    assert keys[-2:] == ["expert_eta_mass_by_behavior", "expert_eta_mass_before_fall"]
+    assert keys[-3:] == [
+        "expert_eta_mass_by_behavior",
+        "expert_eta_mass_before_fall",
+        "expert_eta_mass_absorbing",  # the tiny data's falls enter an absorbing state
+    ]
     expert_mass = metrics["expert_eta_mass_by_behavior"]
     assert list(expert_mass) == list(BEHAVIORS)
     assert sum(v[0] for v in expert_mass.values()) == pytest.approx(1.0)

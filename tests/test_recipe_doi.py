@@ -188,8 +188,13 @@ def test_tiny_end_to_end_outputs(tiny_run):
         assert isinstance(s["falls"], int) and s["falls"] >= 0
         assert 0.05 < s["base_height"] < 0.5, f"skill {s['skill']}: base height {s['base_height']}"
     assert_finite(metrics)
+    # the tiny data's random episodes fall: SMODICE and DOI ran on absorbing states
+    (absorbing,) = metrics["expert_eta_mass_absorbing"]
+    assert 0.0 <= absorbing < 1.0
+    assert all(0.0 <= s["eta_mass_absorbing"] < 1.0 for s in per_skill)
 
     config = json.loads((out_dir / "config.json").read_text())
+    assert config["absorbing_states"] is True
     assert config["epsilon"] == 1.0 and config["preset"]["name"] == "tiny"
     for key in ("logger", "progress", "out_dir", "overwrite", "device"):
         assert key not in config, f"{key} does not change the results but is in config.json"
@@ -213,6 +218,16 @@ def test_tiny_end_to_end_outputs(tiny_run):
         actions.append(action)
     # one program per skill: the skill index is baked in, so the skills' programs differ
     assert not all(torch.equal(actions[0], a) for a in actions[1:])
+
+
+def test_absorbing_states_off_leaves_terminations_at_value_zero(recipe, data_dir, tmp_path):
+    """absorbing_states=false: no absorbing rows, so no mass on them in metrics.json."""
+    out_dir = tmp_path / "off"
+    overrides = tiny_overrides(data_dir, out_dir, "absorbing_states=false", *FAST)
+    metrics = recipe.run(compose_cfg(overrides))
+    assert "expert_eta_mass_absorbing" not in metrics
+    assert all("eta_mass_absorbing" not in s for s in metrics["per_skill"])
+    assert json.loads((out_dir / "config.json").read_text())["absorbing_states"] is False
 
 
 def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeypatch, capsys):

@@ -410,7 +410,8 @@ def exact_dual(
     ``offline_distribution`` enter the expectation (η = 0 elsewhere).
 
     For KL the log-form dual has no minimiser when a terminal pair has d_O mass (shifting V up
-    always lowers it while the terminal mass tends to 0); that case raises ``ValueError``.
+    always lowers it while the terminal mass tends to 0); that case raises ``ValueError``:
+    solve the augmented MDP (:func:`absorbing_mdp`) instead.
     """
     if divergence not in ("kl", "chi2"):
         raise ValueError(f"divergence must be 'kl' or 'chi2', got {divergence!r}")
@@ -428,7 +429,8 @@ def exact_dual(
     supp = d_o.reshape(-1) > 0
     if divergence == "kl" and (mdp.terminal_mask.reshape(-1) & supp).any():
         raise ValueError(
-            "exact_dual: the KL dual has no minimiser with terminal pairs in d_O's support"
+            "exact_dual: the KL dual has no minimiser with terminal pairs in d_O's support; "
+            "solve absorbing_mdp(mdp) on absorbing_transitions_tensordict's data instead"
         )
     b = mdp.flow_matrix()[supp]
     r = reward.reshape(-1)[supp]

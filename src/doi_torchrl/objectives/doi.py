@@ -130,7 +130,10 @@ class DOILoss(CachedKeys, LossModule):
     value network's in_keys at the root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0);
     ``("next", terminated)`` ``[B, 1]``; ``expert_log_weight`` ``[B, 1]``; the discriminator's
     in_keys; with an actor its observation keys and ``action`` (Tanh-bounded policies need
-    actions clamped to ``|a| ≤ 1 − 1e-6``). :meth:`log_weights`, :meth:`skill_weights` and
+    actions clamped to ``|a| ≤ 1 − 1e-6``). On data with absorbing states
+    (:func:`doi_torchrl.data.add_absorbing_states`) nothing is terminated and the networks read
+    the flag ``"absorbing"`` through their in_keys (at the root, under ``"next"`` and under
+    ``"initial"`` for V). :meth:`log_weights`, :meth:`skill_weights` and
     :meth:`kl_estimates` need no ``"initial"`` sub-batch (they only read s and s').
 
     Out: ``loss_value``, ``loss_discriminator``, ``loss_multiplier``, ``loss_actor`` (with an

@@ -65,7 +65,9 @@ def bellman_residual(
 ) -> torch.Tensor:
     """``e = R + γ (1 - terminated) V(s') - V(s)`` (the exponent of eq. 11 and 12).
 
-    ``terminated`` transitions bootstrap to value 0 (no absorbing state is added). All inputs
+    ``terminated`` transitions bootstrap to value 0; on data passed through
+    :func:`doi_torchrl.data.add_absorbing_states` nothing is terminated (termination enters an
+    absorbing state with a value of its own, docs/algorithm.md, "Pitfalls"). All inputs
     broadcast; with per-skill values ``[B, Z]`` and a per-transition reward ``[B, 1]`` the result
     is ``[B, Z]``. The gradient flows through both ``V(s)`` and ``V(s')`` (the exact dual needs it).
     """

@@ -70,10 +70,14 @@ class SMODICELoss(CachedKeys, LossModule):
 
     The gradient flows through V(s), V(s') and V(s0) (no stop-gradient: the exact dual needs it).
 
-    Terminal transitions bootstrap to value 0 (there is no absorbing state). Limitation: with
-    terminated transitions in D_O the KL dual has no exact minimiser — raising every V by c
-    lowers it (``∂L/∂c = −γ · Σ_terminal η / N``) — so V drifts up while the weight of terminated
-    transitions decays; weight decay on V bounds the drift (docs/algorithm.md, "Pitfalls").
+    A terminated transition bootstraps to value 0. With terminated transitions in the batch
+    the KL dual has no exact minimiser — raising every V by c lowers it
+    (``∂L/∂c = −γ · Σ_terminal η / N``) — so V drifts up while the weight of terminated
+    transitions decays. Train on :func:`doi_torchrl.data.add_absorbing_states` of the data
+    instead (what the recipes do by default): termination becomes entering an absorbing state
+    that loops on itself, nothing is terminated, the dual has an exact minimiser, and a value
+    network reading the flag (``make_value_network(..., absorbing_key="absorbing")``) gets
+    ``("next", "absorbing")`` through its in_keys (docs/algorithm.md, "Pitfalls").
 
     Output: ``loss_value`` and detached metadata ``log_partition`` (KL: ``log E exp(e)``;
     χ²: ``log E relu(e+1)``), ``weight_max`` (largest self-normalised η), ``effective_sample_size``
