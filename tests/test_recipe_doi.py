@@ -222,8 +222,10 @@ def test_tiny_end_to_end_outputs(tiny_run):
 
 def test_absorbing_states_off_leaves_terminations_at_value_zero(recipe, data_dir, tmp_path):
     """absorbing_states=false: no absorbing rows, so no mass on them in metrics.json."""
+    copy = tmp_path / "data"  # its own expert-ratio cache entry stays out of the shared one
+    shutil.copytree(data_dir, copy, ignore=shutil.ignore_patterns("cache"))
     out_dir = tmp_path / "off"
-    overrides = tiny_overrides(data_dir, out_dir, "absorbing_states=false", *FAST)
+    overrides = tiny_overrides(copy, out_dir, "absorbing_states=false", *FAST)
     metrics = recipe.run(compose_cfg(overrides))
     assert "expert_eta_mass_absorbing" not in metrics
     assert all("eta_mass_absorbing" not in s for s in metrics["per_skill"])
