@@ -11,6 +11,11 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 * ``weighted_loss``: uniform rows, loss −η_z log π (the textbook estimator);
 * ``no_phase_clock``: ``single_fit`` without the clock features;
 * ``tempered_0.5``: rows ∝ η_z^0.5 (lower variance, biased towards D_O);
+* ``mixture_3``: ``single_fit`` with a 3-component Tanh-Gaussian mixture head (deterministic
+  action: the most probable component's mean);
+* ``per_skill_networks``: ``single_fit`` with one network per skill (batched) instead of one
+  network reading the one-hot skill;
+* ``bc_steps_x2``: ``single_fit`` with twice the preset's BC steps;
 * ``best_of_3`` (the recipe's default, ``extraction.select=3``): three BC seeds on 90% of D_O,
   the one with the highest held-out η-weighted log-likelihood kept (offline data only).
 
@@ -49,6 +54,9 @@ VARIANTS = {
     "no_phase_clock": {"phase_clock": False},
     "tempered_0.5": {"temperature": 0.5},
     "best_of_3": {"select": 3},  # the recipe default
+    "mixture_3": {"components": 3},
+    "bc_steps_x2": {"preset.bc_steps": 12000},
+    "per_skill_networks": {"per_skill_networks": True},
 }
 
 
@@ -57,7 +65,12 @@ SINGLE_FIT = ExtractionConfig(select=1)
 
 
 def fit(cfg, data, log_eta, device, seed: int, variant: dict):
-    extraction = dataclasses.replace(SINGLE_FIT, **variant)
+    """``variant``: ExtractionConfig fields, and ``preset.<field>`` entries for the preset."""
+    preset = {k.removeprefix("preset."): v for k, v in variant.items() if k.startswith("preset.")}
+    fields = {k: v for k, v in variant.items() if not k.startswith("preset.")}
+    extraction = dataclasses.replace(SINGLE_FIT, **fields)
+    if preset:
+        cfg = dataclasses.replace(cfg, preset=dataclasses.replace(cfg.preset, **preset))
     actor = train_policy(cfg, data, log_eta, device, extraction, seed=seed)
     scores = getattr(actor, "selection_scores", None)
     return actor, ({"held_out_log_likelihood": scores} if scores else {})

@@ -195,6 +195,11 @@ class ExtractionConfig:
     mode: str = "sample"  # sample: rows drawn ∝ η_z | weighted: uniform rows, loss η_z·log π
     temperature: float = 1.0  # η_z^τ; τ < 1 lowers variance, biased towards D_O (1: unbiased)
     phase_clock: bool = True  # the policy reads the gait-phase clock (sin, cos)
+    # Gaussian components of π's head (1: one Tanh-Gaussian; K > 1: a mixture whose
+    # deterministic action is the most probable component's mean, for multimodal weighted data)
+    components: int = 1
+    # one network per skill (batched) instead of one network reading the one-hot skill
+    per_skill_networks: bool = False
     # fit this many BC seeds on 1 - held_out of D_O and keep the best held-out η-weighted
     # log-likelihood (1: one fit on all of D_O)
     select: int = 3
@@ -208,6 +213,8 @@ class ExtractionConfig:
             errors.append(f"extraction.temperature must lie in (0, 1], got {self.temperature!r}")
         if self.select < 1:
             errors.append(f"extraction.select must be an integer >= 1, got {self.select!r}")
+        if self.components < 1:
+            errors.append(f"extraction.components must be an integer >= 1, got {self.components!r}")
         if self.select > 1 and not 0.0 < self.held_out < 1.0:
             errors.append(f"extraction.held_out must lie in (0, 1), got {self.held_out!r}")
         _refuse(errors)

@@ -21,11 +21,14 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
+from doi_torchrl.distributions import TanhGaussianMixture
+
 __all__ = [
     "DeployablePolicy",
     "ExportedPolicy",
     "FeatureProjection",
     "SkillConditionedPolicy",
+    "SkillEnsembleMLP",
     "Standardize",
     "make_actor",
     "make_skill_discriminator",
@@ -63,6 +66,38 @@ def mlp(in_features: int, out_features: int, hidden: Sequence[int] = (256, 256))
     )
 
 
+class SkillEnsembleMLP(nn.Module):
+    """One ReLU MLP per skill, evaluated batched: ``(x [B, in], skill one-hot [B, Z]) -> [B, out]``.
+
+    Every layer holds ``[Z, in, out]`` weights (initialised like ``nn.Linear``); a forward pass
+    runs all Z members with ``einsum`` and keeps each row's own member through the one-hot, so a
+    batch mixing skills costs one pass (Z times the arithmetic of one MLP, no loop over skills)
+    and the skills share no parameters.
+    """
+
+    def __init__(
+        self, in_features: int, out_features: int, hidden: Sequence[int], num_members: int
+    ) -> None:
+        super().__init__()
+        sizes = [int(in_features), *[int(h) for h in hidden], int(out_features)]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+            bound = 1.0 / fan_in**0.5  # nn.Linear's default initialisation
+            self.weights.append(
+                nn.Parameter(torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound))
+            )
+            self.biases.append(
+                nn.Parameter(torch.empty(num_members, fan_out).uniform_(-bound, bound))
+            )
+
+    def forward(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        h = torch.einsum("bi,zio->bzo", x, self.weights[0]) + self.biases[0]
+        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
+            h = torch.einsum("bzi,zio->bzo", torch.relu(h), w) + b
+        return (h * skill.to(h.dtype).unsqueeze(-1)).sum(-2)
+
+
 def _stats(stats: tuple[torch.Tensor, torch.Tensor] | None, dim: int) -> Standardize:
     if stats is None:
         return Standardize(torch.zeros(dim), torch.ones(dim))
@@ -89,7 +124,8 @@ def make_value_network(
 
 
 class _SkillActorNet(nn.Module):
-    """``[standardise(obs), skill] -> (loc, scale)`` for a Gaussian head."""
+    """``[standardise(obs), skill] -> (loc, scale)`` for a Gaussian head, or
+    ``(logits [B, K], loc [B, K, A], scale [B, K, A])`` for a K-component mixture head."""
 
     def __init__(
         self,
@@ -99,8 +135,12 @@ class _SkillActorNet(nn.Module):
         stats: tuple[torch.Tensor, torch.Tensor] | None,
         hidden: Sequence[int],
         obs_indices: Sequence[int] | None = None,
+        components: int = 1,
+        per_skill: bool = False,
     ) -> None:
         super().__init__()
+        if int(components) < 1:
+            raise ValueError(f"the actor's components must be an integer >= 1, got {components}")
         idx = torch.arange(obs_dim) if obs_indices is None else torch.as_tensor(obs_indices)
         if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= obs_dim:
             raise ValueError(f"obs_indices must select features of the {obs_dim}-dim observation")
@@ -109,13 +149,43 @@ class _SkillActorNet(nn.Module):
         if stats is not None:
             stats = (torch.as_tensor(stats[0])[idx], torch.as_tensor(stats[1])[idx])
         self.standardize = _stats(stats, idx.numel())
-        self.body = mlp(idx.numel() + num_skills, 2 * action_dim, hidden)
+        self.components = int(components)
+        self.action_dim = int(action_dim)
+        extra = 0 if self.components == 1 else self.components  # the mixture's logits
+        out_features = 2 * action_dim * self.components + extra
+        self.per_skill = bool(per_skill)
+        if self.per_skill:  # one network per skill, run batched
+            self.body = SkillEnsembleMLP(idx.numel(), out_features, hidden, num_skills)
+        else:  # one network reading [s, one-hot z]
+            self.body = mlp(idx.numel() + num_skills, out_features, hidden)
         self.params = NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-3)
 
-    def forward(self, obs: torch.Tensor, skill: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, obs: torch.Tensor, skill: torch.Tensor) -> tuple[torch.Tensor, ...]:
         obs = obs.index_select(-1, self.obs_indices)
-        x = torch.cat([self.standardize(obs), skill.to(obs.dtype)], dim=-1)
-        return self.params(self.body(x))
+        if self.per_skill:
+            out = self.body(self.standardize(obs), skill)
+        else:
+            out = self.body(torch.cat([self.standardize(obs), skill.to(obs.dtype)], dim=-1))
+        if self.components == 1:
+            return self.params(out)
+        k, a = self.components, self.action_dim
+        logits, rest = out[..., :k], out[..., k:]
+        loc, scale = self.params(rest.reshape(*rest.shape[:-1], k, 2 * a))
+        return logits, loc, scale
+
+    def deterministic_action(self, obs: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        """``tanh`` of the mean of the (most probable) component: what the actor does in its
+        deterministic mode."""
+        if self.components == 1:
+            loc, _ = self(obs, skill)
+            return torch.tanh(loc)
+        logits, loc, _ = self(obs, skill)
+        best = (
+            logits.argmax(-1, keepdim=True)
+            .unsqueeze(-1)
+            .expand(*logits.shape[:-1], 1, loc.shape[-1])
+        )
+        return torch.tanh(loc.gather(-2, best).squeeze(-2))
 
 
 def make_actor(
@@ -127,20 +197,32 @@ def make_actor(
     obs_key: NestedKey = "observation",
     hidden: Sequence[int] = (256, 256),
     obs_indices: Sequence[int] | None = None,
+    components: int = 1,
+    per_skill: bool = False,
 ) -> ProbabilisticActor:
     """π(a | s, z): a Tanh-Gaussian ``ProbabilisticActor`` on ``[-1, 1]`` reading ``obs_key`` and
     ``"skill"`` (one-hot ``[B, Z]``). Its deterministic action is ``tanh(loc)``.
 
+    ``components`` K > 1 gives a mixture of K Tanh-Gaussians
+    (:class:`~doi_torchrl.distributions.TanhGaussianMixture`, writing ``"logits"``, ``"loc"``
+    ``[B, K, A]`` and ``"scale"``), whose deterministic action is ``tanh`` of the most probable
+    component's mean: for weighted data with several modes per state. ``per_skill=True`` gives
+    every skill its own network (:class:`SkillEnsembleMLP`) instead of one network reading the
+    one-hot skill.
+
     ``obs_indices`` restricts the policy to some features of the observation (e.g. without the
     gait-phase clock); the full observation is still what it is fed, so exported policies keep
     the env's observation layout."""
-    net = _SkillActorNet(obs_dim, action_dim, num_skills, stats, hidden, obs_indices)
-    module = TensorDictModule(net, in_keys=[obs_key, "skill"], out_keys=["loc", "scale"])
+    net = _SkillActorNet(
+        obs_dim, action_dim, num_skills, stats, hidden, obs_indices, components, per_skill
+    )
+    dist_keys = ["loc", "scale"] if net.components == 1 else ["logits", "loc", "scale"]
+    module = TensorDictModule(net, in_keys=[obs_key, "skill"], out_keys=dist_keys)
     return ProbabilisticActor(
         module,
-        in_keys=["loc", "scale"],
+        in_keys=dist_keys,
         out_keys=["action"],
-        distribution_class=TanhNormal,
+        distribution_class=TanhNormal if net.components == 1 else TanhGaussianMixture,
         distribution_kwargs={"low": -1.0, "high": 1.0},
         return_log_prob=False,
     )
@@ -247,7 +329,8 @@ def check_observation(observation: torch.Tensor, obs_dim: int, what: str = "poli
 
 class DeployablePolicy(nn.Module):
     """A plain ``observation -> action`` module for export (``torch.export``): the actor's
-    deterministic action ``tanh(loc)`` for one fixed skill, normalisation included.
+    deterministic action (``tanh(loc)``; a mixture's most probable component) for one fixed
+    skill, normalisation included.
 
     Input: ``observation [B, obs_dim]``. Inside the exported program the observation is cast
     to float32 (a float64 observation is accepted, an exact copy for float32) and a NaN or inf
@@ -278,8 +361,7 @@ class DeployablePolicy(nn.Module):
             "float32 values",
         )
         skill = self.skill.expand(*observation.shape[:-1], self.skill.shape[-1])
-        loc, _ = self.net(observation, skill)
-        return torch.tanh(loc)
+        return self.net.deterministic_action(observation, skill)
 
 
 class ExportedPolicy(nn.Module):

@@ -182,9 +182,12 @@ def _actor_policy(
     num_skills: int,
     observation_keys: Sequence[str],
     device: torch.device,
+    exploration: str = "deterministic",
 ) -> BatchPolicy:
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    mode = ExplorationType.from_str(exploration)
 
     def policy(obs: dict[str, np.ndarray], jobs: list[tuple[int, int]]) -> np.ndarray:
         x = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in observation_keys], -1)
@@ -193,7 +196,7 @@ def _actor_policy(
         td = TensorDict(
             {"observation": torch.as_tensor(x), "skill": skill}, batch_size=[len(jobs)]
         ).to(device)
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        with torch.no_grad(), set_exploration_type(mode):
             out = actor(td)
         return out["action"].detach().cpu().numpy().astype(np.float64)
 
@@ -233,6 +236,7 @@ def evaluate_pointmaze_skills(
     observation_keys: Sequence[str] = ("observation",),
     device: torch.device | str = "cpu",
     num_envs: int = 64,
+    exploration: str = "deterministic",
 ) -> dict[str, Any]:
     """Evaluate every skill of ``actor`` and the scripted expert on ``maze`` (module docstring).
 
@@ -273,7 +277,7 @@ def evaluate_pointmaze_skills(
     expert = _summary(expert_eps, maze)
 
     jobs = [(z, e) for z in range(num_skills) for e in range(episodes)]
-    policy = _actor_policy(actor, num_skills, observation_keys, device)
+    policy = _actor_policy(actor, num_skills, observation_keys, device, exploration)
     skill_eps = rollout_batch(policy, jobs, **kwargs)
     per_skill, trajectories = [], []
     for z in range(num_skills):

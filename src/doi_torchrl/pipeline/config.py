@@ -118,10 +118,17 @@ def expert_stage(
 
 
 def actor_from_config(
-    cfg: Any, data: TaskData, num_skills: int, *, phase_clock: bool = True
+    cfg: Any,
+    data: TaskData,
+    num_skills: int,
+    *,
+    phase_clock: bool = True,
+    components: int = 1,
+    per_skill: bool = False,
 ) -> torch.nn.Module:
     """π(a|s, z) on the full observation, on the task's ``policy_observation`` indices, or
-    without the trailing gait-phase clock."""
+    without the trailing gait-phase clock; a ``components``-Gaussian mixture head if > 1; one
+    network per skill with ``per_skill``."""
     obs_indices = None
     task = getattr(data, "task", None)
     if task is not None and task.policy_observation is not None:
@@ -137,6 +144,8 @@ def actor_from_config(
         stats=data.observation_stats,
         hidden=tuple(cfg.preset.hidden),
         obs_indices=obs_indices,
+        components=components,
+        per_skill=per_skill,
     )
 
 
@@ -160,29 +169,16 @@ def train_policy(
     """
     from doi_torchrl.trainers.extraction import held_out_log_likelihood
 
-    mode, temperature, phase_clock = extraction.mode, extraction.temperature, extraction.phase_clock
     select, held_out = extraction.select, extraction.held_out
     if select <= 1:
-        return _fit_policy(
-            cfg, data, log_weights, device, mode, temperature, phase_clock, seed, logger
-        )
+        return _fit_policy(cfg, data, log_weights, device, extraction, seed, logger)
     gen = torch.Generator().manual_seed(seed)
     held = torch.rand(log_weights.shape[0], generator=gen) < held_out
     rows = held.nonzero().squeeze(1)
     train_weights = log_weights.masked_fill(held.unsqueeze(1), float("-inf"))
     best, best_score, scores = None, float("-inf"), []
     for k in range(select):
-        actor = _fit_policy(
-            cfg,
-            data,
-            train_weights,
-            device,
-            mode,
-            temperature,
-            phase_clock,
-            seed + 1000 * k,
-            logger,
-        )
+        actor = _fit_policy(cfg, data, train_weights, device, extraction, seed + 1000 * k, logger)
         scores.append(
             held_out_log_likelihood(actor, data.offline_td, log_weights, rows, device=device)
         )
@@ -192,19 +188,26 @@ def train_policy(
     return best
 
 
-def _fit_policy(cfg, data, log_weights, device, mode, temperature, phase_clock, seed, logger):
+def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, seed, logger):
     from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
     torch.manual_seed(seed)
-    actor = actor_from_config(cfg, data, log_weights.shape[1], phase_clock=phase_clock)
+    actor = actor_from_config(
+        cfg,
+        data,
+        log_weights.shape[1],
+        phase_clock=extraction.phase_clock,
+        components=extraction.components,
+        per_skill=extraction.per_skill_networks,
+    )
     actor = actor.to(device)
     sampler = SkillWeightedSampler(
         data.offline_td,
         log_weights,
         cfg.preset.batch_size,
         keys=["observation", "action"],
-        mode=mode,
-        temperature=temperature,
+        mode=extraction.mode,
+        temperature=extraction.temperature,
         seed=seed,
         device=device,
     )
