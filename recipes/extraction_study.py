@@ -15,6 +15,7 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   action: the most probable component's mean);
 * ``per_skill_networks``: ``single_fit`` with one network per skill (batched) instead of one
   network reading the one-hot skill;
+* ``per_skill_best_of_3``: ``per_skill_networks`` with the recipe's selection among 3 fits;
 * ``bc_steps_x2``: ``single_fit`` with twice the preset's BC steps;
 * ``best_of_3`` (the recipe's default, ``extraction.select=3``): three BC seeds on 90% of D_O,
   the one with the highest held-out η-weighted log-likelihood kept (offline data only).
@@ -57,6 +58,7 @@ VARIANTS = {
     "mixture_3": {"components": 3},
     "bc_steps_x2": {"preset.bc_steps": 12000},
     "per_skill_networks": {"per_skill_networks": True},
+    "per_skill_best_of_3": {"per_skill_networks": True, "select": 3},
 }
 
 

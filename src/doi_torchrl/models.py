@@ -91,11 +91,22 @@ class SkillEnsembleMLP(nn.Module):
                 nn.Parameter(torch.empty(num_members, fan_out).uniform_(-bound, bound))
             )
 
+    @torch.no_grad()
+    def copy_member(self, member: int, source: SkillEnsembleMLP) -> None:
+        """Overwrite member ``member``'s parameters with ``source``'s member of the same index."""
+        for mine, theirs in zip(
+            [*self.weights, *self.biases], [*source.weights, *source.biases], strict=True
+        ):
+            mine[member].copy_(theirs[member])
+
     def forward(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]  # any leading batch dimensions
+        x, skill = x.reshape(-1, x.shape[-1]), skill.reshape(-1, skill.shape[-1])
         h = torch.einsum("bi,zio->bzo", x, self.weights[0]) + self.biases[0]
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
             h = torch.einsum("bzi,zio->bzo", torch.relu(h), w) + b
-        return (h * skill.to(h.dtype).unsqueeze(-1)).sum(-2)
+        out = (h * skill.to(h.dtype).unsqueeze(-1)).sum(-2)
+        return out.reshape(*lead, out.shape[-1])
 
 
 def _stats(stats: tuple[torch.Tensor, torch.Tensor] | None, dim: int) -> Standardize:

@@ -166,6 +166,8 @@ def train_policy(
     ``1 − held_out`` of D_O and keep the one with the highest held-out η-weighted log-likelihood
     (:func:`~doi_torchrl.trainers.extraction.held_out_log_likelihood`): model selection with
     offline data only, which makes the extracted skills far less dependent on the BC seed.
+    With ``extraction.per_skill_networks`` the choice is made for each skill separately (its own
+    held-out term ``E[η_z log π(a|s, z)]``), since the skills' networks share nothing.
     """
     from doi_torchrl.trainers.extraction import held_out_log_likelihood
 
@@ -176,15 +178,25 @@ def train_policy(
     held = torch.rand(log_weights.shape[0], generator=gen) < held_out
     rows = held.nonzero().squeeze(1)
     train_weights = log_weights.masked_fill(held.unsqueeze(1), float("-inf"))
-    best, best_score, scores = None, float("-inf"), []
+    per_skill = extraction.per_skill_networks
+    candidates, scores = [], []
     for k in range(select):
         actor = _fit_policy(cfg, data, train_weights, device, extraction, seed + 1000 * k, logger)
+        candidates.append(actor)
         scores.append(
-            held_out_log_likelihood(actor, data.offline_td, log_weights, rows, device=device)
+            held_out_log_likelihood(
+                actor, data.offline_td, log_weights, rows, device=device, per_skill=per_skill
+            )
         )
-        if scores[-1] > best_score:
-            best, best_score = actor, scores[-1]
-    best.selection_scores = scores  # held-out log-likelihood of every candidate
+    if not per_skill:  # one network for all skills: keep the best candidate
+        best = candidates[max(range(select), key=lambda k: scores[k])]
+    else:  # independent networks: keep, for each skill, its best candidate's member
+        best = candidates[0]
+        body = best.module[0].module.body
+        for z in range(log_weights.shape[1]):
+            k = max(range(select), key=lambda k, z=z: scores[k][z])
+            body.copy_member(z, candidates[k].module[0].module.body)
+    best.selection_scores = scores  # held-out log-likelihood of every candidate (per skill)
     return best
 
 

@@ -158,9 +158,11 @@ def held_out_log_likelihood(
     *,
     keys: Sequence[NestedKey] = ("observation", "action"),
     device: torch.device | str = "cpu",
-) -> float:
+    per_skill: bool = False,
+) -> float | list[float]:
     """``(1/|Z|) Σ_z E[η_z log π(a|s, z)]`` on held-out ``rows`` of ``td`` (η_z renormalised on
-    them): Lemma 3.2's objective on data the policy did not see, for selecting among BC runs."""
+    them): Lemma 3.2's objective on data the policy did not see, for selecting among BC runs.
+    ``per_skill=True``: the ``[Z]`` terms ``E[η_z log π(a|s, z)]`` as a list."""
     loss = WeightedBCLoss(actor)
     z_count = log_weights.shape[1]
     data = td[rows].select(*keys).to(device)
@@ -169,4 +171,5 @@ def held_out_log_likelihood(
     eye = torch.eye(z_count, device=device)
     batch.set("skill", eye[:, None, :].expand(z_count, rows.numel(), z_count))
     log_prob = loss.log_prob(batch).reshape(z_count, rows.numel())
-    return float((eta.T * log_prob).mean())
+    terms = (eta.T * log_prob).mean(1)
+    return [float(t) for t in terms] if per_skill else float(terms.mean())

@@ -1,4 +1,5 @@
-"""The mixture head of the skill policies: its density, its deterministic action, its export."""
+"""Policy heads of the skill policies: the mixture density, its deterministic action and export,
+and one network per skill."""
 
 from __future__ import annotations
 
@@ -126,3 +127,26 @@ def test_per_skill_networks_share_no_parameters():
     out = body(obs, mixed)
     alone = torch.stack([body(obs[i : i + 1], mixed[i : i + 1])[0] for i in range(5)])
     torch.testing.assert_close(out, alone)
+
+
+def test_per_skill_networks_take_any_leading_batch_shape():
+    torch.manual_seed(0)
+    body = make_actor(4, 2, 3, hidden=(8,), per_skill=True).module[0].module.body
+    obs = torch.randn(3, 5, 4)
+    skill = torch.eye(3)[:, None, :].expand(3, 5, 3)
+    out = body(obs, skill)
+    assert out.shape == (3, 5, 4)
+    torch.testing.assert_close(out[1], body(obs[1], skill[1]))
+
+
+def test_copy_member_takes_one_skills_network_from_another_fit():
+    torch.manual_seed(0)
+    a = make_actor(4, 2, 3, hidden=(8,), per_skill=True).module[0].module.body
+    b = make_actor(4, 2, 3, hidden=(8,), per_skill=True).module[0].module.body
+    obs = torch.randn(5, 4)
+    skills = torch.eye(3)
+    before = [a(obs, skills[z].expand(5, 3)) for z in range(3)]
+    a.copy_member(1, b)
+    torch.testing.assert_close(a(obs, skills[1].expand(5, 3)), b(obs, skills[1].expand(5, 3)))
+    for z in (0, 2):
+        torch.testing.assert_close(a(obs, skills[z].expand(5, 3)), before[z])
