@@ -65,9 +65,7 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
-from doi_torchrl.pipeline.skills import DOI_KEYS
 from doi_torchrl.tasks import Task, make_task
-from doi_torchrl.tasks.base import TaskRunMetrics
 from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import DOITrainer
 
@@ -144,9 +142,9 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     sampler = TransitionSampler(
         data.offline_td,
         P.batch_size,
-        keys=list(DOI_KEYS),
+        keys=data.doi_keys,
         initial_indices=data.initial_indices,
-        initial_keys=["observation"],
+        initial_keys=data.initial_keys,
         seed=cfg.seed,
         device=device,
     )
@@ -202,8 +200,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     for z, skill in enumerate(ev["per_skill"]):  # where each skill's η_z goes in D_O
         skill.update(column_diagnostics(offline, z))
     known = ("sf_l2_distance", "return_pct_expert", "base_height_std", "expert_return", "per_skill")
-    record_cls = RunMetrics if "base_height_std" in ev else TaskRunMetrics
-    record = record_cls(
+    record = RunMetrics(  # keys the task does not report (None) stay out of metrics.json
         epsilon=cfg.epsilon,
         num_skills=cfg.num_skills,
         diversity_scale=cfg.diversity_scale,
@@ -237,6 +234,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
         device=str(device),
         expert_eta_mass_by_behavior=ratios.info.get("expert_eta_mass_by_behavior"),
         expert_eta_mass_before_fall=ratios.info.get("expert_eta_mass_before_fall"),
+        expert_eta_mass_absorbing=ratios.info.get("expert_eta_mass_absorbing"),
         extra={k: v for k, v in ev.items() if k not in known},
     )
     plots = {
