@@ -6,19 +6,20 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 η_z(s, a) over D_O; each variant below then fits fresh skill policies to those fixed weights
 (Lemma 3.2) and evaluates them in Solo12Env exactly like the recipe:
 
-* ``single_fit``: one BC run, rows drawn ∝ η_z (weight-proportional sampling), with the
-  gait-phase clock in the input;
+* ``single_fit``: one BC run, rows drawn ∝ η_z (weight-proportional sampling), one network per
+  skill (batched), the gait-phase clock in the input;
 * ``weighted_loss``: uniform rows, loss −η_z log π (the textbook estimator);
 * ``no_phase_clock``: ``single_fit`` without the clock features;
 * ``tempered_0.5``: rows ∝ η_z^0.5 (lower variance, biased towards D_O);
 * ``mixture_3``: ``single_fit`` with a 3-component Tanh-Gaussian mixture head (deterministic
   action: the most probable component's mean);
-* ``per_skill_networks``: ``single_fit`` with one network per skill (batched) instead of one
-  network reading the one-hot skill;
-* ``per_skill_best_of_3``: ``per_skill_networks`` with the recipe's selection among 3 fits;
 * ``bc_steps_x2``: ``single_fit`` with twice the preset's BC steps;
+* ``shared_network``: ``single_fit`` with one network reading the one-hot skill;
+* ``shared_best_of_3``: ``shared_network`` with three BC seeds on 90% of D_O, the one with the
+  highest held-out η-weighted log-likelihood kept;
 * ``best_of_3`` (the recipe's default, ``extraction.select=3``): three BC seeds on 90% of D_O,
-  the one with the highest held-out η-weighted log-likelihood kept (offline data only).
+  and for each skill the candidate with the highest held-out ``E[η_z log π(a|s, z)]`` kept
+  (offline data only; the skills' networks are independent, so the choice is per skill).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -54,11 +55,11 @@ VARIANTS = {
     "weighted_loss": {"mode": "weighted"},
     "no_phase_clock": {"phase_clock": False},
     "tempered_0.5": {"temperature": 0.5},
-    "best_of_3": {"select": 3},  # the recipe default
     "mixture_3": {"components": 3},
     "bc_steps_x2": {"preset.bc_steps": 12000},
-    "per_skill_networks": {"per_skill_networks": True},
-    "per_skill_best_of_3": {"per_skill_networks": True, "select": 3},
+    "shared_network": {"per_skill_networks": False},
+    "shared_best_of_3": {"per_skill_networks": False, "select": 3},
+    "best_of_3": {"select": 3},  # the recipe default
 }
 
 

@@ -203,8 +203,9 @@ class ExtractionConfig:
     # Gaussian components of π's head (1: one Tanh-Gaussian; K > 1: a mixture whose
     # deterministic action is the most probable component's mean, for multimodal weighted data)
     components: int = 1
-    # one network per skill (batched) instead of one network reading the one-hot skill
-    per_skill_networks: bool = False
+    # one network per skill, run batched (the skills share no parameters; with select > 1 each
+    # skill keeps its own best candidate) | false: one network reading the one-hot skill
+    per_skill_networks: bool = True
     # fit this many BC seeds on 1 - held_out of D_O and keep the best held-out η-weighted
     # log-likelihood (1: one fit on all of D_O)
     select: int = 3
