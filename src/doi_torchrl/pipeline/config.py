@@ -121,10 +121,17 @@ def expert_stage(
 
 
 def actor_from_config(
-    cfg: Any, data: TaskData, num_skills: int, *, phase_clock: bool = True
+    cfg: Any,
+    data: TaskData,
+    num_skills: int,
+    *,
+    phase_clock: bool = True,
+    components: int = 1,
+    per_skill: bool = False,
 ) -> torch.nn.Module:
     """π(a|s, z) on the full observation, on the task's ``policy_observation`` indices, or
-    without the trailing gait-phase clock."""
+    without the trailing gait-phase clock; a ``components``-Gaussian mixture head if > 1; one
+    network per skill with ``per_skill``."""
     obs_indices = None
     task = getattr(data, "task", None)
     if task is not None and task.policy_observation is not None:
@@ -140,6 +147,8 @@ def actor_from_config(
         stats=data.observation_stats,
         hidden=tuple(cfg.preset.hidden),
         obs_indices=obs_indices,
+        components=components,
+        per_skill=per_skill,
     )
 
 
@@ -161,6 +170,8 @@ def train_policy(
     ``1 − held_out`` of D_O and keep the one with the highest held-out η-weighted log-likelihood
     (:func:`~doi_torchrl.trainers.extraction.held_out_log_likelihood`): model selection with
     offline data only, which makes the extracted skills far less dependent on the BC seed.
+    With ``extraction.per_skill_networks`` the choice is made for each skill separately (its own
+    held-out term ``E[η_z log π(a|s, z)]``), since the skills' networks share nothing.
     """
     from doi_torchrl.trainers.extraction import held_out_log_likelihood
 
@@ -168,49 +179,55 @@ def train_policy(
     # action to imitate (weight 0, never sampled)
     transitions = data.transitions_td
     log_weights = log_weights[: transitions.shape[0]]
-    mode, temperature, phase_clock = extraction.mode, extraction.temperature, extraction.phase_clock
     select, held_out = extraction.select, extraction.held_out
     if select <= 1:
-        return _fit_policy(
-            cfg, data, log_weights, device, mode, temperature, phase_clock, seed, logger
-        )
+        return _fit_policy(cfg, data, log_weights, device, extraction, seed, logger)
     gen = torch.Generator().manual_seed(seed)
     held = torch.rand(log_weights.shape[0], generator=gen) < held_out
     rows = held.nonzero().squeeze(1)
     train_weights = log_weights.masked_fill(held.unsqueeze(1), float("-inf"))
-    best, best_score, scores = None, float("-inf"), []
+    per_skill = extraction.per_skill_networks
+    candidates, scores = [], []
     for k in range(select):
-        actor = _fit_policy(
-            cfg,
-            data,
-            train_weights,
-            device,
-            mode,
-            temperature,
-            phase_clock,
-            seed + 1000 * k,
-            logger,
+        actor = _fit_policy(cfg, data, train_weights, device, extraction, seed + 1000 * k, logger)
+        candidates.append(actor)
+        scores.append(
+            held_out_log_likelihood(
+                actor, transitions, log_weights, rows, device=device, per_skill=per_skill
+            )
         )
-        scores.append(held_out_log_likelihood(actor, transitions, log_weights, rows, device=device))
-        if scores[-1] > best_score:
-            best, best_score = actor, scores[-1]
-    best.selection_scores = scores  # held-out log-likelihood of every candidate
+    if not per_skill:  # one network for all skills: keep the best candidate
+        best = candidates[max(range(select), key=lambda k: scores[k])]
+    else:  # independent networks: keep, for each skill, its best candidate's member
+        best = candidates[0]
+        body = best.module[0].module.body
+        for z in range(log_weights.shape[1]):
+            k = max(range(select), key=lambda k, z=z: scores[k][z])
+            body.copy_member(z, candidates[k].module[0].module.body)
+    best.selection_scores = scores  # held-out log-likelihood of every candidate (per skill)
     return best
 
 
-def _fit_policy(cfg, data, log_weights, device, mode, temperature, phase_clock, seed, logger):
+def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, seed, logger):
     from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
     torch.manual_seed(seed)
-    actor = actor_from_config(cfg, data, log_weights.shape[1], phase_clock=phase_clock)
+    actor = actor_from_config(
+        cfg,
+        data,
+        log_weights.shape[1],
+        phase_clock=extraction.phase_clock,
+        components=extraction.components,
+        per_skill=extraction.per_skill_networks,
+    )
     actor = actor.to(device)
     sampler = SkillWeightedSampler(
         data.transitions_td,
         log_weights,
         cfg.preset.batch_size,
         keys=["observation", "action"],
-        mode=mode,
-        temperature=temperature,
+        mode=extraction.mode,
+        temperature=extraction.temperature,
         seed=seed,
         device=device,
     )
