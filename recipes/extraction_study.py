@@ -81,6 +81,8 @@ def fit(cfg, data, log_eta, device, seed: int, variant: dict):
 
 def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
     signature = read_json(run_dir / "config.json", "run config")
+    # a run recorded before the option existed was trained without absorbing states
+    signature.setdefault("absorbing_states", False)
     cfg: DOISolo12Config = validate_config({**signature, "progress": False}, DOISolo12Config)
     data, ratios = expert_stage(cfg, device)
     loss = build_doi_loss(
