@@ -171,14 +171,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     policy_file = out_dir / "checkpoints" / "policy.pt"
     selection_file = out_dir / "checkpoints" / "policy_selection.json"
     if resumed and policy_file.exists():
-        actor = actor_from_config(
-            cfg,
-            data,
-            cfg.num_skills,
-            phase_clock=cfg.extraction.phase_clock,
-            components=cfg.extraction.components,
-            per_skill=cfg.extraction.per_skill_networks,
-        )
+        actor = actor_from_config(cfg, data, cfg.num_skills, extraction=cfg.extraction)
         actor = actor.to(device)
         actor.load_state_dict(load_torch(policy_file, "skill policy", map_location=device))
         if selection_file.exists():

@@ -77,7 +77,7 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     # 3. weighted BC on η_Ẽ (one "skill")
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
-        actor = actor_from_config(cfg, data, 1).to(device)
+        actor = actor_from_config(cfg, data, 1, extraction=EXTRACTION).to(device)
         actor.load_state_dict(load_torch(policy_file, "policy", map_location=device))
     else:
         actor = train_policy(

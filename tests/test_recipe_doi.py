@@ -649,3 +649,31 @@ def test_corrupt_expert_ratio_cache_names_its_path(recipe, data_dir, tiny_run, t
     with pytest.raises(ReadBackError, match=rf"expert-ratio cache '{cache}' cannot be loaded"):
         recipe.run(compose_cfg(tiny_overrides(copy, out_dir, "logger=none")))
     assert cache.stat().st_size == 64  # reported, not silently replaced
+
+
+def test_smodice_recipe_resumes_its_policy(data_dir, tmp_path):
+    """``recipes/smodice_solo12.py`` run twice into one out_dir: the second run loads the saved
+    policy (the network the extraction config trains) and reports the same metrics."""
+    spec = importlib.util.spec_from_file_location(
+        "smodice_recipe", REPO / "recipes" / "smodice_solo12.py"
+    )
+    smodice = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(smodice)
+    out_dir = tmp_path / "smodice"
+    overrides = [
+        "preset=tiny",
+        f"data_dir={data_dir}",
+        f"out_dir={out_dir}",
+        "progress=false",
+        "logger=none",
+        "preset.bc_steps=20",
+        "preset.video_steps=0",
+    ]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(config_name="smodice_solo12", overrides=overrides)
+    first = smodice.run(cfg)
+    policy = out_dir / "checkpoints" / "policy.pt"
+    stamp = policy.stat().st_mtime_ns
+    second = smodice.run(cfg)
+    assert policy.stat().st_mtime_ns == stamp  # loaded, not trained again
+    assert without_times(second) == without_times(first)

@@ -128,10 +128,16 @@ def actor_from_config(
     phase_clock: bool = True,
     components: int = 1,
     per_skill: bool = False,
+    extraction: ExtractionConfig | None = None,
 ) -> torch.nn.Module:
     """π(a|s, z) on the full observation, on the task's ``policy_observation`` indices, or
     without the trailing gait-phase clock; a ``components``-Gaussian mixture head if > 1; one
-    network per skill with ``per_skill``."""
+    network per skill with ``per_skill``. ``extraction`` (an :class:`ExtractionConfig`) gives
+    those three settings instead (the network that config trains, e.g. to load its weights)."""
+    if extraction is not None:
+        phase_clock = extraction.phase_clock
+        components = extraction.components
+        per_skill = extraction.per_skill_networks
     obs_indices = None
     task = getattr(data, "task", None)
     if task is not None and task.policy_observation is not None:
@@ -212,14 +218,7 @@ def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, se
     from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
     torch.manual_seed(seed)
-    actor = actor_from_config(
-        cfg,
-        data,
-        log_weights.shape[1],
-        phase_clock=extraction.phase_clock,
-        components=extraction.components,
-        per_skill=extraction.per_skill_networks,
-    )
+    actor = actor_from_config(cfg, data, log_weights.shape[1], extraction=extraction)
     actor = actor.to(device)
     sampler = SkillWeightedSampler(
         data.transitions_td,
