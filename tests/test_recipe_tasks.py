@@ -327,7 +327,7 @@ def test_pointmaze_quick_calibration_leaves_other_tasks_and_presets_alone():
     maze = composed("task=pointmaze")
     assert (maze.preset.state_disc_steps, maze.preset.smodice_steps) == (2000, 4000)
     assert (maze.preset.doi_iterations, maze.preset.bc_steps) == (120, 3000)
-    assert (maze.extraction.temperature, maze.extraction.select) == (0.5, 1)
+    assert (maze.extraction.temperature, maze.extraction.select) == (0.5, 3)
     # the command line still wins; other presets and tasks keep their own sizes
     assert composed("task=pointmaze", "preset.bc_steps=7").preset.bc_steps == 7
     for cfg in (composed("task=pointmaze", "preset=tiny"), composed("task=solo12"), composed()):

@@ -7,4 +7,4 @@ preset:
   bc_steps: 3000
 extraction:
   temperature: 0.5
-  select: 1
+  select: 3   # best of 3 BC fits per skill: one fit left a skill at the start (ε = 2, seed 2)
