@@ -44,8 +44,8 @@ from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch, rea
 from doi_torchrl.metrics import RunHistory, RunMetrics
 from doi_torchrl.metrics.behavior import column_diagnostics
 from doi_torchrl.pipeline import (
-    build_doi_loss,
     dataset_skill_log_weights,
+    doi_loss_from_config,
     export_policies,
     plot_source_mass,
     plot_training,
@@ -126,19 +126,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     lap("data_and_expert_ratios")
 
     # 3. DOI: alternating phases over V_z, q(z|s), μ_z
-    loss = build_doi_loss(
-        data,
-        num_skills=cfg.num_skills,
-        epsilon=cfg.epsilon,
-        gamma=cfg.gamma,
-        diversity_scale=cfg.diversity_scale,
-        ensemble_size=cfg.ensemble_size,
-        info_gain_coef=cfg.info_gain_coef,
-        fixed_multiplier=cfg.fixed_multiplier,
-        hidden=tuple(P.hidden),
-        disc_hidden=tuple(P.disc_hidden),
-        seed=cfg.seed,
-    )
+    loss = doi_loss_from_config(data, cfg)
     sampler = TransitionSampler(
         data.offline_td,
         P.batch_size,

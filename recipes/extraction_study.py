@@ -42,7 +42,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from doi_torchrl.config import DOISolo12Config, ExtractionConfig, validate_config
 from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, read_json
-from doi_torchrl.pipeline import build_doi_loss, dataset_skill_log_weights
+from doi_torchrl.pipeline import dataset_skill_log_weights, doi_loss_from_config
 from doi_torchrl.pipeline.config import (
     evaluate_from_config,
     expert_stage,
@@ -85,19 +85,7 @@ def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
     signature.setdefault("absorbing_states", False)
     cfg: DOISolo12Config = validate_config({**signature, "progress": False}, DOISolo12Config)
     data, ratios = expert_stage(cfg, device)
-    loss = build_doi_loss(
-        data,
-        num_skills=cfg.num_skills,
-        epsilon=cfg.epsilon,
-        gamma=cfg.gamma,
-        diversity_scale=cfg.diversity_scale,
-        ensemble_size=cfg.ensemble_size,
-        info_gain_coef=cfg.info_gain_coef,
-        fixed_multiplier=cfg.fixed_multiplier,
-        hidden=tuple(cfg.preset.hidden),
-        disc_hidden=tuple(cfg.preset.disc_hidden),
-        seed=cfg.seed,
-    )
+    loss = doi_loss_from_config(data, cfg)
     state = load_torch(
         run_dir / "checkpoints" / "checkpoint.pt",
         "DOI checkpoint",

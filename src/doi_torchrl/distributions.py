@@ -16,7 +16,14 @@ import math
 import torch
 from torch import distributions as D
 
-__all__ = ["TanhGaussianMixture"]
+__all__ = ["TanhGaussianMixture", "most_probable_mean"]
+
+
+def most_probable_mean(logits: torch.Tensor, loc: torch.Tensor) -> torch.Tensor:
+    """``loc[..., argmax(logits), :]``: the mean ``[*B, A]`` of the component with the largest
+    weight (``logits [*B, K]``, ``loc [*B, K, A]``), before any squashing."""
+    best = logits.argmax(-1, keepdim=True).unsqueeze(-1)  # [*B, 1, 1]
+    return loc.gather(-2, best.expand(*best.shape[:-1], loc.shape[-1])).squeeze(-2)
 
 
 class TanhGaussianMixture(D.Distribution):
@@ -91,9 +98,7 @@ class TanhGaussianMixture(D.Distribution):
     @property
     def deterministic_sample(self) -> torch.Tensor:
         """The squashed mean of the most probable component ``[*B, A]``."""
-        best = self.logits.argmax(-1, keepdim=True)  # [*B, 1]
-        index = best.unsqueeze(-1).expand(*best.shape, self.loc.shape[-1])
-        return self._squash(self.loc.gather(-2, index).squeeze(-2))
+        return self._squash(most_probable_mean(self.logits, self.loc))
 
     @property
     def mode(self) -> torch.Tensor:

@@ -21,7 +21,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
-from doi_torchrl.distributions import TanhGaussianMixture
+from doi_torchrl.distributions import TanhGaussianMixture, most_probable_mean
 
 __all__ = [
     "AbsorbingInput",
@@ -216,12 +216,7 @@ class _SkillActorNet(nn.Module):
             loc, _ = self(obs, skill)
             return torch.tanh(loc)
         logits, loc, _ = self(obs, skill)
-        best = (
-            logits.argmax(-1, keepdim=True)
-            .unsqueeze(-1)
-            .expand(*logits.shape[:-1], 1, loc.shape[-1])
-        )
-        return torch.tanh(loc.gather(-2, best).squeeze(-2))
+        return torch.tanh(most_probable_mean(logits, loc))
 
 
 def make_actor(

@@ -16,6 +16,7 @@ from doi_torchrl.pipeline.outputs import (
 from doi_torchrl.pipeline.skills import (
     build_doi_loss,
     dataset_skill_log_weights,
+    doi_loss_from_config,
     skill_weight_report,
 )
 
@@ -29,6 +30,7 @@ __all__ = [
     "build_task_data",
     "atomic_write_json",
     "build_doi_loss",
+    "doi_loss_from_config",
     "dataset_skill_log_weights",
     "export_policies",
     "load_solo12_data",

@@ -23,7 +23,12 @@ from doi_torchrl.objectives.functional import EXPERT_LOG_WEIGHT_FLOOR, normalize
 from doi_torchrl.pipeline.data import DOI_KEYS, TaskData, with_absorbing
 from doi_torchrl.pipeline.expert import absorbing_mass, source_mass
 
-__all__ = ["build_doi_loss", "dataset_skill_log_weights", "skill_weight_report"]
+__all__ = [
+    "build_doi_loss",
+    "dataset_skill_log_weights",
+    "doi_loss_from_config",
+    "skill_weight_report",
+]
 
 
 def build_doi_loss(
@@ -67,6 +72,24 @@ def build_doi_loss(
         ensemble_size=ensemble_size,
         info_gain_coef=info_gain_coef,
         fixed_multiplier=fixed_multiplier,
+    )
+
+
+def doi_loss_from_config(data: TaskData, cfg: Any) -> DOILoss:
+    """:func:`build_doi_loss` with the settings of a run's typed config (a recipe's
+    ``DOIRecipeConfig`` / ``DOISolo12Config``): the loss a run trains and a study reloads."""
+    return build_doi_loss(
+        data,
+        num_skills=cfg.num_skills,
+        epsilon=cfg.epsilon,
+        gamma=cfg.gamma,
+        diversity_scale=cfg.diversity_scale,
+        ensemble_size=cfg.ensemble_size,
+        info_gain_coef=cfg.info_gain_coef,
+        fixed_multiplier=cfg.fixed_multiplier,
+        hidden=tuple(cfg.preset.hidden),
+        disc_hidden=tuple(cfg.preset.disc_hidden),
+        seed=cfg.seed,
     )
 
 
