@@ -243,7 +243,8 @@ def evaluate_pointmaze_skills(
     Args:
         actor: a TorchRL actor reading ``"observation"`` ``[B, obs_dim]`` and ``"skill"``
             (one-hot ``[B, num_skills]``) and writing ``"action"`` ``[B, 2]`` (e.g.
-            :func:`doi_torchrl.models.make_actor`); run in its deterministic mode.
+            :func:`doi_torchrl.models.make_actor`); run in its deterministic mode unless
+            ``exploration`` says otherwise.
         num_skills: skills to evaluate (``0 .. num_skills - 1``).
         episodes: episodes per skill (and of the expert).
         seed: episode ``e`` resets its env with ``seed + e``.
@@ -252,6 +253,8 @@ def evaluate_pointmaze_skills(
             ``"observation"`` (default ``("observation",)``: ``(x, y, vx, vy)``).
         device: where the actor runs.
         num_envs: episodes run at the same time.
+        exploration: the actor's interaction type (``"deterministic"``; ``"random"`` samples
+            its actions).
 
     Returns:
         ``success_rate`` and ``return_pct_expert`` (means over skills), ``expert_success_rate``,
