@@ -206,6 +206,10 @@ class ExtractionConfig:
     # one network per skill, run batched (the skills share no parameters; with select > 1 each
     # skill keeps its own best candidate) | false: one network reading the one-hot skill
     per_skill_networks: bool = True
+    # common random numbers across skills: the per-skill networks start from one initialisation
+    # and every skill's rows come from one set of uniforms (inverse CDF of its own η_z), so the
+    # skills' policies differ only where their weights do (identical η_z: identical policies)
+    common_random_numbers: bool = True
     # fit this many BC seeds on 1 - held_out of D_O and keep the best held-out η-weighted
     # log-likelihood (1: one fit on all of D_O)
     select: int = 3

@@ -93,6 +93,13 @@ class SkillEnsembleMLP(nn.Module):
             )
 
     @torch.no_grad()
+    def broadcast_member(self, member: int = 0) -> None:
+        """Give every member member ``member``'s parameters (one initialisation for all skills:
+        members trained on the same rows then stay equal)."""
+        for param in [*self.weights, *self.biases]:
+            param.copy_(param[member : member + 1].expand_as(param))
+
+    @torch.no_grad()
     def copy_member(self, member: int, source: SkillEnsembleMLP) -> None:
         """Overwrite member ``member``'s parameters with ``source``'s member of the same index."""
         for mine, theirs in zip(

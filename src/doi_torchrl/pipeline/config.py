@@ -219,6 +219,9 @@ def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, se
 
     torch.manual_seed(seed)
     actor = actor_from_config(cfg, data, log_weights.shape[1], extraction=extraction)
+    crn = extraction.common_random_numbers
+    if crn and extraction.per_skill_networks:  # one initialisation for every skill's network
+        actor.module[0].module.body.broadcast_member(0)
     actor = actor.to(device)
     sampler = SkillWeightedSampler(
         data.transitions_td,
@@ -229,6 +232,7 @@ def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, se
         temperature=extraction.temperature,
         seed=seed,
         device=device,
+        common_random_numbers=crn,
     )
     extract_policy(
         actor, sampler, cfg.preset.bc_steps, lr=cfg.preset.lr, progress=cfg.progress, logger=logger

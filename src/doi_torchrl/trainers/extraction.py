@@ -10,6 +10,13 @@ After DOI the ratios η_z(s, a) of every transition of D_O are fixed. The skill 
   uniform batch on rows of weight ≈ 0.
 * ``"weighted"``: uniform rows, loss ``−mean(η_z log π)`` over all skills (the textbook form).
 
+``common_random_numbers`` (``"sample"`` mode): every skill's rows are the inverse CDF of its own
+η_z at one shared set of uniforms, instead of independent draws per skill. Each skill's rows keep
+their law (∝ η_z), but skills whose weights agree draw the same rows, and where the weights
+differ only the rows in between change: with per-skill networks started from one initialisation,
+identical weights give identical policies, and the differences between the skills' policies
+come from their weights, not from the BC sampling noise.
+
 ``temperature`` τ ∈ (0, 1] optionally tempers the weights to η_z^τ (renormalised): τ < 1 lowers
 the variance when a few transitions dominate, at the price of a bias towards D_O (τ = 0 would be
 plain BC on D_O). The default τ = 1 is unbiased.
@@ -43,6 +50,8 @@ class SkillWeightedSampler:
         temperature: τ in ``η_z^τ``.
         device: where batches go.
         seed: the sampler's ``torch.Generator`` seed.
+        common_random_numbers: in ``"sample"`` mode, draw every skill's rows from the same
+            uniforms (the module docstring).
     """
 
     def __init__(
@@ -56,6 +65,7 @@ class SkillWeightedSampler:
         temperature: float = 1.0,
         device: torch.device | str = "cpu",
         seed: int = 0,
+        common_random_numbers: bool = False,
     ) -> None:
         if mode not in ("sample", "weighted"):
             raise ValueError("SkillWeightedSampler: mode must be 'sample' or 'weighted'")
@@ -82,14 +92,24 @@ class SkillWeightedSampler:
                 f"SkillWeightedSampler: batch_size {batch_size} < num_skills {self.num_skills}"
             )
         self.per_skill = per_skill
+        self.common_random_numbers = bool(common_random_numbers) and mode == "sample"
+        if self.common_random_numbers:  # [Z, N] CDF of each skill's η_z, in float64
+            cdf = torch.cumsum(self.weights.T.double(), dim=1)
+            self.cdf = (cdf / cdf[:, -1:]).contiguous()
 
     def sample(self) -> TensorDictBase:
         """A batch ``[B]`` with the actor's keys, a one-hot ``"skill"`` and a ``"weight"``."""
         z_count = self.num_skills
-        if self.mode == "sample":
+        if self.common_random_numbers:  # one uniform per slot, shared by all skills
+            u = torch.rand(1, self.per_skill, generator=self.generator, dtype=torch.float64)
+            u = u.expand(z_count, self.per_skill).contiguous()
+            # the first row whose CDF exceeds u: rows of weight 0 are never drawn
+            rows = torch.searchsorted(self.cdf, u, right=True).clamp_max(self.cdf.shape[1] - 1)
+        elif self.mode == "sample":
             rows = torch.multinomial(
                 self.weights.T, self.per_skill, replacement=True, generator=self.generator
             )  # [Z, B/Z]
+        if self.mode == "sample":
             skills = torch.arange(z_count).unsqueeze(1).expand_as(rows).reshape(-1)
             rows = rows.reshape(-1)
             weight = torch.ones(rows.shape[0], 1)
