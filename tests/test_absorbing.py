@@ -291,6 +291,15 @@ def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path):
     on, off = _task_data(True), _task_data(False)
     r_on, r_off = ratios(on), ratios(off)
     assert len(list(tmp_path.glob("expert_ratios-*.pt"))) == 2  # one cache entry per setting
+    threads = torch.get_num_threads()
+    try:  # another thread count sums in another order: its own cache entry
+        torch.set_num_threads(threads + 1)
+        ratios(off)
+    finally:
+        torch.set_num_threads(threads)
+    assert len(list(tmp_path.glob("expert_ratios-*.pt"))) == 3
+    ratios(off)  # this thread count's entry is read back, not written again
+    assert len(list(tmp_path.glob("expert_ratios-*.pt"))) == 3
     n = on.num_transitions
     assert r_on.log_weights.shape == (n + 3, 1) and r_off.log_weights.shape == (n, 1)
     share = r_on.info["expert_eta_mass_absorbing"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["resolve_device"]
+__all__ = ["numerics_signature", "resolve_device"]
 
 
 def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
@@ -21,3 +21,11 @@ def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device={name!r} but CUDA is not available on this machine")
     return device
+
+
+def numerics_signature(device: str | torch.device | None = "auto") -> str:
+    """What a computation's floating-point results depend on besides its inputs and seeds:
+    ``"cpu:<torch threads>"`` (the thread count splits the reductions) or ``"cuda"``. A cache
+    keyed on it hands a run only results it would compute itself."""
+    device = resolve_device(device)
+    return f"cpu:{torch.get_num_threads()}" if device.type == "cpu" else device.type

@@ -19,6 +19,7 @@ from tensordict import TensorDict
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.device import numerics_signature
 from doi_torchrl.io import load_torch
 from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_state_discriminator, make_value_network
@@ -126,6 +127,9 @@ def train_expert_ratios(
     )
     if data.absorbing:  # another dual (data without terminations keep their cached ratios)
         settings["absorbing_states"] = True
+    # floating-point sums depend on where they run (and, on a CPU, on the thread count): a run
+    # reads only ratios computed as it would compute them itself
+    settings["numerics"] = numerics_signature(device)
     cache = None
     if cache_dir is not None:
         cache = Path(cache_dir) / f"expert_ratios-{_cache_key(data, settings)}.pt"
