@@ -74,6 +74,16 @@ __all__ = [
     "tabular_value_network",
     "total_variation",
     "transitions_tensordict",
+    "ANCHOR_ACTIONS",
+    "EXPERT_ACTION",
+    "NO_DATA",
+    "RANDOM_ACTION",
+    "RandomActionAnchor",
+    "projected_smodice_reward",
+    "random_action_anchor",
+    "random_action_masses",
+    "random_share",
+    "value_gap",
 ]
 
 #: Reward given by :func:`smodice_reward` where the expert never goes (``log 0`` made finite),
@@ -761,16 +771,27 @@ def multimodal_doi_problem(num_modes: int = 3, length: int = 3, gamma: float = 0
     return doi_problem(mdp, transitions_tensordict(mdp), multimodal_expert(mdp))
 
 
-def doi_problem(mdp: TabularMDP, td: TensorDict, expert_states: np.ndarray) -> DOIProblem:
+def doi_problem(
+    mdp: TabularMDP,
+    td: TensorDict,
+    expert_states: np.ndarray,
+    projection: np.ndarray | None = None,
+) -> DOIProblem:
     """A :class:`DOIProblem` on ``td`` (rows of :func:`transitions_tensordict` or
     :func:`absorbing_transitions_tensordict` of ``mdp``, whose ``"state"`` / ``"action_index"``
     index ``mdp``'s pairs): d_O is the rows' distribution, and ``"expert_log_weight"`` the
     exact SMODICE (KL) ratios of the expert state occupancy ``expert_states`` ``[S]``
-    (float32, ``log`` of η clamped at 1e-30 where η is 0)."""
+    (float32, ``log`` of η clamped at 1e-30 where η is 0). With ``projection`` ``[S]`` the
+    expert's reward is that of a state discriminator reading only Π(s)
+    (:func:`projected_smodice_reward`)."""
     idx = (td["state"] * mdp.num_actions + td["action_index"]).numpy()
     counts = np.bincount(idx, minlength=mdp.num_states * mdp.num_actions)
     d_o = empirical_distribution(counts.reshape(mdp.next_state.shape))
-    expert = exact_dual(mdp, smodice_reward(expert_states, d_o), d_o, "kl")
+    if projection is None:
+        reward = smodice_reward(expert_states, d_o)
+    else:
+        reward = projected_smodice_reward(expert_states, d_o, projection)
+    expert = exact_dual(mdp, reward, d_o, "kl")
     eta = torch.as_tensor(expert.eta, dtype=torch.float32)[td["state"], td["action_index"]]
     td["expert_log_weight"] = torch.log(eta.clamp_min(1e-30)).unsqueeze(-1)
     return DOIProblem(mdp, td, d_o, expert)
@@ -878,4 +899,231 @@ def run_tabular_doi(
         "branch_mass": branch_mass(problem, eta),
         "history": trainer.history,
         "loss": loss,
+    }
+
+
+# --------------------------------------------------------------------- random actions
+#: Action order of :func:`random_action_anchor`'s MDP.
+ANCHOR_ACTIONS = ("expert", "random", "slip")
+#: Pair labels of :class:`RandomActionAnchor` (``labels``): outside D_O, expert, random.
+NO_DATA, EXPERT_ACTION, RANDOM_ACTION = -1, 0, 1
+
+
+@dataclass
+class RandomActionAnchor:
+    """Output of :func:`random_action_anchor` (every array is on the augmented MDP ``aug``,
+    whose last state is s_abs).
+
+    Attributes:
+        mdp: the MDP with terminal pairs (the fall), ``aug = absorbing_mdp(mdp)``.
+        aug: the augmented MDP the duals are solved on.
+        counts: ``[S, A]`` rows of D_O per pair of ``mdp``
+            (:func:`absorbing_transitions_tensordict` adds the rows of s_abs).
+        d_o: ``[S+1, A]`` D_O on ``aug``,
+            ``empirical_distribution(absorbing_counts(mdp, counts))``.
+        expert_states: ``[S+1]`` the expert's state occupancy (the expert loop, never s_abs).
+        projection: ``[S+1]`` Π(s), the group of states the state discriminator cannot tell
+            apart (s_abs is a group of its own).
+        reward: ``[S+1, A]`` the SMODICE reward ``log d_E(Π(s)) / d_O(Π(s))`` (floor on s_abs).
+        labels: ``[S+1, A]`` :data:`EXPERT_ACTION`, :data:`RANDOM_ACTION` or :data:`NO_DATA`
+            (pairs outside D_O, and the rows of s_abs, which are neither).
+        steps_to_fall: ``[S+1, A]`` for pairs on a slide the number of transitions up to and
+            including the fall (1 on the falling transition itself), else 0.
+        expert_like: indices of the states (``E_i``, ``A_i``) where D_O mixes expert and
+            random actions.
+        p: D_O's share of random actions in each of them; fall: the share of those that slip.
+    """
+
+    mdp: TabularMDP
+    aug: TabularMDP
+    counts: np.ndarray
+    d_o: np.ndarray
+    expert_states: np.ndarray
+    projection: np.ndarray
+    reward: np.ndarray
+    labels: np.ndarray
+    steps_to_fall: np.ndarray
+    expert_like: np.ndarray
+    p: float
+    fall: float
+
+
+def projected_smodice_reward(
+    d_e_states: np.ndarray,
+    d_o: np.ndarray,
+    projection: np.ndarray,
+    floor: float = DEFAULT_LOG_RATIO_FLOOR,
+) -> np.ndarray:
+    """:func:`smodice_reward` of a state discriminator that reads only ``projection`` ``[S]``
+    (int groups): ``R(s) = log d_E(Π(s)) / d_O(Π(s))``, the masses summed over each group, so
+    states with one projection get one reward (``[S, A]``)."""
+    projection = np.asarray(projection, dtype=np.int64)
+    d_o = np.asarray(d_o, dtype=np.float64)
+    if projection.shape != (d_o.shape[0],):
+        raise ValueError(f"projection must be [{d_o.shape[0]}], got {projection.shape}")
+    g = int(projection.max()) + 1
+    d_e_g = np.bincount(projection, weights=np.asarray(d_e_states, dtype=np.float64), minlength=g)
+    d_o_g = np.bincount(projection, weights=d_o.sum(1), minlength=g)
+    r_g = smodice_reward(d_e_g, d_o_g[:, None], floor)[:, 0]
+    return np.repeat(r_g[projection][:, None], d_o.shape[1], axis=1)
+
+
+def random_action_anchor(
+    num_expert_states: int = 3,
+    p: float = 0.36,
+    fall: float = 0.5,
+    slide: int = 3,
+    gamma: float = 0.9,
+    rows: int = 400,
+) -> RandomActionAnchor:
+    """A tabular model of random actions at expert-like states whose projection stays
+    expert-like (the SOLO12 situation: c(s) reads base velocities only).
+
+    States: an expert loop ``E_0 … E_{n-1}`` (``n = num_expert_states``), aliased copies
+    ``A_0 … A_{n-1}`` (Π(A_i) = Π(E_i): a state a random action reaches, which the discriminator
+    cannot tell from the expert's), and for each ``i`` a slide ``F_{i,1} … F_{i,slide-1}`` with
+    Π(F_{i,j}) = Π(E_{i+j}) (the velocities stay expert-like while the robot tips over) whose
+    last transition is terminal (the fall; s_abs in :func:`absorbing_mdp`). Actions
+    :data:`ANCHOR_ACTIONS`: in ``E_i`` and ``A_i``, "expert" goes to ``E_{i+1}``, "random" to
+    ``A_{i+1}`` and "slip" starts the slide of ``i+1`` (``slide = 1``: the slip itself falls), so
+    the fall comes ``slide`` transitions after the slip. On a slide every action moves on.
+
+    D_O is the discounted occupancy of the offline policy from μ0 uniform on the ``E_i``, in
+    ``rows`` integer rows (rounded, at least one per pair it visits): expert with probability
+    ``1 − p``, random ``p (1 − fall)``, slip ``p · fall`` in ``E_i`` and ``A_i``; one action
+    ("expert") on the slides, labelled random (the episode's actions stay random). The expert
+    walks the loop and never falls, so ``d_E`` is uniform on the ``E_i``.
+
+    The exact KL solution is a reweighting of D_O, ``η(s, a) = exp(R(s) + γ V*(s') − V*(s))``
+    (:func:`exact_dual`); R(s) and V*(s) are shared by the actions of a state, so there the
+    random share of the weight is (:func:`random_share`, :func:`value_gap`)
+
+        p e^{γΔ} / (p e^{γΔ} + 1 − p),
+        Δ = (1/γ) log E_{a ~ π_O(·|s, random)} e^{γ V*(s'_a)} − V*(s'_expert)
+
+    with p D_O's random share in s (Δ is a soft mean over the random actions' next states; for
+    one random action it is ``V*(s'_random) − V*(s'_expert)``). The aliased action reaches a
+    state with the expert's reward and continuation: its Δ is ≈ 0 (μ0, which starts only on
+    the ``E_i``, leaves ≈ −0.1), so it keeps its offline share. Only the slip's Δ is low, by
+    the value of the fall ``slide`` transitions later, discounted as γ^{slide−1}: the random
+    share drops toward ``p (1 − fall) / (1 − p fall)`` only while the fall is within a few
+    horizons 1 / (1 − γ). See docs/algorithm.md, "Pitfalls".
+    """
+    n, k = int(num_expert_states), int(slide)
+    if n < 1 or k < 1:
+        raise ValueError(
+            f"random_action_anchor needs num_expert_states >= 1 and slide >= 1, got {n}, {k}"
+        )
+    if not (0.0 < p < 1.0 and 0.0 <= fall <= 1.0):
+        raise ValueError(
+            f"random_action_anchor needs 0 < p < 1 and 0 <= fall <= 1, got p={p}, fall={fall}"
+        )
+    m = k - 1  # slide states per origin
+
+    def slide_state(i: int, j: int) -> int:  # F_{i,j}, j = 1 … k-1
+        return 2 * n + i * m + (j - 1)
+
+    num = 2 * n + n * m
+    next_state = np.zeros((num, 3), dtype=np.int64)
+    terminal = np.zeros((num, 3), dtype=bool)
+    projection = np.zeros(num, dtype=np.int64)
+    steps = np.zeros((num, 3), dtype=np.int64)
+    for i in range(n):
+        j = (i + 1) % n
+        for s in (i, n + i):
+            projection[s] = i
+            next_state[s] = [j, n + j, slide_state(j, 1) if k > 1 else s]
+            terminal[s, 2] = k == 1
+            steps[s, 2] = k
+        for t in range(1, k):
+            f = slide_state(i, t)
+            projection[f] = (i + t) % n
+            last = t == k - 1
+            next_state[f] = f if last else slide_state(i, t + 1)
+            terminal[f] = last
+            steps[f] = k - t
+    mu0 = np.zeros(num)
+    mu0[:n] = 1.0 / n
+    mdp = TabularMDP(next_state, mu0, gamma, terminal)
+    policy = np.zeros((num, 3))
+    policy[: 2 * n] = [1.0 - p, p * (1.0 - fall), p * fall]
+    policy[2 * n :, 0] = 1.0
+    d = policy_occupancy(mdp, policy)
+    counts = np.where(d > 0, np.maximum(np.round(rows * d / d.sum()), 1), 0).astype(np.int64)
+    labels = np.where(counts > 0, RANDOM_ACTION, NO_DATA)
+    labels[: 2 * n, 0] = np.where(counts[: 2 * n, 0] > 0, EXPERT_ACTION, NO_DATA)
+    aug = absorbing_mdp(mdp)
+    d_o = empirical_distribution(absorbing_counts(mdp, counts))
+    expert_states = np.zeros(num + 1)
+    expert_states[:n] = 1.0 / n
+    projection = np.concatenate([projection, [n]])
+    reward = projected_smodice_reward(expert_states, d_o, projection)
+    labels = np.concatenate([labels, np.full((1, 3), NO_DATA)])
+    steps = np.concatenate([np.where(counts > 0, steps, 0), np.zeros((1, 3), dtype=np.int64)])
+    return RandomActionAnchor(
+        mdp=mdp,
+        aug=aug,
+        counts=counts,
+        d_o=d_o,
+        expert_states=expert_states,
+        projection=projection,
+        reward=reward,
+        labels=labels,
+        steps_to_fall=steps,
+        expert_like=np.flatnonzero(counts[: 2 * n].sum(1) > 0),
+        p=float(p),
+        fall=float(fall),
+    )
+
+
+def random_share(p: float | np.ndarray, delta: float | np.ndarray, gamma: float) -> np.ndarray:
+    """The closed form ``p e^{γΔ} / (p e^{γΔ} + 1 − p)``: the random share of a KL-reweighting
+    of a state whose offline random share is ``p`` and whose random actions' next states are
+    worth ``Δ`` more (soft mean, :func:`random_action_anchor`) than the expert action's."""
+    p, delta = np.asarray(p, dtype=np.float64), np.asarray(delta, dtype=np.float64)
+    x = np.log(p) + gamma * delta
+    return np.exp(x - np.logaddexp(x, np.log1p(-p)))
+
+
+def value_gap(anchor: RandomActionAnchor, value: np.ndarray) -> np.ndarray:
+    """Δ ``[len(expert_like)]`` of :func:`random_action_anchor` in each expert-like state, from
+    the values ``value`` ``[S+1]``:
+    ``(1/γ) log E_{π_O(·|s, random)} e^{γ V(s')} − V(s'_expert)``."""
+    gamma = anchor.aug.gamma
+    out = []
+    for s in anchor.expert_like:
+        rand = anchor.labels[s] == RANDOM_ACTION
+        w = anchor.d_o[s, rand]
+        nxt = value[anchor.aug.next_state[s, rand]]
+        soft = (np.log(w @ np.exp(gamma * (nxt - nxt.max()))) - np.log(w.sum())) / gamma
+        out.append(soft + nxt.max() - value[anchor.aug.next_state[s, 0]])
+    return np.asarray(out)
+
+
+def random_action_masses(
+    anchor: RandomActionAnchor, occupancy: np.ndarray, horizon: int | None = None
+) -> dict:
+    """Where an occupancy ``[S+1, A]`` on ``anchor.aug`` puts its mass, over the real states
+    (s_abs left out, renormalised, as the per-transition outputs of the recipes are):
+    ``"random"`` (pairs labelled :data:`RANDOM_ACTION`), ``"before_fall"`` (pairs at most
+    ``horizon`` transitions before a fall, default
+    :data:`~doi_torchrl.metrics.behavior.FALL_HORIZON`), ``"expert_like"`` (pairs of the
+    expert-like states), ``"absorbing"`` (the share of s_abs before renormalising) and
+    ``"random_share"`` ``[len(expert_like)]`` (random share of each expert-like state's mass)."""
+    from doi_torchrl.metrics.behavior import FALL_HORIZON
+
+    horizon = FALL_HORIZON if horizon is None else int(horizon)
+    d = np.asarray(occupancy, dtype=np.float64)
+    if d.shape != anchor.aug.next_state.shape:
+        raise ValueError(f"occupancy must be {anchor.aug.next_state.shape}, got {d.shape}")
+    real = d[:-1].sum()
+    rand = (anchor.labels == RANDOM_ACTION)[:-1]
+    steps = anchor.steps_to_fall[:-1]
+    like = d[anchor.expert_like]
+    return {
+        "random": float(d[:-1][rand].sum() / real),
+        "before_fall": float(d[:-1][(steps >= 1) & (steps <= horizon)].sum() / real),
+        "expert_like": float(like.sum() / real),
+        "absorbing": float(d[-1].sum() / d.sum()),
+        "random_share": (like * rand[anchor.expert_like]).sum(1) / like.sum(1),
     }
