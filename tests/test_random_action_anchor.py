@@ -40,6 +40,12 @@ def _slip_gap(anchor, sol, s=0):
     return sol.value[nxt[2]] - sol.value[nxt[0]]
 
 
+def _aliased_gap(anchor, sol, s=0):
+    """V*(s'_random) − V*(s'_expert) in state s (the aliased random action)."""
+    nxt = anchor.aug.next_state[s]
+    return sol.value[nxt[1]] - sol.value[nxt[0]]
+
+
 @pytest.mark.parametrize(("slide", "fall"), [(3, 0.5), (24, 0.5), (1, 0.0), (8, 0.1)])
 def test_random_share_is_the_closed_form(slide, fall):
     """Per expert-like state the exact solution's random share is p e^{γΔ} / (p e^{γΔ} + 1 − p),
@@ -134,6 +140,16 @@ def test_only_sure_falls_push_the_random_mass_under_two_percent():
     assert np.all(masses[:-1] > 0.02) and masses[-1] < 1e-4
 
 
+def test_at_the_recipes_discount_a_fall_25_steps_later_is_out_of_the_weights():
+    """γ = 0.99 (the recipes' default): a slip that falls 25 transitions later keeps
+    ~1e-9 of the expert action's weight, the aliased random actions their offline share."""
+    a = tb.random_action_anchor(slide=25, fall=0.5, gamma=0.99, rows=4000)
+    sol = _solve(a)
+    m = tb.random_action_masses(a, sol.occupancy)
+    assert _slip_ratio(a, sol) < 1e-6 and m["before_fall"] < 1e-4
+    assert m["random"] == pytest.approx(0.20, abs=0.01)
+
+
 @pytest.mark.parametrize(("slide", "fall"), [(3, 0.5), (24, 0.5), (1, 0.0)])
 def test_smodice_loss_reaches_the_exact_masses(slide, fall):
     """SMODICELoss on the anchor's data (add_absorbing_states of the tabular rows) reaches the
@@ -210,8 +226,16 @@ def main() -> None:  # pragma: no cover - prints the numbers quoted in docs/algo
         print(
             f"  k={k:2d} fall=0.5  random {m['random']:.4f}  before_fall {m['before_fall']:.4f}"
             f"  expert_like {m['expert_like']:.4f}  η_slip/η_expert {_slip_ratio(a, sol):.2e}"
-            f"  Δ_slip {_slip_gap(a, sol):7.3f}  Δ (soft) {tb.value_gap(a, sol.value)[0]:.3f}"
+            f"  Δ_slip {_slip_gap(a, sol):7.3f}  Δ_aliased {_aliased_gap(a, sol):.3f}"
+            f"  Δ (soft) {tb.value_gap(a, sol.value)[0]:.3f}"
         )
+    a = tb.random_action_anchor(slide=25, fall=0.5, gamma=0.99, rows=4000)
+    sol = _solve(a)
+    m = tb.random_action_masses(a, sol.occupancy)
+    print(
+        f"γ=0.99 k=25 fall=0.5: random {m['random']:.4f}  before_fall(<=25) "
+        f"{m['before_fall']:.2e}  η_slip/η_expert {_slip_ratio(a, sol):.2e}"
+    )
     print("fall sweep (slide 3): exact random mass, closed form p(1-q)/(1-pq)")
     for fall in (0.0, 0.25, 0.5, 0.75, 0.9, 1.0):
         a = tb.random_action_anchor(slide=3, fall=fall)
