@@ -68,8 +68,8 @@ def test_random_share_is_the_closed_form(slide, fall):
 def test_aliased_random_actions_keep_the_offline_share():
     """Without falls nothing in Π(s) separates D_O from the expert: η ≡ 1 and the random mass
     is D_O's, p = 0.36. With slips that fall soon only the slips lose their weight: the aliased
-    random actions keep ≈ p(1 − fall) / (1 − p fall) of every expert-like state, 10× the 0.02
-    target."""
+    random actions keep ≈ p(1 − fall) / (1 − p fall) of every expert-like state, far above the
+    0.02 target."""
     a = tb.random_action_anchor(slide=3, fall=0.0)
     sol = _solve(a)
     np.testing.assert_allclose(sol.eta[a.d_o > 0], 1.0, atol=0.02)  # D_O's rows are rounded
@@ -85,9 +85,10 @@ def test_aliased_random_actions_keep_the_offline_share():
     assert m["random"] > 0.15 > 0.02
     assert m["random"] == pytest.approx(aliased * m["expert_like"], rel=0.1)
     assert m["before_fall"] < 1e-3 and _slip_ratio(a, sol) < 1e-6
-    # Δ is the aliased action's alone: ≈ 0 (|γΔ| < 0.15) against −18 for the slip
+    # the aliased action's gap is ≈ 0 against −18 for the slip, so the soft Δ is
+    # γΔ ≈ log(1 − fall) + γΔ_aliased
+    assert abs(_aliased_gap(a, sol)) < 0.15 and _slip_gap(a, sol) < -15.0
     assert np.all(np.abs(a.aug.gamma * gap - np.log(1 - a.fall)) < 0.15)
-    assert _slip_gap(a, sol) < -15.0
 
     # a state discriminator reading the whole state tells the aliased states apart
     full = tb.exact_dual(a.aug, tb.smodice_reward(a.expert_states, a.d_o), a.d_o, "kl")
