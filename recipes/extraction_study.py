@@ -17,15 +17,13 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 * ``shared_network``: ``single_fit`` with one network reading the one-hot skill;
 * ``shared_best_of_3``: ``shared_network`` with three BC seeds on 90% of D_O, the one with the
   highest held-out η-weighted log-likelihood kept;
-* ``independent_best_of_3``: ``best_of_3`` without common random numbers (every skill's network
-  its own initialisation, every skill's rows their own draws);
+* ``crn_best_of_3``: ``best_of_3`` with common random numbers across skills
+  (``extraction.common_random_numbers``): the skills' networks start from one initialisation and
+  their rows come from shared uniforms (inverse CDF of each skill's η_z), so skills with
+  identical weights get identical policies;
 * ``best_of_3`` (the recipe's default, ``extraction.select=3``): three BC seeds on 90% of D_O,
   and for each skill the candidate with the highest held-out ``E[η_z log π(a|s, z)]`` kept
   (offline data only; the skills' networks are independent, so the choice is per skill).
-
-Every variant but ``independent_best_of_3`` uses common random numbers
-(``extraction.common_random_numbers``): the skills' networks start from one initialisation and
-their rows come from shared uniforms, so skills differ only where their weights do.
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -65,7 +63,7 @@ VARIANTS = {
     "bc_steps_x2": {"preset.bc_steps": 12000},
     "shared_network": {"per_skill_networks": False},
     "shared_best_of_3": {"per_skill_networks": False, "select": 3},
-    "independent_best_of_3": {"select": 3, "common_random_numbers": False},
+    "crn_best_of_3": {"select": 3, "common_random_numbers": True},
     "best_of_3": {"select": 3},  # the recipe default
 }
 

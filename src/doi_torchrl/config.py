@@ -207,9 +207,10 @@ class ExtractionConfig:
     # skill keeps its own best candidate) | false: one network reading the one-hot skill
     per_skill_networks: bool = True
     # common random numbers across skills: the per-skill networks start from one initialisation
-    # and every skill's rows come from one set of uniforms (inverse CDF of its own η_z), so the
-    # skills' policies differ only where their weights do (identical η_z: identical policies)
-    common_random_numbers: bool = True
+    # and every skill's rows come from one set of uniforms (inverse CDF of its own η_z), so
+    # identical η_z give identical policies; nearly identical η_z still diverge in training
+    # (recipes/extraction_study.py, variant crn_best_of_3), hence off by default
+    common_random_numbers: bool = False
     # fit this many BC seeds on 1 - held_out of D_O and keep the best held-out η-weighted
     # log-likelihood (1: one fit on all of D_O)
     select: int = 3
