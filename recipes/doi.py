@@ -42,7 +42,7 @@ from doi_torchrl.config import DOIRecipeConfig, validate_config
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch, read_json
 from doi_torchrl.metrics import RunHistory, RunMetrics
-from doi_torchrl.metrics.behavior import column_diagnostics
+from doi_torchrl.metrics.behavior import HEIGHT_KEY, column_diagnostics, weighted_rank
 from doi_torchrl.pipeline import (
     dataset_skill_log_weights,
     doi_loss_from_config,
@@ -180,6 +180,13 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     ev = dict(evaluation.metrics)
     for z, skill in enumerate(ev["per_skill"]):  # where each skill's η_z goes in D_O
         skill.update(column_diagnostics(offline, z))
+    heights = data.transitions_td.get(HEIGHT_KEY, None)
+    if heights is not None and all("base_height" in s for s in ev["per_skill"]):
+        # where each policy stands among its weights' data (D_O's own rows)
+        eta = log_eta[: data.transitions_td.shape[0]].exp()
+        ranks = weighted_rank(eta, heights, [s["base_height"] for s in ev["per_skill"]])
+        for skill, rank in zip(ev["per_skill"], ranks, strict=True):
+            skill["policy_height_rank"] = rank
     known = ("sf_l2_distance", "return_pct_expert", "base_height_std", "expert_return", "per_skill")
     record = RunMetrics(  # keys the task does not report (None) stay out of metrics.json
         epsilon=cfg.epsilon,

@@ -27,8 +27,8 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
-absolute error): the extraction is where skills that differ in η_z can end up alike
-(docs/algorithm.md, "Pitfalls").
+absolute error, and each policy's rank among its weights' data heights): the extraction is where
+skills that differ in η_z can end up alike (docs/algorithm.md, "Pitfalls").
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from doi_torchrl.config import DOISolo12Config, ExtractionConfig, validate_config
 from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, read_json
+from doi_torchrl.metrics.behavior import weighted_rank
 from doi_torchrl.pipeline import dataset_skill_log_weights, doi_loss_from_config
 from doi_torchrl.pipeline.config import (
     evaluate_from_config,
@@ -123,6 +124,7 @@ def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
                 "height_abs_error_cm": 100 * float((heights - data_heights).abs().mean()),
                 "skill_heights": heights.tolist(),
                 "weighted_data_heights": data_heights.tolist(),
+                "policy_height_ranks": weighted_rank(eta, height, heights.tolist()),
                 **extra,
             }
         )

@@ -25,6 +25,7 @@ from doi_torchrl.metrics.behavior import (
     mass_by_behavior,
     steps_to_termination,
     weighted_mean,
+    weighted_rank,
 )
 from test_recipe_doi import FAST, compose_cfg, recipe, tiny_data_dir, tiny_overrides  # noqa: F401
 
@@ -120,6 +121,16 @@ def test_behavior_diagnostics_leave_out_what_the_data_lacks():
         behavior_diagnostics(weights[:3], _toy_td(True))
 
 
+def test_weighted_rank_is_the_mass_at_or_below_each_columns_value():
+    weights = torch.tensor([[1.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.0, 2.0]])
+    heights = torch.tensor([[0.15], [0.19], [0.23], [0.30]])
+    # column 0 lies on 15 and 19 cm: a policy at 17 cm has half its mass below, one at 30 all
+    assert weighted_rank(weights, heights, [0.17, 0.19]) == pytest.approx([0.5, 0.25])
+    assert weighted_rank(weights, heights, [0.30, 0.10]) == pytest.approx([1.0, 0.0])
+    with pytest.raises(ValueError, match="one value per column"):
+        weighted_rank(weights, heights, [0.2])
+
+
 def test_metrics_records_read_the_new_fields_and_older_files_without_them():
     skill = {
         "skill": 0,
@@ -187,6 +198,7 @@ def _check_skill_entries(metrics: dict, labelled: bool) -> None:
     for skill in metrics["per_skill"]:
         assert 0.0 <= skill["eta_mass_before_fall"] <= 1.0
         assert 0.1 < skill["weighted_data_height"] < 0.4  # metres: the family's heights
+        assert 0.0 <= skill["policy_height_rank"] <= 1.0
         if labelled:
             mass = skill["eta_mass_by_behavior"]
             assert list(mass) == list(BEHAVIORS) and sum(mass.values()) == pytest.approx(1.0)

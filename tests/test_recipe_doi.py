@@ -677,3 +677,27 @@ def test_smodice_recipe_resumes_its_policy(data_dir, tmp_path):
     second = smodice.run(cfg)
     assert policy.stat().st_mtime_ns == stamp  # loaded, not trained again
     assert without_times(second) == without_times(first)
+
+
+def test_extraction_study_refits_a_finished_runs_weights(tiny_run, tmp_path, monkeypatch):
+    """``recipes/extraction_study.py`` on a finished run: one row per variant, each policy's rank
+    among its weights' data heights, and the table written where ``--out`` says."""
+    spec = importlib.util.spec_from_file_location(
+        "extraction_study", DOI_RECIPE.with_name("extraction_study.py")
+    )
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    monkeypatch.chdir(tmp_path)  # the expert-ratio cache of a user's data_dir is cwd-relative
+    out_dir, _ = tiny_run
+    out = tmp_path / "study" / "table.md"
+    text = study.main(
+        [str(out_dir), "--variants", "single_fit", "crn_best_of_3", "--out", str(out)]
+    )
+    rows = json.loads(out.with_suffix(".json").read_text())
+    assert [r["variant"] for r in rows] == ["single_fit", "crn_best_of_3"]
+    for row in rows:
+        assert len(row["skill_heights"]) == NUM_SKILLS
+        assert all(0.0 <= r <= 1.0 for r in row["policy_height_ranks"])
+        assert row["height_span_cm"] >= 0.0 and row["falls"] >= 0
+    assert len(rows[1]["held_out_log_likelihood"]) == 3  # three candidates, a score per skill each
+    assert out.read_text() == text + "\n" and "| crn_best_of_3 | 1 |" in text

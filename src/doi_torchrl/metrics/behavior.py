@@ -9,6 +9,9 @@ each column normalised to mass 1:
   :data:`FALL_HORIZON` steps before a termination (:func:`before_fall_mask`);
 * :func:`weighted_mean`: ``[K]``, each column's weighted mean of a per-transition quantity
   (e.g. the base height of the skill's data);
+* :func:`weighted_rank`: ``[K]``, each column's share on the transitions whose quantity is at
+  most a given value (where a skill's policy stands in its data's distribution: the base height
+  of a policy whose weights mix gaits of several heights is one of them, not their mean);
 * :func:`behavior_diagnostics`: the three for one dataset, as the recipes report them, and
   :func:`column_diagnostics`: one column (skill) of that.
 """
@@ -33,6 +36,7 @@ __all__ = [
     "mass_by_behavior",
     "steps_to_termination",
     "weighted_mean",
+    "weighted_rank",
 ]
 
 #: A transition counts as "before a fall" when its episode terminates at most this many steps
@@ -135,6 +139,20 @@ def weighted_mean(weights: torch.Tensor, values: torch.Tensor) -> list[float]:
     if not bool(torch.isfinite(v).all()):
         raise ValueError("values must be finite")
     return (w * v.unsqueeze(-1)).sum(0).tolist()
+
+
+def weighted_rank(weights: torch.Tensor, values: torch.Tensor, at: Sequence[float]) -> list[float]:
+    """Each column's share of its mass on the transitions with ``values <= at[k]``: ``[K]``
+    (``values`` ``[N]`` or ``[N, 1]``, ``at`` one value per column). 0.5 is the column's weighted
+    median; near 0 or 1, ``at[k]`` lies outside most of the column's data."""
+    w = _columns(weights)
+    v = _labels(values, w.shape[0], "values").double()
+    at = torch.as_tensor(at, dtype=torch.float64).reshape(-1)
+    if at.shape[0] != w.shape[1]:
+        raise ValueError(f"at must hold one value per column ({w.shape[1]}), got {at.shape[0]}")
+    if not (bool(torch.isfinite(v).all()) and bool(torch.isfinite(at).all())):
+        raise ValueError("values and at must be finite")
+    return (w * (v.unsqueeze(-1) <= at).double()).sum(0).tolist()
 
 
 def behavior_diagnostics(

@@ -184,7 +184,9 @@ class SkillMetrics(_JSONRecord):
     base height (m), falls (count over its rollouts) and mean episode length (steps); optionally
     where its weights η_z go in D_O: share per behaviour (``{behaviour: share}``), share on the
     transitions shortly before a fall, the η_z-weighted mean base height of the data (m)
-    (:mod:`doi_torchrl.metrics.behavior`), and, with absorbing states, the share of η_z on the
+    (:mod:`doi_torchrl.metrics.behavior`), the share of η_z on data no higher than the policy's
+    own mean base height (``policy_height_rank``: 0.5 at the weights' median height), and, with
+    absorbing states, the share of η_z on the
     absorbing-state rows (``eta_mass_absorbing``; the other shares are over D_O's transitions,
     renormalised on them). A task's own entries (e.g. ``success_rate``) are kept in ``extra``,
     after the schema's keys."""
@@ -199,6 +201,7 @@ class SkillMetrics(_JSONRecord):
     eta_mass_by_behavior: dict[str, float] | None = None
     eta_mass_before_fall: float | None = None
     weighted_data_height: float | None = None
+    policy_height_rank: float | None = None
     eta_mass_absorbing: float | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -214,6 +217,7 @@ class SkillMetrics(_JSONRecord):
         "eta_mass_by_behavior",
         "eta_mass_before_fall",
         "weighted_data_height",
+        "policy_height_rank",
         "eta_mass_absorbing",
     )
 
@@ -240,6 +244,7 @@ class SkillMetrics(_JSONRecord):
             eta_mass_by_behavior=opt("eta_mass_by_behavior", _number_map),
             eta_mass_before_fall=opt("eta_mass_before_fall", _number),
             weighted_data_height=opt("weighted_data_height", _number),
+            policy_height_rank=opt("policy_height_rank", _number),
             eta_mass_absorbing=opt("eta_mass_absorbing", _number),
             extra={k: v for k, v in d.items() if k not in cls._ORDER},
         )
