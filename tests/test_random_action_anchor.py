@@ -151,10 +151,9 @@ def test_at_the_recipes_discount_a_fall_25_steps_later_is_out_of_the_weights():
     assert m["random"] == pytest.approx(0.20, abs=0.01)
 
 
-@pytest.mark.parametrize(("slide", "fall"), [(3, 0.5), (24, 0.5), (1, 0.0)])
-def test_smodice_loss_reaches_the_exact_masses(slide, fall):
-    """SMODICELoss on the anchor's data (add_absorbing_states of the tabular rows) reaches the
-    exact solution's random, before-fall and absorbing masses within 0.01."""
+def _fitted_smodice_masses(slide: int, fall: float) -> tuple[dict, dict]:
+    """The exact solution's masses and those of SMODICELoss fitted on the anchor's data
+    (add_absorbing_states of the tabular rows)."""
     torch.manual_seed(0)
     a = tb.random_action_anchor(slide=slide, fall=fall)
     exact = tb.random_action_masses(a, _solve(a).occupancy, horizon=slide)
@@ -164,6 +163,14 @@ def test_smodice_loss_reaches_the_exact_masses(slide, fall):
     got = tb.random_action_masses(
         a, tb.aggregate_occupancy(a.aug, td, loss.importance_weights(td)), horizon=slide
     )
+    return exact, got
+
+
+@pytest.mark.parametrize(("slide", "fall"), [(3, 0.5), (24, 0.5), (1, 0.0)])
+def test_smodice_loss_reaches_the_exact_masses(slide, fall):
+    """SMODICELoss on the anchor's data (add_absorbing_states of the tabular rows) reaches the
+    exact solution's random, before-fall and absorbing masses within 0.01."""
+    exact, got = _fitted_smodice_masses(slide, fall)
     for key in ("random", "before_fall", "absorbing", "expert_like"):
         assert got[key] == pytest.approx(exact[key], abs=0.01), key
     np.testing.assert_allclose(got["random_share"], exact["random_share"], atol=0.01)
@@ -249,15 +256,7 @@ def main() -> None:  # pragma: no cover - prints the numbers quoted in docs/algo
     print(f"full-state c(s), slide 3, fall 0.5: random {m['random']:.2e}")
     print("SMODICELoss fitted vs exact (random, before_fall, absorbing)")
     for k, fall in ((3, 0.5), (24, 0.5), (1, 0.0)):
-        torch.manual_seed(0)
-        a = tb.random_action_anchor(slide=k, fall=fall)
-        ex = tb.random_action_masses(a, _solve(a).occupancy, horizon=k)
-        td = tb.absorbing_transitions_tensordict(a.mdp, a.counts, reward=a.reward)
-        loss = SMODICELoss(tb.tabular_value_network(td), gamma=a.aug.gamma)
-        tb.fit_values(loss, td, steps=3000, lr=0.3)
-        got = tb.random_action_masses(
-            a, tb.aggregate_occupancy(a.aug, td, loss.importance_weights(td)), horizon=k
-        )
+        ex, got = _fitted_smodice_masses(k, fall)
         print(
             f"  k={k:2d} fall={fall}: "
             + "  ".join(f"{x} {ex[x]:.4f}/{got[x]:.4f}" for x in ("random", "before_fall"))
