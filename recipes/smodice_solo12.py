@@ -6,7 +6,8 @@
 Imitation from expert *states* only and a mostly random D_O (Ma et al. 2022; the paper's eq. 4):
   1. state discriminator c(s) on (v_x, v_y, ω_z)        -> reward R_E = log c/(1-c)
   2. SMODICE value V_E (KL dual, eq. 11)                  -> η_Ẽ(s, a) for every transition
-  3. weighted BC on η_Ẽ (the DOI recipe's extraction with |Z| = 1)
+  3. weighted BC on η_Ẽ: the DOI recipe's extraction with |Z| = 1 (``extraction.*``; by default
+     the best of 3 fits by held-out η_Ẽ-weighted log-likelihood, ``extraction.select=1``: one)
   4. evaluation in Solo12Env: return as % of the scripted expert's, with the same initial states.
 It shares the data, the cached expert ratios and the presets with recipes/doi_solo12.py.
 """
@@ -23,7 +24,7 @@ from omegaconf import DictConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.config import ExtractionConfig, SMODICESolo12Config, validate_config
+from doi_torchrl.config import SMODICESolo12Config, validate_config
 from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics import SMODICERunMetrics
 from doi_torchrl.pipeline import (
@@ -47,9 +48,6 @@ from doi_torchrl.pipeline.runs import (
     run_signature,
 )
 from doi_torchrl.threads import apply_thread_policy
-
-#: one policy on η_Ẽ: a single weighted-BC fit, rows drawn ∝ η_Ẽ, with the gait-phase clock
-EXTRACTION = ExtractionConfig(select=1)
 
 
 def run(dict_cfg: DictConfig) -> dict:
@@ -77,11 +75,11 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     # 3. weighted BC on η_Ẽ (one "skill")
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
-        actor = actor_from_config(cfg, data, 1, extraction=EXTRACTION).to(device)
+        actor = actor_from_config(cfg, data, 1, extraction=cfg.extraction).to(device)
         actor.load_state_dict(load_torch(policy_file, "policy", map_location=device))
     else:
         actor = train_policy(
-            cfg, data, ratios.log_weights, device, EXTRACTION, seed=cfg.seed, logger=logger
+            cfg, data, ratios.log_weights, device, cfg.extraction, seed=cfg.seed, logger=logger
         )
         atomic_save_torch(actor.state_dict(), policy_file)
 

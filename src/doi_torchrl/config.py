@@ -304,6 +304,8 @@ class SMODICESolo12Config(RunConfig, DataConfig, ExpertRatioConfig):
     """``recipes/smodice_solo12.py``: data, expert ratios, one policy, evaluation."""
 
     preset: PresetConfig = field(default_factory=PresetConfig)
+    # the policy's weighted BC on η_Ẽ: DOI's extraction with one skill (best of 3 fits)
+    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
 
     def __post_init__(self) -> None:
         _refuse(self.errors())
@@ -315,8 +317,6 @@ class SMODICESolo12Config(RunConfig, DataConfig, ExpertRatioConfig):
 @dataclass
 class DOISolo12Config(SMODICESolo12Config, DOIConfig):
     """``recipes/doi_solo12.py``: every stage of DOI on SOLO12."""
-
-    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
 
     def errors(self) -> list[str]:
         return SMODICESolo12Config.errors(self) + DOIConfig.errors(self)
