@@ -206,12 +206,18 @@ def train_policy(
         best = candidates[max(range(select), key=lambda k: scores[k])]
     else:  # independent networks: keep, for each skill, its best candidate's member
         best = candidates[0]
-        body = best.module[0].module.body
+        body = _skill_networks(best)
         for z in range(log_weights.shape[1]):
             k = max(range(select), key=lambda k, z=z: scores[k][z])
-            body.copy_member(z, candidates[k].module[0].module.body)
+            body.copy_member(z, _skill_networks(candidates[k]))
     best.selection_scores = scores  # held-out log-likelihood of every candidate (per skill)
     return best
+
+
+def _skill_networks(actor: torch.nn.Module):
+    """The :class:`~doi_torchrl.models.SkillEnsembleMLP` of an actor built with one network per
+    skill (``actor_from_config(..., per_skill=True)``)."""
+    return actor.module[0].module.body
 
 
 def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, seed, logger):
@@ -221,7 +227,7 @@ def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, se
     actor = actor_from_config(cfg, data, log_weights.shape[1], extraction=extraction)
     crn = extraction.common_random_numbers
     if crn and extraction.per_skill_networks:  # one initialisation for every skill's network
-        actor.module[0].module.body.broadcast_member(0)
+        _skill_networks(actor).broadcast_member(0)
     actor = actor.to(device)
     sampler = SkillWeightedSampler(
         data.transitions_td,
