@@ -24,6 +24,10 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 * ``best_of_3`` (the recipe's default, ``extraction.select=3``): three BC seeds on 90% of D_O,
   and for each skill the candidate with the highest held-out ``E[η_z log π(a|s, z)]`` kept
   (offline data only; the skills' networks are independent, so the choice is per skill).
+* ``average_of_3``: the same three fits, kept together (``extraction.combine=average``): every
+  skill acts by the mean of its three candidates' deterministic actions (a deep ensemble);
+* ``cosine_best_of_3`` / ``cosine_average_of_3``: ``best_of_3`` / ``average_of_3`` with the BC
+  learning rate annealed to 0 (``extraction.lr_schedule=cosine``).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -34,6 +38,7 @@ skills that differ in η_z can end up alike (docs/algorithm.md, "Pitfalls").
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -49,6 +54,7 @@ from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, rea
 from doi_torchrl.metrics.behavior import weighted_rank
 from doi_torchrl.pipeline import dataset_skill_log_weights, doi_loss_from_config
 from doi_torchrl.pipeline.config import (
+    best_candidate,
     evaluate_from_config,
     expert_stage,
     train_policy,
@@ -66,6 +72,9 @@ VARIANTS = {
     "shared_best_of_3": {"per_skill_networks": False, "select": 3},
     "crn_best_of_3": {"select": 3, "common_random_numbers": True},
     "best_of_3": {"select": 3},  # the recipe default
+    "average_of_3": {"select": 3, "combine": "average"},
+    "cosine_best_of_3": {"select": 3, "lr_schedule": "cosine"},
+    "cosine_average_of_3": {"select": 3, "combine": "average", "lr_schedule": "cosine"},
 }
 
 
@@ -73,15 +82,31 @@ VARIANTS = {
 SINGLE_FIT = ExtractionConfig(select=1)
 
 
-def fit(cfg, data, log_eta, device, seed: int, variant: dict):
-    """``variant``: ExtractionConfig fields, and ``preset.<field>`` entries for the preset."""
+def fit(cfg, data, log_eta, device, seed: int, variant: dict, fits: dict | None = None):
+    """``variant``: ExtractionConfig fields, and ``preset.<field>`` entries for the preset.
+
+    ``fits`` caches the candidates of every ``select > 1`` fit, so that the variants that only
+    combine the same candidates differently (``best_of_3``, ``average_of_3``) share one fit."""
     preset = {k.removeprefix("preset."): v for k, v in variant.items() if k.startswith("preset.")}
     fields = {k: v for k, v in variant.items() if not k.startswith("preset.")}
     extraction = dataclasses.replace(SINGLE_FIT, **fields)
     if preset:
         cfg = dataclasses.replace(cfg, preset=dataclasses.replace(cfg.preset, **preset))
-    actor = train_policy(cfg, data, log_eta, device, extraction, seed=seed)
-    scores = getattr(actor, "selection_scores", None)
+    if extraction.select > 1:  # fit the candidates once, as an ensemble, then combine them
+        ensemble = dataclasses.replace(extraction, combine="average")
+        key = repr((ensemble, cfg.preset))
+        fits = {} if fits is None else fits
+        if key not in fits:
+            fits[key] = train_policy(cfg, data, log_eta, device, ensemble, seed=seed)
+        cached = fits[key]
+        scores = cached.selection_scores
+        if extraction.combine == "average":
+            actor = cached
+        else:  # best_candidate writes into its first candidate: work on copies
+            actor = best_candidate(copy.deepcopy(list(cached.members)), scores)
+    else:
+        actor = train_policy(cfg, data, log_eta, device, extraction, seed=seed)
+        scores = None
     return actor, ({"held_out_log_likelihood": scores} if scores else {})
 
 
@@ -104,9 +129,9 @@ def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
     eta = log_eta[:n].exp()
     height = data.transitions_td["base_height"].reshape(-1, 1)
     data_heights = (eta * height).sum(0) / eta.sum(0)
-    rows = []
+    rows, fits = [], {}
     for name, variant in variants.items():
-        actor, extra = fit(cfg, data, log_eta, device, int(cfg.seed), variant)
+        actor, extra = fit(cfg, data, log_eta, device, int(cfg.seed), variant, fits)
         result, _ = evaluate_from_config(cfg, data, actor, cfg.num_skills, device)
         heights = torch.tensor([s["base_height"] for s in result.per_skill])
         corr = torch.corrcoef(torch.stack([heights, data_heights.float()]))[0, 1]

@@ -690,14 +690,34 @@ def test_extraction_study_refits_a_finished_runs_weights(tiny_run, tmp_path, mon
     monkeypatch.chdir(tmp_path)  # the expert-ratio cache of a user's data_dir is cwd-relative
     out_dir, _ = tiny_run
     out = tmp_path / "study" / "table.md"
-    text = study.main(
-        [str(out_dir), "--variants", "single_fit", "crn_best_of_3", "--out", str(out)]
-    )
+    variants = ["single_fit", "crn_best_of_3", "best_of_3", "average_of_3"]
+    text = study.main([str(out_dir), "--variants", *variants, "--out", str(out)])
     rows = json.loads(out.with_suffix(".json").read_text())
-    assert [r["variant"] for r in rows] == ["single_fit", "crn_best_of_3"]
+    assert [r["variant"] for r in rows] == variants
     for row in rows:
         assert len(row["skill_heights"]) == NUM_SKILLS
         assert all(0.0 <= r <= 1.0 for r in row["policy_height_ranks"])
         assert row["height_span_cm"] >= 0.0 and row["falls"] >= 0
     assert len(rows[1]["held_out_log_likelihood"]) == 3  # three candidates, a score per skill each
+    # best_of_3 and average_of_3 combine the same three fits (one fit, two policies)
+    assert rows[2]["held_out_log_likelihood"] == rows[3]["held_out_log_likelihood"]
+    assert rows[2]["held_out_log_likelihood"] != rows[1]["held_out_log_likelihood"]
     assert out.read_text() == text + "\n" and "| crn_best_of_3 | 1 |" in text
+
+
+def test_averaged_extraction_runs_resumes_and_exports(recipe, data_dir, tmp_path):
+    """``extraction.combine=average``: the saved policy holds every candidate, a resumed run
+    loads it instead of fitting again, and the exported programs act like the ensemble."""
+    out_dir = tmp_path / "average"
+    cfg = compose_cfg(
+        tiny_overrides(data_dir, out_dir, "logger=none", "extraction.combine=average")
+    )
+    first = recipe.run(cfg)
+    policy = out_dir / "checkpoints" / "policy.pt"
+    state = torch.load(policy, weights_only=True)
+    assert {k.split(".")[1] for k in state} == {"0", "1", "2"}  # members.<k>.…: three fits
+    assert first["extraction"]["combine"] == "average"
+    stamp = policy.stat().st_mtime_ns
+    second = recipe.run(cfg)
+    assert policy.stat().st_mtime_ns == stamp  # loaded, not fitted again
+    assert without_times(second) == without_times(first)

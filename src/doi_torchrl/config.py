@@ -215,6 +215,13 @@ class ExtractionConfig:
     # log-likelihood (1: one fit on all of D_O)
     select: int = 3
     held_out: float = 0.1  # share of D_O held out for that selection
+    # what the select candidates become: best | average (every skill acts by the mean of its
+    # candidates' deterministic actions, a deep ensemble; recipes/extraction_study.py measures
+    # both)
+    combine: str = "best"
+    # BC learning rate over the steps: constant | cosine (annealed to 0 at the last step, so the
+    # policy is not the last noisy Adam iterate)
+    lr_schedule: str = "constant"
 
     def __post_init__(self) -> None:
         errors = []
@@ -222,6 +229,12 @@ class ExtractionConfig:
             errors.append(f"extraction.mode must be sample | weighted, got {self.mode!r}")
         if not 0.0 < self.temperature <= 1.0:
             errors.append(f"extraction.temperature must lie in (0, 1], got {self.temperature!r}")
+        if self.combine not in ("best", "average"):
+            errors.append(f"extraction.combine must be best | average, got {self.combine!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            errors.append(
+                f"extraction.lr_schedule must be constant | cosine, got {self.lr_schedule!r}"
+            )
         if self.select < 1:
             errors.append(f"extraction.select must be an integer >= 1, got {self.select!r}")
         if self.components < 1:

@@ -25,6 +25,7 @@ from doi_torchrl.distributions import TanhGaussianMixture, most_probable_mean
 
 __all__ = [
     "AbsorbingInput",
+    "ActorAverage",
     "DeployablePolicy",
     "ExportedPolicy",
     "FeatureProjection",
@@ -325,6 +326,43 @@ class FeatureProjection(TensorDictModuleBase):
         return td
 
 
+class ActorAverage(TensorDictModuleBase):
+    """A deep ensemble of K actors built alike (:func:`make_actor`) acting as one π(a|s, z).
+
+    Deterministic (no exploration type set, or ``ExplorationType.DETERMINISTIC``): the mean of
+    the members' deterministic actions, which cancels much of the fit-to-fit noise of
+    weighted BC (independent seeds of one skill can walk at gait heights several cm apart).
+    ``ExplorationType.RANDOM``: the ensemble's predictive mixture, each row a sample of one
+    member drawn uniformly. Any other type is passed to the members and their actions averaged.
+    Reads the members' ``in_keys``, writes ``"action"``.
+    """
+
+    def __init__(self, actors: Sequence[ProbabilisticActor]) -> None:
+        super().__init__()
+        actors = list(actors)
+        if not actors:
+            raise ValueError("ActorAverage needs at least one actor")
+        keys = [list(a.in_keys) for a in actors]
+        if any(k != keys[0] for k in keys):
+            raise ValueError(f"ActorAverage: the actors read different keys: {keys}")
+        self.members = nn.ModuleList(actors)
+        self.in_keys = keys[0]
+        self.out_keys = ["action"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        from torchrl.envs.utils import ExplorationType, exploration_type
+
+        inputs = td.select(*self.in_keys)
+        actions = torch.stack([m(inputs.copy()).get("action") for m in self.members])
+        if exploration_type() == ExplorationType.RANDOM:  # one member per row
+            pick = torch.randint(len(self.members), actions.shape[1:-1], device=actions.device)
+            action = actions.gather(0, pick[None, ..., None].expand_as(actions[:1]))[0]
+        else:
+            action = actions.mean(0)
+        td.set("action", action)
+        return td
+
+
 class SkillConditionedPolicy(TensorDictModuleBase):
     """Writes a fixed skill (one-hot ``"skill"``) per batch element, then runs the actor.
 
@@ -365,10 +403,25 @@ def check_observation(observation: torch.Tensor, obs_dim: int, what: str = "poli
         )
 
 
+def _actor_net(actor: nn.Module) -> _SkillActorNet:
+    """The network inside an actor built by :func:`make_actor`."""
+    try:
+        net = actor.module[0].module
+    except (AttributeError, IndexError, TypeError):
+        net = None
+    if not isinstance(net, _SkillActorNet):
+        raise TypeError(
+            "DeployablePolicy expects an actor built by make_actor (or an ActorAverage of them), "
+            f"got {type(actor).__name__}"
+        )
+    return net
+
+
 class DeployablePolicy(nn.Module):
     """A plain ``observation -> action`` module for export (``torch.export``): the actor's
-    deterministic action (``tanh(loc)``; a mixture's most probable component) for one fixed
-    skill, normalisation included.
+    deterministic action (``tanh(loc)``; a mixture's most probable component; for an
+    :class:`ActorAverage`, the mean of its members' actions) for one fixed skill, normalisation
+    included.
 
     Input: ``observation [B, obs_dim]``. Inside the exported program the observation is cast
     to float32 (a float64 observation is accepted, an exact copy for float32) and a NaN or inf
@@ -377,13 +430,14 @@ class DeployablePolicy(nn.Module):
     torch's shape guards; :func:`load_policy` gives the clear message).
     """
 
-    def __init__(self, actor: ProbabilisticActor, skill: int, num_skills: int) -> None:
+    def __init__(
+        self, actor: ProbabilisticActor | ActorAverage, skill: int, num_skills: int
+    ) -> None:
         super().__init__()
-        net = actor.module[0].module
-        if not isinstance(net, _SkillActorNet):
-            raise TypeError("DeployablePolicy expects an actor built by make_actor")
-        self.net = net
-        self.obs_dim = net.obs_dim
+        members = actor.members if isinstance(actor, ActorAverage) else [actor]
+        nets = [_actor_net(m) for m in members]
+        self.nets = nn.ModuleList(nets)  # an ActorAverage: the mean of its members' actions
+        self.obs_dim = nets[0].obs_dim
         self.skill_index = int(skill)
         onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
         self.register_buffer("skill", onehot)
@@ -399,7 +453,8 @@ class DeployablePolicy(nn.Module):
             "float32 values",
         )
         skill = self.skill.expand(*observation.shape[:-1], self.skill.shape[-1])
-        return self.net.deterministic_action(observation, skill)
+        actions = [net.deterministic_action(observation, skill) for net in self.nets]
+        return actions[0] if len(actions) == 1 else torch.stack(actions).mean(0)
 
 
 class ExportedPolicy(nn.Module):

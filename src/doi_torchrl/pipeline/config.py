@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from doi_torchrl.config import ExtractionConfig
-from doi_torchrl.models import make_actor
+from doi_torchrl.models import ActorAverage, _actor_net, make_actor
 from doi_torchrl.pipeline.data import TaskData, build_task_data
 from doi_torchrl.pipeline.expert import ExpertRatios, train_expert_ratios
 
@@ -129,15 +129,25 @@ def actor_from_config(
     components: int = 1,
     per_skill: bool = False,
     extraction: ExtractionConfig | None = None,
+    member: bool = False,
 ) -> torch.nn.Module:
     """π(a|s, z) on the full observation, on the task's ``policy_observation`` indices, or
     without the trailing gait-phase clock; a ``components``-Gaussian mixture head if > 1; one
     network per skill with ``per_skill``. ``extraction`` (an :class:`ExtractionConfig`) gives
-    those three settings instead (the network that config trains, e.g. to load its weights)."""
+    those three settings instead (the network that config trains, e.g. to load its weights);
+    with ``extraction.combine="average"`` that is an :class:`~doi_torchrl.models.ActorAverage`
+    of ``extraction.select`` such actors (``member=True``: one of them, as BC fits it)."""
     if extraction is not None:
         phase_clock = extraction.phase_clock
         components = extraction.components
         per_skill = extraction.per_skill_networks
+        if not member and extraction.combine == "average" and extraction.select > 1:
+            return ActorAverage(
+                [
+                    actor_from_config(cfg, data, num_skills, extraction=extraction, member=True)
+                    for _ in range(extraction.select)
+                ]
+            )
     obs_indices = None
     task = getattr(data, "task", None)
     if task is not None and task.policy_observation is not None:
@@ -173,11 +183,13 @@ def train_policy(
     transitions (``[N + K, Z]``): BC reads rows ``[:N]``, renormalised over them.
 
     ``extraction.select > 1``: fit ``select`` policies (seeds ``seed + 1000 k``) on a random
-    ``1 − held_out`` of D_O and keep the one with the highest held-out η-weighted log-likelihood
-    (:func:`~doi_torchrl.trainers.extraction.held_out_log_likelihood`): model selection with
-    offline data only, which makes the extracted skills far less dependent on the BC seed.
-    With ``extraction.per_skill_networks`` the choice is made for each skill separately (its own
-    held-out term ``E[η_z log π(a|s, z)]``), since the skills' networks share nothing.
+    ``1 − held_out`` of D_O and score each by its held-out η-weighted log-likelihood
+    (:func:`~doi_torchrl.trainers.extraction.held_out_log_likelihood`). ``extraction.combine``:
+    ``"best"`` keeps the highest-scoring one (model selection with offline data only), for each
+    skill separately with ``extraction.per_skill_networks`` (its own held-out term
+    ``E[η_z log π(a|s, z)]``, since the skills' networks share nothing); ``"average"`` keeps them
+    all as an :class:`~doi_torchrl.models.ActorAverage` (each skill acts by the mean of its
+    candidates' deterministic actions). Either way the scores are ``actor.selection_scores``.
     """
     from doi_torchrl.trainers.extraction import held_out_log_likelihood
 
@@ -202,29 +214,40 @@ def train_policy(
                 actor, transitions, log_weights, rows, device=device, per_skill=per_skill
             )
         )
-    if not per_skill:  # one network for all skills: keep the best candidate
-        best = candidates[max(range(select), key=lambda k: scores[k])]
-    else:  # independent networks: keep, for each skill, its best candidate's member
-        best = candidates[0]
-        body = _skill_networks(best)
-        for z in range(log_weights.shape[1]):
-            k = max(range(select), key=lambda k, z=z: scores[k][z])
-            body.copy_member(z, _skill_networks(candidates[k]))
-    best.selection_scores = scores  # held-out log-likelihood of every candidate (per skill)
+    if extraction.combine == "average":  # a deep ensemble of every candidate
+        actor = ActorAverage(candidates)
+    else:
+        actor = best_candidate(candidates, scores)
+    actor.selection_scores = scores  # held-out log-likelihood of every candidate (per skill)
+    return actor
+
+
+def best_candidate(candidates: list, scores: list) -> torch.nn.Module:
+    """The highest-scoring of ``candidates`` (actors of :func:`train_policy`'s fits, ``scores``
+    their held-out log-likelihoods). Per-skill scores (lists, one network per skill): for each
+    skill its best candidate's member, gathered in the first candidate (which is modified)."""
+    select = len(candidates)
+    if not isinstance(scores[0], list):  # one network for all skills: keep the best candidate
+        return candidates[max(range(select), key=lambda k: scores[k])]
+    best = candidates[0]  # independent networks: each skill keeps its best candidate's member
+    body = _skill_networks(best)
+    for z in range(len(scores[0])):
+        k = max(range(select), key=lambda k, z=z: scores[k][z])
+        body.copy_member(z, _skill_networks(candidates[k]))
     return best
 
 
 def _skill_networks(actor: torch.nn.Module):
     """The :class:`~doi_torchrl.models.SkillEnsembleMLP` of an actor built with one network per
     skill (``actor_from_config(..., per_skill=True)``)."""
-    return actor.module[0].module.body
+    return _actor_net(actor).body
 
 
 def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, seed, logger):
     from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
     torch.manual_seed(seed)
-    actor = actor_from_config(cfg, data, log_weights.shape[1], extraction=extraction)
+    actor = actor_from_config(cfg, data, log_weights.shape[1], extraction=extraction, member=True)
     crn = extraction.common_random_numbers
     if crn and extraction.per_skill_networks:  # one initialisation for every skill's network
         _skill_networks(actor).broadcast_member(0)
@@ -241,7 +264,13 @@ def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, se
         common_random_numbers=crn,
     )
     extract_policy(
-        actor, sampler, cfg.preset.bc_steps, lr=cfg.preset.lr, progress=cfg.progress, logger=logger
+        actor,
+        sampler,
+        cfg.preset.bc_steps,
+        lr=cfg.preset.lr,
+        lr_schedule=extraction.lr_schedule,
+        progress=cfg.progress,
+        logger=logger,
     )
     return actor
 

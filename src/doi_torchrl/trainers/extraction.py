@@ -139,24 +139,41 @@ def extract_policy(
     steps: int,
     *,
     lr: float = 3e-4,
+    lr_schedule: str = "constant",
     progress: bool = True,
     logger: Any = None,
     log_every: int = 100,
 ) -> dict[str, list[float]]:
     """Train ``actor`` (a ``ProbabilisticActor`` reading ``"skill"``) by weighted BC.
 
-    Logs ``extraction/loss_actor`` every ``log_every`` steps and at the last; returns a history
-    with ``"step"`` and ``"loss_actor"``.
+    ``lr_schedule``: ``"constant"`` keeps Adam's rate at ``lr``; ``"cosine"`` anneals it from
+    ``lr`` to 0 over ``steps`` (``CosineAnnealingLR``), so the last updates are small and the
+    returned policy is not one noisy iterate of a constant-rate Adam.
+
+    Logs ``extraction/loss_actor`` and ``extraction/lr`` every ``log_every`` steps and at the
+    last; returns a history with ``"step"``, ``"loss_actor"`` and ``"lr"``.
     """
+    if lr_schedule not in ("constant", "cosine"):
+        raise ValueError(f"lr_schedule must be constant | cosine, got {lr_schedule!r}")
     loss = WeightedBCLoss(actor)
     optimizer = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=lr)
+    schedule = (
+        torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(int(steps), 1))
+        if lr_schedule == "cosine"
+        else None
+    )
     loss.to(sampler.device)
 
     def update(step: int) -> TensorDictBase:
+        rate = optimizer.param_groups[0]["lr"]  # this step's learning rate
         out = optimize(
             loss(sampler.sample()), [optimizer], who="extract_policy", where=f"step {step}"
         )
-        return out.select("loss_actor")
+        if schedule is not None:
+            schedule.step()
+        metrics = out.select("loss_actor")
+        metrics.set("lr", torch.tensor(rate))
+        return metrics
 
     return train_loop(
         update,
