@@ -6,8 +6,8 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 η_z(s, a) over D_O; each variant below then fits fresh skill policies to those fixed weights
 (Lemma 3.2) and evaluates them in Solo12Env exactly like the recipe:
 
-* ``single_fit``: one BC run, rows drawn ∝ η_z (weight-proportional sampling), one network per
-  skill (batched), the gait-phase clock in the input;
+* ``single_fit``: one BC run at a constant learning rate, rows drawn ∝ η_z (weight-proportional
+  sampling), one network per skill (batched), the gait-phase clock in the input;
 * ``weighted_loss``: uniform rows, loss −η_z log π (the textbook estimator);
 * ``no_phase_clock``: ``single_fit`` without the clock features;
 * ``tempered_0.5``: rows ∝ η_z^0.5 (lower variance, biased towards D_O);
@@ -21,13 +21,15 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   (``extraction.common_random_numbers``): the skills' networks start from one initialisation and
   their rows come from shared uniforms (inverse CDF of each skill's η_z), so skills with
   identical weights get identical policies;
-* ``best_of_3`` (the recipe's default, ``extraction.select=3``): three BC seeds on 90% of D_O,
-  and for each skill the candidate with the highest held-out ``E[η_z log π(a|s, z)]`` kept
-  (offline data only; the skills' networks are independent, so the choice is per skill).
+* ``best_of_3`` (``extraction.select=3 combine=best lr_schedule=constant``): three BC seeds on
+  90% of D_O, and for each skill the candidate with the highest held-out
+  ``E[η_z log π(a|s, z)]`` kept (offline data only; the skills' networks are independent, so the
+  choice is per skill);
 * ``average_of_3``: the same three fits, kept together (``extraction.combine=average``): every
   skill acts by the mean of its three candidates' deterministic actions (a deep ensemble);
 * ``cosine_best_of_3`` / ``cosine_average_of_3``: ``best_of_3`` / ``average_of_3`` with the BC
-  learning rate annealed to 0 (``extraction.lr_schedule=cosine``).
+  learning rate annealed to 0 (``extraction.lr_schedule=cosine``); ``cosine_average_of_3`` is the
+  recipe's default.
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -71,15 +73,16 @@ VARIANTS = {
     "shared_network": {"per_skill_networks": False},
     "shared_best_of_3": {"per_skill_networks": False, "select": 3},
     "crn_best_of_3": {"select": 3, "common_random_numbers": True},
-    "best_of_3": {"select": 3},  # the recipe default
+    "best_of_3": {"select": 3},
     "average_of_3": {"select": 3, "combine": "average"},
     "cosine_best_of_3": {"select": 3, "lr_schedule": "cosine"},
+    # the recipe default
     "cosine_average_of_3": {"select": 3, "combine": "average", "lr_schedule": "cosine"},
 }
 
 
-#: every variant changes this single fit (one BC run on all of D_O)
-SINGLE_FIT = ExtractionConfig(select=1)
+#: every variant changes this single fit (one BC run on all of D_O, constant learning rate)
+SINGLE_FIT = ExtractionConfig(select=1, combine="best", lr_schedule="constant")
 
 
 def fit(cfg, data, log_eta, device, seed: int, variant: dict, fits: dict | None = None):

@@ -125,7 +125,9 @@ def test_train_policy_averages_every_candidate_and_the_config_rebuilds_it():
     assert isinstance(actor, ActorAverage) and len(actor.members) == 3
     assert len(actor.selection_scores) == 3 and len(actor.selection_scores[0]) == Z
     # the candidates are the fits "best" chooses from: same seeds, same held-out rows
-    best = train_policy(cfg, data, log_w, torch.device("cpu"), ExtractionConfig(select=3), seed=0)
+    best_of = ExtractionConfig(select=3, combine="best")
+    best = train_policy(cfg, data, log_w, torch.device("cpu"), best_of, seed=0)
+    assert not isinstance(best, ActorAverage)
     assert best.selection_scores == actor.selection_scores
     # a saved ensemble loads into the network its config builds (strict: same members)
     rebuilt = actor_from_config(cfg, data, Z, extraction=extraction)

@@ -96,7 +96,8 @@ def _fit(log_w: torch.Tensor, crn: bool, select: int = 3):
         task=None,
         offline=SimpleNamespace(observation_keys=["observation"]),
     )
-    extraction = ExtractionConfig(select=select, common_random_numbers=crn)
+    # each skill keeps one candidate's network (combine=best), whose parameters the tests read
+    extraction = ExtractionConfig(select=select, common_random_numbers=crn, combine="best")
     return train_policy(cfg, data, log_w, torch.device("cpu"), extraction, seed=0), td
 
 

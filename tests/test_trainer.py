@@ -319,10 +319,11 @@ def test_extract_policy_logs_and_fits_the_weighted_skills(problem, tmp_path):
     sampler = SkillWeightedSampler(td, log_w, 32, keys=["observation", "action"], seed=0)
     logger = CSVLogger("bc", log_dir=str(tmp_path))
     hist = extract_policy(actor, sampler, 120, lr=0.1, progress=False, logger=logger, log_every=50)
-    assert hist["step"] == [0, 50, 100, 119] and list(hist) == ["step", "loss_actor"]
+    assert hist["step"] == [0, 50, 100, 119] and list(hist) == ["step", "loss_actor", "lr"]
+    assert hist["lr"] == pytest.approx([0.1] * 4)  # extract_policy's default: a constant rate
     assert hist["loss_actor"][-1] < hist["loss_actor"][0]
     logged = tmp_path / "bc" / "scalars" / "extraction"
-    assert sorted(p.name for p in logged.iterdir()) == ["loss_actor.csv"]
+    assert sorted(p.name for p in logged.iterdir()) == ["loss_actor.csv", "lr.csv"]
     with torch.no_grad():
         obs = td["observation"][:1].expand(2, -1)
         logits = actor.module[0](TensorDict({"observation": obs, "skill": torch.eye(2)}, [2]))

@@ -211,17 +211,17 @@ class ExtractionConfig:
     # identical η_z give identical policies; nearly identical η_z still diverge in training
     # (recipes/extraction_study.py, variant crn_best_of_3), hence off by default
     common_random_numbers: bool = False
-    # fit this many BC seeds on 1 - held_out of D_O and keep the best held-out η-weighted
-    # log-likelihood (1: one fit on all of D_O)
+    # fit this many BC seeds on 1 - held_out of D_O, each scored by its held-out η-weighted
+    # log-likelihood, and combine them as `combine` says (1: one fit on all of D_O)
     select: int = 3
     held_out: float = 0.1  # share of D_O held out for that selection
-    # what the select candidates become: best | average (every skill acts by the mean of its
-    # candidates' deterministic actions, a deep ensemble; recipes/extraction_study.py measures
-    # both)
-    combine: str = "best"
-    # BC learning rate over the steps: constant | cosine (annealed to 0 at the last step, so the
-    # policy is not the last noisy Adam iterate)
-    lr_schedule: str = "constant"
+    # what the select candidates become: average (every skill acts by the mean of its
+    # candidates' deterministic actions, a deep ensemble) | best (each skill keeps its candidate
+    # with the best held-out score); recipes/extraction_study.py measures both
+    combine: str = "average"
+    # BC learning rate over the steps: cosine (annealed to 0 at the last step, so the policy is
+    # not one noisy iterate of a constant-rate Adam) | constant
+    lr_schedule: str = "cosine"
 
     def __post_init__(self) -> None:
         errors = []
@@ -317,7 +317,7 @@ class SMODICESolo12Config(RunConfig, DataConfig, ExpertRatioConfig):
     """``recipes/smodice_solo12.py``: data, expert ratios, one policy, evaluation."""
 
     preset: PresetConfig = field(default_factory=PresetConfig)
-    # the policy's weighted BC on η_Ẽ: DOI's extraction with one skill (best of 3 fits)
+    # the policy's weighted BC on η_Ẽ: DOI's extraction with one skill (the mean of 3 fits)
     extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
 
     def __post_init__(self) -> None:
