@@ -29,7 +29,8 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   skill acts by the mean of its three candidates' deterministic actions (a deep ensemble);
 * ``cosine_best_of_3`` / ``cosine_average_of_3``: ``best_of_3`` / ``average_of_3`` with the BC
   learning rate annealed to 0 (``extraction.lr_schedule=cosine``); ``cosine_average_of_3`` is the
-  recipe's default.
+  recipe's default;
+* ``cosine_average_of_5``: ``cosine_average_of_3`` with five fits (``extraction.select=5``).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -78,6 +79,7 @@ VARIANTS = {
     "cosine_best_of_3": {"select": 3, "lr_schedule": "cosine"},
     # the recipe default
     "cosine_average_of_3": {"select": 3, "combine": "average", "lr_schedule": "cosine"},
+    "cosine_average_of_5": {"select": 5, "combine": "average", "lr_schedule": "cosine"},
 }
 
 
