@@ -193,6 +193,13 @@ class DOIConfig:
         return errors
 
 
+#: the values of ``extraction.mode``, ``extraction.combine`` and ``extraction.lr_schedule``
+#: (``SkillWeightedSampler`` and ``extract_policy`` accept the same)
+EXTRACTION_MODES = ("sample", "weighted")
+EXTRACTION_COMBINES = ("best", "average")
+LR_SCHEDULES = ("constant", "cosine")
+
+
 @dataclass
 class ExtractionConfig:
     """Stage 4: skill policies π(a|s, z) by weighted BC on the fixed η_z (``extraction.*``)."""
@@ -225,13 +232,13 @@ class ExtractionConfig:
 
     def __post_init__(self) -> None:
         errors = []
-        if self.mode not in ("sample", "weighted"):
+        if self.mode not in EXTRACTION_MODES:
             errors.append(f"extraction.mode must be sample | weighted, got {self.mode!r}")
         if not 0.0 < self.temperature <= 1.0:
             errors.append(f"extraction.temperature must lie in (0, 1], got {self.temperature!r}")
-        if self.combine not in ("best", "average"):
+        if self.combine not in EXTRACTION_COMBINES:
             errors.append(f"extraction.combine must be best | average, got {self.combine!r}")
-        if self.lr_schedule not in ("constant", "cosine"):
+        if self.lr_schedule not in LR_SCHEDULES:
             errors.append(
                 f"extraction.lr_schedule must be constant | cosine, got {self.lr_schedule!r}"
             )

@@ -19,6 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
 from doi_torchrl.distributions import TanhGaussianMixture, most_probable_mean
@@ -350,8 +351,6 @@ class ActorAverage(TensorDictModuleBase):
         self.out_keys = ["action"]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        from torchrl.envs.utils import ExplorationType, exploration_type
-
         inputs = td.select(*self.in_keys)
         actions = torch.stack([m(inputs.copy()).get("action") for m in self.members])
         if exploration_type() == ExplorationType.RANDOM:  # one member per row
@@ -403,17 +402,14 @@ def check_observation(observation: torch.Tensor, obs_dim: int, what: str = "poli
         )
 
 
-def _actor_net(actor: nn.Module) -> _SkillActorNet:
-    """The network inside an actor built by :func:`make_actor`."""
+def _actor_net(actor: nn.Module, what: str = "expected") -> _SkillActorNet:
+    """The network inside an actor built by :func:`make_actor`; ``what`` starts the error."""
     try:
         net = actor.module[0].module
     except (AttributeError, IndexError, TypeError):
         net = None
     if not isinstance(net, _SkillActorNet):
-        raise TypeError(
-            "DeployablePolicy expects an actor built by make_actor (or an ActorAverage of them), "
-            f"got {type(actor).__name__}"
-        )
+        raise TypeError(f"{what} an actor built by make_actor, got {type(actor).__name__}")
     return net
 
 
@@ -435,7 +431,8 @@ class DeployablePolicy(nn.Module):
     ) -> None:
         super().__init__()
         members = actor.members if isinstance(actor, ActorAverage) else [actor]
-        nets = [_actor_net(m) for m in members]
+        what = "DeployablePolicy expects an ActorAverage or"
+        nets = [_actor_net(m, what) for m in members]
         self.nets = nn.ModuleList(nets)  # an ActorAverage: the mean of its members' actions
         self.obs_dim = nets[0].obs_dim
         self.skill_index = int(skill)

@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from doi_torchrl.config import EXTRACTION_MODES, LR_SCHEDULES
 from doi_torchrl.device import resolve_device
 from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
 from doi_torchrl.trainers.loop import optimize, train_loop
@@ -67,7 +68,7 @@ class SkillWeightedSampler:
         seed: int = 0,
         common_random_numbers: bool = False,
     ) -> None:
-        if mode not in ("sample", "weighted"):
+        if mode not in EXTRACTION_MODES:
             raise ValueError("SkillWeightedSampler: mode must be 'sample' or 'weighted'")
         if log_weights.ndim != 2 or log_weights.shape[0] != td.shape[0]:
             raise ValueError(
@@ -153,7 +154,7 @@ def extract_policy(
     Logs ``extraction/loss_actor`` and ``extraction/lr`` every ``log_every`` steps and at the
     last; returns a history with ``"step"``, ``"loss_actor"`` and ``"lr"``.
     """
-    if lr_schedule not in ("constant", "cosine"):
+    if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule must be constant | cosine, got {lr_schedule!r}")
     loss = WeightedBCLoss(actor)
     optimizer = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=lr)
