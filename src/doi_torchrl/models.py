@@ -75,7 +75,10 @@ class SkillEnsembleMLP(nn.Module):
     Every layer holds ``[Z, in, out]`` weights (initialised like ``nn.Linear``); a forward pass
     runs all Z members with ``einsum`` and keeps each row's own member through the one-hot, so a
     batch mixing skills costs one pass (Z times the arithmetic of one MLP, no loop over skills)
-    and the skills share no parameters.
+    and the skills share no parameters. A batch laid out skill-major (Z equal blocks of one-hot
+    rows, skill 0 first: what :class:`~doi_torchrl.trainers.extraction.SkillWeightedSampler`
+    draws in ``"sample"`` mode) runs each block through its own member only, one ``bmm`` per
+    layer: the same outputs up to float rounding, for 1/Z of the arithmetic.
     """
 
     def __init__(
@@ -112,11 +115,43 @@ class SkillEnsembleMLP(nn.Module):
     def forward(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]  # any leading batch dimensions
         x, skill = x.reshape(-1, x.shape[-1]), skill.reshape(-1, skill.shape[-1])
+        if self._skill_major(skill):
+            out = self._forward_skill_major(x)
+        else:
+            out = self._forward_every_member(x, skill)
+        return out.reshape(*lead, out.shape[-1])
+
+    def _skill_major(self, skill: torch.Tensor) -> bool:
+        """Whether ``skill`` is exactly ``Z`` equal blocks of one-hot rows in member order (the
+        layout of weighted-BC batches and of held-out scoring). Never under ``torch.compile``
+        or ``torch.export``, which trace the general path."""
+        rows, members = skill.shape
+        if torch.compiler.is_compiling() or torch.compiler.is_exporting():
+            return False
+        if members != self.weights[0].shape[0]:
+            return False
+        if rows == 0 or rows % members:
+            return False
+        blocks = torch.eye(members, dtype=skill.dtype, device=skill.device)
+        return torch.equal(skill, blocks.repeat_interleave(rows // members, dim=0))
+
+    def _forward_skill_major(self, x: torch.Tensor) -> torch.Tensor:
+        """Each block of rows through its own member only (``bmm``): 1/Z of the arithmetic of
+        :meth:`_forward_every_member`, and its outputs up to float rounding."""
+        members = self.weights[0].shape[0]
+        h = x.reshape(members, -1, x.shape[-1])
+        h = torch.bmm(h, self.weights[0]) + self.biases[0].unsqueeze(1)
+        for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
+            h = torch.bmm(torch.relu(h), w) + b.unsqueeze(1)
+        return h.reshape(-1, h.shape[-1])
+
+    def _forward_every_member(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        """Every row through every member, each row keeping its skill's output (any mix of
+        skills, also soft ones)."""
         h = torch.einsum("bi,zio->bzo", x, self.weights[0]) + self.biases[0]
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
             h = torch.einsum("bzi,zio->bzo", torch.relu(h), w) + b
-        out = (h * skill.to(h.dtype).unsqueeze(-1)).sum(-2)
-        return out.reshape(*lead, out.shape[-1])
+        return (h * skill.to(h.dtype).unsqueeze(-1)).sum(-2)
 
 
 def _stats(stats: tuple[torch.Tensor, torch.Tensor] | None, dim: int) -> Standardize:

@@ -1,0 +1,124 @@
+"""Cost of one weighted-BC update with one network per skill: skill-major batches vs every member.
+
+One update = a batch from ``SkillWeightedSampler`` (``"sample"`` mode: B/|Z| rows per skill,
+skill-major), forward of ``WeightedBCLoss`` on a per-skill actor (``make_actor(per_skill=True)``,
+256-256 MLPs, Tanh-Gaussian head), backward and one Adam step, at batch 512. The per-skill body
+(``SkillEnsembleMLP``) runs such a batch one ``bmm`` per layer, each block of rows through its
+own member; the general path it replaces sends every row through every member and keeps its own
+skill's output. Both are timed in the same run, on the same batches, and their first update's
+losses and gradients are compared.
+
+    python benchmarks/bc_step.py [--quick] [--device cuda] [--threads N]
+
+The last line is JSON: ``step_ms`` per |Z| for both paths and ``every_member_vs_skill_major``
+per |Z| (how many times slower the general path is).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+
+from doi_torchrl.models import make_actor
+from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
+from doi_torchrl.pipeline.config import _skill_networks
+from doi_torchrl.trainers.extraction import SkillWeightedSampler
+
+OBS, ACT, ROWS, BATCH, CELLS = 48, 12, 20_000, 512, (256, 256)
+
+
+def update_fn(z: int, every_member: bool, data: TensorDict, device: torch.device):
+    """One weighted-BC update of a fresh per-skill actor (seeded: both paths start equal)."""
+    torch.manual_seed(0)
+    actor = make_actor(OBS, ACT, z, hidden=CELLS, per_skill=True).to(device)
+    if every_member:  # the general path, for every batch
+        _skill_networks(actor)._skill_major = lambda skill: False
+    loss = WeightedBCLoss(actor)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    log_weights = torch.randn(ROWS, z, generator=torch.Generator().manual_seed(1))
+    sampler = SkillWeightedSampler(
+        data, log_weights, BATCH, keys=["observation", "action"], device=device, seed=0
+    )
+
+    def step() -> tuple[float, list[torch.Tensor]]:
+        out = loss(sampler.sample())
+        optimizer.zero_grad()
+        out["loss_actor"].backward()
+        grads = [p.grad.detach().clone() for p in loss.parameters() if p.grad is not None]
+        optimizer.step()
+        return float(out["loss_actor"].detach()), grads
+
+    return step
+
+
+def time_step(step, reps: int, warmup: int, device: torch.device) -> float:
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(reps):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    reps, warmup = (20, 5) if args.quick else (100, 10)
+    gen = torch.Generator().manual_seed(0)
+    data = TensorDict(
+        {
+            "observation": torch.randn(ROWS, OBS, generator=gen),
+            "action": torch.rand(ROWS, ACT, generator=gen) * 1.8 - 0.9,
+        },
+        [ROWS],
+    )
+    fast, slow, ratio, agree = {}, {}, {}, {}
+    for z in (3, 8):
+        skill_major = update_fn(z, False, data, device)
+        every_member = update_fn(z, True, data, device)
+        (loss_a, grads_a), (loss_b, grads_b) = skill_major(), every_member()
+        pairs = zip(grads_a, grads_b, strict=True)
+        agree[z] = {
+            "loss_abs_diff": abs(loss_a - loss_b),
+            "grad_max_abs_diff": max(float((a - b).abs().max()) for a, b in pairs),
+        }
+        fast[z] = time_step(skill_major, reps, warmup, device)
+        slow[z] = time_step(every_member, reps, warmup, device)
+        ratio[z] = slow[z] / fast[z]
+        print(
+            f"|Z|={z}  skill-major {fast[z]:7.2f} ms   every member {slow[z]:7.2f} ms   "
+            f"ratio {ratio[z]:.2f}   first update: |Δloss| {agree[z]['loss_abs_diff']:.1e}, "
+            f"max |Δgrad| {agree[z]['grad_max_abs_diff']:.1e}"
+        )
+    result = {
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "batch": BATCH,
+        "reps": reps,
+        "step_ms": {str(z): round(v, 3) for z, v in fast.items()},
+        "every_member_step_ms": {str(z): round(v, 3) for z, v in slow.items()},
+        "every_member_vs_skill_major": {str(z): round(v, 3) for z, v in ratio.items()},
+        "first_update_agreement": {str(z): v for z, v in agree.items()},
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
