@@ -150,3 +150,40 @@ def test_copy_member_takes_one_skills_network_from_another_fit():
     torch.testing.assert_close(a(obs, skills[1].expand(5, 3)), b(obs, skills[1].expand(5, 3)))
     for z in (0, 2):
         torch.testing.assert_close(a(obs, skills[z].expand(5, 3)), before[z])
+
+
+def test_skill_major_batches_take_the_one_member_path_with_the_general_paths_values():
+    """A batch of Z equal one-hot blocks in member order runs each block through its own member
+    (``bmm``); its outputs and gradients are the every-member path's up to rounding. Any other
+    layout (mixed rows, unequal blocks, soft skills) takes the general path."""
+    torch.manual_seed(0)
+    body = make_actor(4, 2, 3, hidden=(16, 16), per_skill=True).module[0].module.body
+    obs = torch.randn(12, 4)
+    skill_major = torch.eye(3).repeat_interleave(4, dim=0)
+    assert body._skill_major(skill_major)
+    for layout in (
+        torch.eye(3).repeat(4, 1),  # interleaved
+        torch.eye(3)[[0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2]],  # unequal blocks
+        torch.eye(3)[[1, 1, 1, 1, 0, 0, 0, 0, 2, 2, 2, 2]],  # blocks out of member order
+        torch.full((12, 3), 1.0 / 3.0),  # soft skills
+    ):
+        assert not body._skill_major(layout)
+    assert not body._skill_major(torch.eye(2).repeat_interleave(6, dim=0))  # Z != members
+
+    def grads(fast: bool) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        body.zero_grad()
+        out = (
+            body._forward_skill_major(obs) if fast else body._forward_every_member(obs, skill_major)
+        )
+        out.square().sum().backward()
+        return out.detach(), [p.grad.clone() for p in body.parameters()]
+
+    (out_fast, g_fast), (out_all, g_all) = grads(True), grads(False)
+    torch.testing.assert_close(out_fast, out_all)
+    torch.testing.assert_close(body(obs, skill_major), out_all)
+    for a, b in zip(g_fast, g_all, strict=True):
+        torch.testing.assert_close(a, b)
+    body.zero_grad()  # the first block's loss reaches only member 0
+    body._forward_skill_major(obs)[:4].sum().backward()
+    for w in body.weights:
+        assert w.grad[0].abs().sum() > 0 and w.grad[1:].abs().sum() == 0
