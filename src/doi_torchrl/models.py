@@ -107,10 +107,22 @@ class SkillEnsembleMLP(nn.Module):
     @torch.no_grad()
     def copy_member(self, member: int, source: SkillEnsembleMLP) -> None:
         """Overwrite member ``member``'s parameters with ``source``'s member of the same index."""
+        self.copy_members(source, member, member, 1)
+
+    @torch.no_grad()
+    def copy_members(self, source: SkillEnsembleMLP, start: int, source_start: int, count: int):
+        """Overwrite members ``start … start + count − 1`` with ``source``'s members
+        ``source_start …`` (e.g. one fit's Z networks into or out of a stack of several fits'
+        networks). Layer sizes must agree."""
         for mine, theirs in zip(
             [*self.weights, *self.biases], [*source.weights, *source.biases], strict=True
         ):
-            mine[member].copy_(theirs[member])
+            if mine.shape[1:] != theirs.shape[1:]:
+                raise ValueError(
+                    f"copy_members: layer shapes differ, {tuple(mine.shape[1:])} here and "
+                    f"{tuple(theirs.shape[1:])} in the source"
+                )
+            mine[start : start + count].copy_(theirs[source_start : source_start + count])
 
     def forward(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]  # any leading batch dimensions

@@ -199,21 +199,20 @@ def train_policy(
     log_weights = log_weights[: transitions.shape[0]]
     select, held_out = extraction.select, extraction.held_out
     if select <= 1:
-        return _fit_policy(cfg, data, log_weights, device, extraction, seed, logger)
+        return _fit_policies(cfg, data, log_weights, device, extraction, [seed], logger)[0]
     gen = torch.Generator().manual_seed(seed)
     held = torch.rand(log_weights.shape[0], generator=gen) < held_out
     rows = held.nonzero().squeeze(1)
     train_weights = log_weights.masked_fill(held.unsqueeze(1), float("-inf"))
     per_skill = extraction.per_skill_networks
-    candidates, scores = [], []
-    for k in range(select):
-        actor = _fit_policy(cfg, data, train_weights, device, extraction, seed + 1000 * k, logger)
-        candidates.append(actor)
-        scores.append(
-            held_out_log_likelihood(
-                actor, transitions, log_weights, rows, device=device, per_skill=per_skill
-            )
+    seeds = [seed + 1000 * k for k in range(select)]
+    candidates = _fit_policies(cfg, data, train_weights, device, extraction, seeds, logger)
+    scores = [
+        held_out_log_likelihood(
+            actor, transitions, log_weights, rows, device=device, per_skill=per_skill
         )
+        for actor in candidates
+    ]
     if extraction.combine == "average":  # a deep ensemble of every candidate
         actor = ActorAverage(candidates)
     else:
@@ -243,36 +242,64 @@ def _skill_networks(actor: torch.nn.Module):
     return _actor_net(actor).body
 
 
-def _fit_policy(cfg, data, log_weights, device, extraction: ExtractionConfig, seed, logger):
+def _fit_policies(cfg, data, log_weights, device, extraction: ExtractionConfig, seeds, logger):
+    """One BC fit per seed: the seed sets the fit's initialisation (and its sampler's stream).
+    With one network per skill in ``"sample"`` mode all fits train at once, as one stack of
+    F·Z networks fed F·B rows a step (``SkillWeightedSampler(fits=F)``), each fit's own B rows
+    through its own networks: F fits for the Python overhead of one. Otherwise one at a time."""
     from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
-    torch.manual_seed(seed)
-    actor = actor_from_config(cfg, data, log_weights.shape[1], extraction=extraction, member=True)
     crn = extraction.common_random_numbers
-    if crn and extraction.per_skill_networks:  # one initialisation for every skill's network
-        _skill_networks(actor).broadcast_member(0)
-    actor = actor.to(device)
-    sampler = SkillWeightedSampler(
-        data.transitions_td,
-        log_weights,
-        cfg.preset.batch_size,
-        keys=["observation", "action"],
-        mode=extraction.mode,
-        temperature=extraction.temperature,
-        seed=seed,
-        device=device,
-        common_random_numbers=crn,
-    )
-    extract_policy(
-        actor,
-        sampler,
-        cfg.preset.bc_steps,
-        lr=cfg.preset.lr,
-        lr_schedule=extraction.lr_schedule,
-        progress=cfg.progress,
-        logger=logger,
-    )
-    return actor
+    num_skills = log_weights.shape[1]
+    actors = []
+    for seed in seeds:  # each fit's initialisation, as a fit of its own would start
+        torch.manual_seed(seed)
+        actor = actor_from_config(cfg, data, num_skills, extraction=extraction, member=True)
+        if crn and extraction.per_skill_networks:  # one initialisation for every skill
+            _skill_networks(actor).broadcast_member(0)
+        actors.append(actor.to(device))
+    together = extraction.per_skill_networks and extraction.mode == "sample" and len(seeds) > 1
+    pairs = zip(actors, seeds, strict=True)
+    groups = [(actors, seeds[0])] if together else [([actor], s) for actor, s in pairs]
+    for group, seed in groups:
+        fits = len(group)
+        if fits == 1:
+            trained = group[0]
+        else:  # network f·Z + z of the stack is fit f's network of skill z
+            trained = actor_from_config(
+                cfg, data, fits * num_skills, extraction=extraction, member=True
+            ).to(device)
+            for f, actor in enumerate(group):
+                _skill_networks(trained).copy_members(
+                    _skill_networks(actor), f * num_skills, 0, num_skills
+                )
+        sampler = SkillWeightedSampler(
+            data.transitions_td,
+            log_weights,
+            cfg.preset.batch_size,
+            keys=["observation", "action"],
+            mode=extraction.mode,
+            temperature=extraction.temperature,
+            seed=seed,
+            device=device,
+            common_random_numbers=crn,
+            fits=fits,
+        )
+        extract_policy(
+            trained,
+            sampler,
+            cfg.preset.bc_steps,
+            lr=cfg.preset.lr,
+            lr_schedule=extraction.lr_schedule,
+            progress=cfg.progress,
+            logger=logger,
+        )
+        if fits > 1:
+            for f, actor in enumerate(group):
+                _skill_networks(actor).copy_members(
+                    _skill_networks(trained), 0, f * num_skills, num_skills
+                )
+    return actors
 
 
 def evaluate_from_config(

@@ -53,6 +53,11 @@ class SkillWeightedSampler:
         seed: the sampler's ``torch.Generator`` seed.
         common_random_numbers: in ``"sample"`` mode, draw every skill's rows from the same
             uniforms (the module docstring).
+        fits: in ``"sample"`` mode, draw for this many independent fits at once (F): a batch is
+            F blocks of B rows, block f holding fit f's B/Z rows per skill, with ``"skill"``
+            one-hot over the F·Z networks ``f·Z + z`` of one network per skill and fit
+            (:func:`extract_policy` then trains the F fits in one pass; every fit's rows have
+            the law of a single fit's and are independent of the other fits').
     """
 
     def __init__(
@@ -67,9 +72,15 @@ class SkillWeightedSampler:
         device: torch.device | str = "cpu",
         seed: int = 0,
         common_random_numbers: bool = False,
+        fits: int = 1,
     ) -> None:
         if mode not in EXTRACTION_MODES:
             raise ValueError("SkillWeightedSampler: mode must be 'sample' or 'weighted'")
+        if int(fits) < 1 or (int(fits) > 1 and mode != "sample"):
+            raise ValueError(
+                f"SkillWeightedSampler: fits must be an integer >= 1 (> 1 only in 'sample' "
+                f"mode), got {fits!r} in mode {mode!r}"
+            )
         if log_weights.ndim != 2 or log_weights.shape[0] != td.shape[0]:
             raise ValueError(
                 f"SkillWeightedSampler: log_weights must be [N={td.shape[0]}, Z], got "
@@ -81,6 +92,7 @@ class SkillWeightedSampler:
             raise ValueError("SkillWeightedSampler: a skill has no finite weight")
         self.data = td.select(*keys, strict=True)
         self.num_skills = log_weights.shape[1]
+        self.fits = int(fits)
         self.mode = mode
         self.device = resolve_device(device)
         self.generator = torch.Generator().manual_seed(int(seed))
@@ -94,25 +106,31 @@ class SkillWeightedSampler:
             )
         self.per_skill = per_skill
         self.common_random_numbers = bool(common_random_numbers) and mode == "sample"
-        if self.common_random_numbers:  # [Z, N] CDF of each skill's η_z, in float64
+        if mode == "sample":  # [Z, N] CDF of each skill's η_z, in float64, computed once
             cdf = torch.cumsum(self.weights.T.double(), dim=1)
             self.cdf = (cdf / cdf[:, -1:]).contiguous()
 
     def sample(self) -> TensorDictBase:
-        """A batch ``[B]`` with the actor's keys, a one-hot ``"skill"`` and a ``"weight"``."""
-        z_count = self.num_skills
-        if self.common_random_numbers:  # one uniform per slot, shared by all skills
-            u = torch.rand(1, self.per_skill, generator=self.generator, dtype=torch.float64)
-            u = u.expand(z_count, self.per_skill).contiguous()
+        """A batch ``[F·B]`` with the actor's keys, a one-hot ``"skill"`` ``[F·B, F·Z]`` and a
+        ``"weight"`` (F = ``fits``, 1 by default)."""
+        z_count, fits, per_skill = self.num_skills, self.fits, self.per_skill
+        if self.mode == "sample":  # inverse CDF: rows ∝ η_z, B/Z per skill and fit
+            shared = self.common_random_numbers  # one uniform per slot for all skills of a fit
+            u = torch.rand(
+                fits,
+                1 if shared else z_count,
+                per_skill,
+                generator=self.generator,
+                dtype=torch.float64,
+            ).expand(fits, z_count, per_skill)
+            # [Z, F·B/Z]: row z holds skill z's uniforms of every fit
+            u = u.transpose(0, 1).reshape(z_count, fits * per_skill).contiguous()
             # the first row whose CDF exceeds u: rows of weight 0 are never drawn
             rows = torch.searchsorted(self.cdf, u, right=True).clamp_max(self.cdf.shape[1] - 1)
-        elif self.mode == "sample":
-            rows = torch.multinomial(
-                self.weights.T, self.per_skill, replacement=True, generator=self.generator
-            )  # [Z, B/Z]
-        if self.mode == "sample":
-            skills = torch.arange(z_count).unsqueeze(1).expand_as(rows).reshape(-1)
-            rows = rows.reshape(-1)
+            rows = rows.reshape(z_count, fits, per_skill).transpose(0, 1).reshape(-1)
+            # fit-major, then skill-major: network f·Z + z reads block f·Z + z of B/Z rows
+            skills = torch.arange(fits * z_count).repeat_interleave(per_skill)
+            z_count = fits * z_count
             weight = torch.ones(rows.shape[0], 1)
         else:
             rows = torch.randint(
@@ -151,28 +169,39 @@ def extract_policy(
     ``lr`` to 0 over ``steps`` (``CosineAnnealingLR``), so the last updates are small and the
     returned policy is not one noisy iterate of a constant-rate Adam.
 
-    Logs ``extraction/loss_actor`` and ``extraction/lr`` every ``log_every`` steps and at the
-    last; returns a history with ``"step"``, ``"loss_actor"`` and ``"lr"``.
+    A sampler with ``fits`` F > 1 trains F fits at once (``actor`` then has one network per
+    skill and fit, F·Z of them): the backward pass takes the sum of the fits' batch means, so
+    each fit gets the gradient, and (Adam being elementwise) the updates, it would get alone.
+
+    Logs ``extraction/loss_actor`` (the mean over the fits of their batch losses) and
+    ``extraction/lr`` every ``log_every`` steps and at the last; returns a history with
+    ``"step"``, ``"loss_actor"`` and ``"lr"``.
     """
     if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"lr_schedule must be constant | cosine, got {lr_schedule!r}")
     loss = WeightedBCLoss(actor)
-    optimizer = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=lr)
+    loss.to(sampler.device)
+    # fused: one kernel per parameter for the whole Adam update (about 3x faster than the
+    # default multi-tensor form on CPU, where the update is memory-bound)
+    params = [p for p in loss.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=lr, fused=True)
     schedule = (
         torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(int(steps), 1))
         if lr_schedule == "cosine"
         else None
     )
-    loss.to(sampler.device)
+
+    fits = sampler.fits
 
     def update(step: int) -> TensorDictBase:
         rate = optimizer.param_groups[0]["lr"]  # this step's learning rate
-        out = optimize(
-            loss(sampler.sample()), [optimizer], who="extract_policy", where=f"step {step}"
-        )
+        out = loss(sampler.sample())  # the mean over all F·B rows
+        out.set("loss_actor", out.get("loss_actor") * fits)  # Σ over fits of their means
+        out = optimize(out, [optimizer], who="extract_policy", where=f"step {step}")
         if schedule is not None:
             schedule.step()
         metrics = out.select("loss_actor")
+        metrics.set("loss_actor", metrics.get("loss_actor") / fits)
         metrics.set("lr", torch.tensor(rate))
         return metrics
 
