@@ -715,7 +715,8 @@ def test_averaged_extraction_runs_resumes_and_exports(recipe, data_dir, tmp_path
     first = recipe.run(cfg)
     policy = out_dir / "checkpoints" / "policy.pt"
     state = torch.load(policy, weights_only=True)
-    assert {k.split(".")[1] for k in state} == {"0", "1", "2"}  # members.<k>.…: three fits
+    fits = {str(k) for k in range(cfg.extraction.select)}  # members.<k>.…: one per fit
+    assert cfg.extraction.select == 8 and {k.split(".")[1] for k in state} == fits
     assert first["extraction"]["combine"] == "average"
     stamp = policy.stat().st_mtime_ns
     second = recipe.run(cfg)
