@@ -20,13 +20,11 @@ time) and ``one_at_a_time_vs_together`` per F.
 
 from __future__ import annotations
 
-import argparse
 import json
-import statistics
-import time
 
 import torch
 from tensordict import TensorDict
+from timing import median_ms, parse_benchmark_args
 
 from doi_torchrl.models import make_actor
 from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
@@ -61,30 +59,8 @@ def update_fn(z: int, every_member: bool, data: TensorDict, device: torch.device
     return step
 
 
-def time_step(step, reps: int, warmup: int, device: torch.device) -> float:
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(reps):
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        step()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repetitions")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
-    args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    args, device = parse_benchmark_args(__doc__.splitlines()[0])
     reps, warmup = (20, 5) if args.quick else (100, 10)
     gen = torch.Generator().manual_seed(0)
     data = TensorDict(
@@ -104,8 +80,8 @@ def main() -> None:
             "loss_abs_diff": abs(loss_a - loss_b),
             "grad_max_abs_diff": max(float((a - b).abs().max()) for a, b in pairs),
         }
-        fast[z] = time_step(skill_major, reps, warmup, device)
-        slow[z] = time_step(every_member, reps, warmup, device)
+        fast[z] = median_ms(skill_major, reps, warmup, device)
+        slow[z] = median_ms(every_member, reps, warmup, device)
         ratio[z] = slow[z] / fast[z]
         print(
             f"|Z|={z}  skill-major {fast[z]:7.2f} ms   every member {slow[z]:7.2f} ms   "
@@ -114,7 +90,7 @@ def main() -> None:
         )
     together, alone, saving = {}, {}, {}
     for fits in (3, 8):
-        together[fits] = time_step(update_fn(3, False, data, device, fits), reps, warmup, device)
+        together[fits] = median_ms(update_fn(3, False, data, device, fits), reps, warmup, device)
         alone[fits] = fits * fast[3]
         saving[fits] = alone[fits] / together[fits]
         print(

@@ -14,15 +14,14 @@ The last line is JSON: ``step_ms`` per |Z| for both, ``cost_ratio_Z16_vs_Z1`` (t
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import statistics
-import time
+from functools import partial
 
 import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
+from timing import median_ms, parse_benchmark_args
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
@@ -153,37 +152,15 @@ def naive_update(z: int, device: torch.device):
     return step
 
 
-def time_step(step, td: TensorDict, reps: int, warmup: int, device: torch.device) -> float:
-    for _ in range(warmup):
-        step(td)
-    times = []
-    for _ in range(reps):
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        step(td)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repetitions")
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
-    args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    args, device = parse_benchmark_args(__doc__.splitlines()[0])
     reps, warmup = (5, 2) if args.quick else (20, 5)
     torch.manual_seed(0)
     td = make_batch(device)
     batched, naive = {}, {}
     for z in (1, 4, 16):
-        batched[z] = time_step(batched_update(z, device), td, reps, warmup, device)
-        naive[z] = time_step(naive_update(z, device), td, reps, warmup, device)
+        batched[z] = median_ms(partial(batched_update(z, device), td), reps, warmup, device)
+        naive[z] = median_ms(partial(naive_update(z, device), td), reps, warmup, device)
         print(f"|Z|={z:2d}  batched {batched[z]:8.2f} ms   naive loop {naive[z]:8.2f} ms")
     result = {
         "device": str(device),

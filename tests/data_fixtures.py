@@ -86,3 +86,24 @@ def make_dataset(
         seed=seed,
         **kwargs,
     )
+
+
+def bc_task(td: TensorDict, *, bc_steps: int = 40, batch_size: int = 48) -> tuple[Any, Any]:
+    """``(cfg, data)``: the least of a recipe config and of task data that
+    ``pipeline.config.train_policy`` reads, for BC on ``td`` (``"observation"``, ``"action"``)
+    with 16-16 networks at learning rate 1e-3."""
+    from types import SimpleNamespace
+
+    cfg = SimpleNamespace(
+        preset=SimpleNamespace(hidden=(16, 16), batch_size=batch_size, bc_steps=bc_steps, lr=1e-3),
+        progress=False,
+    )
+    data = SimpleNamespace(
+        transitions_td=td,
+        obs_dim=td["observation"].shape[-1],
+        action_dim=td["action"].shape[-1],
+        observation_stats=None,
+        task=None,
+        offline=SimpleNamespace(observation_keys=["observation"]),
+    )
+    return cfg, data

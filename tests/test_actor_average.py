@@ -4,14 +4,13 @@ rebuilt, and what the schedule does to the learning rate."""
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from data_fixtures import bc_task
 from doi_torchrl.config import ExtractionConfig
 from doi_torchrl.models import ActorAverage, DeployablePolicy, make_actor
 from doi_torchrl.pipeline import export_policies
@@ -102,18 +101,7 @@ def _task(n: int = 64):
     obs = torch.randn(n, OBS, generator=gen)
     action = 0.9 * torch.tanh(obs[:, :ACT] + 0.1 * torch.randn(n, ACT, generator=gen))
     td = TensorDict({"observation": obs, "action": action}, [n])
-    cfg = SimpleNamespace(
-        preset=SimpleNamespace(hidden=(16, 16), batch_size=48, bc_steps=40, lr=1e-3),
-        progress=False,
-    )
-    data = SimpleNamespace(
-        transitions_td=td,
-        obs_dim=OBS,
-        action_dim=ACT,
-        observation_stats=None,
-        task=None,
-        offline=SimpleNamespace(observation_keys=["observation"]),
-    )
+    cfg, data = bc_task(td)
     return cfg, data, td
 
 

@@ -4,12 +4,12 @@ stack of F·Z networks trained on them gets, fit by fit, the updates each fit wo
 from __future__ import annotations
 
 import copy
-from types import SimpleNamespace
 
 import pytest
 import torch
 from tensordict import TensorDict
 
+from data_fixtures import bc_task
 from doi_torchrl.config import ExtractionConfig
 from doi_torchrl.models import ActorAverage, make_actor
 from doi_torchrl.pipeline.config import _skill_networks, train_policy
@@ -102,27 +102,10 @@ def test_a_stack_of_fits_trains_each_fit_as_it_would_train_alone():
     torch.testing.assert_close(torch.tensor(history["loss_actor"]), torch.tensor(expected))
 
 
-def _setup(n: int = 64):
-    td = _data(n)
-    cfg = SimpleNamespace(
-        preset=SimpleNamespace(hidden=(16, 16), batch_size=48, bc_steps=30, lr=1e-3),
-        progress=False,
-    )
-    data = SimpleNamespace(
-        transitions_td=td,
-        obs_dim=3,
-        action_dim=2,
-        observation_stats=None,
-        task=None,
-        offline=SimpleNamespace(observation_keys=["observation"]),
-    )
-    return cfg, data
-
-
 def test_train_policy_fits_its_candidates_together_from_their_own_initialisations():
     """Candidate k starts where a fit seeded ``seed + 1000 k`` would start, ends elsewhere, and
     the candidates end apart (independent fits, not copies of one)."""
-    cfg, data = _setup()
+    cfg, data = bc_task(_data(64), bc_steps=30)
     log_w = torch.randn(64, 3, generator=torch.Generator().manual_seed(2))
     extraction = ExtractionConfig(select=3)
     actor = train_policy(cfg, data, log_w, torch.device("cpu"), extraction, seed=5)

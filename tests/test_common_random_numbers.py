@@ -3,13 +3,12 @@ and each skill's rows still follow its own η_z."""
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
+from data_fixtures import bc_task
 from doi_torchrl.config import ExtractionConfig
 from doi_torchrl.models import make_actor
 from doi_torchrl.pipeline.config import train_policy
@@ -84,18 +83,7 @@ def test_broadcast_member_gives_every_skill_one_initialisation():
 
 def _fit(log_w: torch.Tensor, crn: bool, select: int = 3):
     td = _data()
-    cfg = SimpleNamespace(
-        preset=SimpleNamespace(hidden=(16, 16), batch_size=48, bc_steps=40, lr=1e-3),
-        progress=False,
-    )
-    data = SimpleNamespace(
-        transitions_td=td,
-        obs_dim=3,
-        action_dim=2,
-        observation_stats=None,
-        task=None,
-        offline=SimpleNamespace(observation_keys=["observation"]),
-    )
+    cfg, data = bc_task(td)
     # each skill keeps one candidate's network (combine=best), whose parameters the tests read
     extraction = ExtractionConfig(select=select, common_random_numbers=crn, combine="best")
     return train_policy(cfg, data, log_w, torch.device("cpu"), extraction, seed=0), td
