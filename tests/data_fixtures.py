@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any
 
 import torch
@@ -92,8 +93,6 @@ def bc_task(td: TensorDict, *, bc_steps: int = 40, batch_size: int = 48) -> tupl
     """``(cfg, data)``: the least of a recipe config and of task data that
     ``pipeline.config.train_policy`` reads, for BC on ``td`` (``"observation"``, ``"action"``)
     with 16-16 networks at learning rate 1e-3."""
-    from types import SimpleNamespace
-
     cfg = SimpleNamespace(
         preset=SimpleNamespace(hidden=(16, 16), batch_size=batch_size, bc_steps=bc_steps, lr=1e-3),
         progress=False,

@@ -51,8 +51,9 @@ def test_fit_major_batches_keep_each_fits_law_and_draw_independently():
     batch = sampler.sample()
     rows = batch["observation"][:, 0].long().reshape(3, 8)
     assert not torch.equal(rows[0], rows[1]) and not torch.equal(rows[1], rows[2])
-    with pytest.raises(ValueError, match="fits"):
-        SkillWeightedSampler(td, log_w, 8, keys=["observation", "action"], fits=0)
+    for fits in (0, 2.5, True):
+        with pytest.raises(ValueError, match="fits"):
+            SkillWeightedSampler(td, log_w, 8, keys=["observation", "action"], fits=fits)
     with pytest.raises(ValueError, match="fits"):
         SkillWeightedSampler(td, log_w, 8, keys=["observation", "action"], mode="weighted", fits=2)
 

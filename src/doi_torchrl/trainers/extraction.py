@@ -76,7 +76,12 @@ class SkillWeightedSampler:
     ) -> None:
         if mode not in EXTRACTION_MODES:
             raise ValueError("SkillWeightedSampler: mode must be 'sample' or 'weighted'")
-        if int(fits) < 1 or (int(fits) > 1 and mode != "sample"):
+        if (
+            isinstance(fits, bool)
+            or int(fits) != fits
+            or fits < 1
+            or (fits > 1 and mode != "sample")
+        ):
             raise ValueError(
                 f"SkillWeightedSampler: fits must be an integer >= 1 (> 1 only in 'sample' "
                 f"mode), got {fits!r} in mode {mode!r}"
@@ -114,6 +119,7 @@ class SkillWeightedSampler:
         """A batch ``[F·B]`` with the actor's keys, a one-hot ``"skill"`` ``[F·B, F·Z]`` and a
         ``"weight"`` (F = ``fits``, 1 by default)."""
         z_count, fits, per_skill = self.num_skills, self.fits, self.per_skill
+        width = fits * z_count  # the networks the one-hot "skill" indexes
         if self.mode == "sample":  # inverse CDF: rows ∝ η_z, B/Z per skill and fit
             shared = self.common_random_numbers  # one uniform per slot for all skills of a fit
             u = torch.rand(
@@ -129,8 +135,7 @@ class SkillWeightedSampler:
             rows = torch.searchsorted(self.cdf, u, right=True).clamp_max(self.cdf.shape[1] - 1)
             rows = rows.reshape(z_count, fits, per_skill).transpose(0, 1).reshape(-1)
             # fit-major, then skill-major: network f·Z + z reads block f·Z + z of B/Z rows
-            skills = torch.arange(fits * z_count).repeat_interleave(per_skill)
-            z_count = fits * z_count
+            skills = torch.arange(width).repeat_interleave(per_skill)
             weight = torch.ones(rows.shape[0], 1)
         else:
             rows = torch.randint(
@@ -139,7 +144,7 @@ class SkillWeightedSampler:
             skills = torch.randint(0, z_count, (self.per_skill,), generator=self.generator)
             weight = self.weights[rows, skills].unsqueeze(-1)
         batch = self.data[rows].clone()
-        batch.set("skill", torch.nn.functional.one_hot(skills, z_count).float())
+        batch.set("skill", torch.nn.functional.one_hot(skills, width).float())
         batch.set("weight", weight)
         return batch.to(self.device)
 
