@@ -29,8 +29,9 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   skill acts by the mean of its three candidates' deterministic actions (a deep ensemble);
 * ``cosine_best_of_3`` / ``cosine_average_of_3``: ``best_of_3`` / ``average_of_3`` with the BC
   learning rate annealed to 0 (``extraction.lr_schedule=cosine``);
-* ``cosine_average_of_5`` / ``cosine_average_of_8``: ``cosine_average_of_3`` with five / eight
-  fits (``extraction.select=5`` / ``8``); ``cosine_average_of_8`` is the recipe's default.
+* ``cosine_average_of_5`` / ``cosine_average_of_8`` / ``cosine_average_of_16``:
+  ``cosine_average_of_3`` with five / eight / sixteen fits (``extraction.select=5`` / ``8`` /
+  ``16``); ``cosine_average_of_16`` is the recipe's default.
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -79,8 +80,9 @@ VARIANTS = {
     "cosine_best_of_3": {"select": 3, "lr_schedule": "cosine"},
     "cosine_average_of_3": {"select": 3, "combine": "average", "lr_schedule": "cosine"},
     "cosine_average_of_5": {"select": 5, "combine": "average", "lr_schedule": "cosine"},
-    # the recipe default
     "cosine_average_of_8": {"select": 8, "combine": "average", "lr_schedule": "cosine"},
+    # the recipe default
+    "cosine_average_of_16": {"select": 16, "combine": "average", "lr_schedule": "cosine"},
 }
 
 

@@ -716,7 +716,7 @@ def test_averaged_extraction_runs_resumes_and_exports(recipe, data_dir, tmp_path
     policy = out_dir / "checkpoints" / "policy.pt"
     state = torch.load(policy, weights_only=True)
     fits = {str(k) for k in range(cfg.extraction.select)}  # members.<k>.…: one per fit
-    assert cfg.extraction.select == 8 and {k.split(".")[1] for k in state} == fits
+    assert cfg.extraction.select == 16 and {k.split(".")[1] for k in state} == fits
     assert first["extraction"]["combine"] == "average"
     stamp = policy.stat().st_mtime_ns
     second = recipe.run(cfg)

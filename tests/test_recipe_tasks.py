@@ -335,4 +335,4 @@ def test_pointmaze_quick_calibration_leaves_other_tasks_and_presets_alone():
         assert (cfg.preset.state_disc_steps, cfg.preset.doi_iterations, cfg.preset.bc_steps) == (
             preset
         )
-        assert (cfg.extraction.temperature, cfg.extraction.select) == (1.0, 8)
+        assert (cfg.extraction.temperature, cfg.extraction.select) == (1.0, 16)

@@ -220,9 +220,10 @@ class ExtractionConfig:
     common_random_numbers: bool = False
     # fit this many BC seeds on 1 - held_out of D_O, each scored by its held-out η-weighted
     # log-likelihood, and combine them as `combine` says (1: one fit on all of D_O); with one
-    # network per skill they train together, as one stack of select·Z networks. Eight: the mean
-    # of eight fits' actions varies little from seed to seed (docs/RESULTS.md, "Policy extraction")
-    select: int = 8
+    # network per skill they train together, as one stack of select·Z networks. Sixteen: where
+    # the skills' weights coincide (ε = 0), the skills' means of sixteen fits walk within 0.3-1.2
+    # cm of each other, where eight fits left up to 2.3 cm (docs/RESULTS.md, "Policy extraction")
+    select: int = 16
     held_out: float = 0.1  # share of D_O held out for that selection
     # what the select candidates become: average (every skill acts by the mean of its
     # candidates' deterministic actions, a deep ensemble) | best (each skill keeps its candidate
