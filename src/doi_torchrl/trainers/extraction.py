@@ -33,6 +33,7 @@ from tensordict.utils import NestedKey
 
 from doi_torchrl.config import EXTRACTION_MODES, LR_SCHEDULES
 from doi_torchrl.device import resolve_device
+from doi_torchrl.objectives.checks import positive_int
 from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
 from doi_torchrl.trainers.loop import optimize, train_loop
 
@@ -76,15 +77,11 @@ class SkillWeightedSampler:
     ) -> None:
         if mode not in EXTRACTION_MODES:
             raise ValueError("SkillWeightedSampler: mode must be 'sample' or 'weighted'")
-        if (
-            isinstance(fits, bool)
-            or int(fits) != fits
-            or fits < 1
-            or (fits > 1 and mode != "sample")
-        ):
+        fits = positive_int("SkillWeightedSampler", "fits", fits)
+        if fits > 1 and mode != "sample":
             raise ValueError(
-                f"SkillWeightedSampler: fits must be an integer >= 1 (> 1 only in 'sample' "
-                f"mode), got {fits!r} in mode {mode!r}"
+                f"SkillWeightedSampler: fits > 1 needs mode 'sample', got fits={fits} in mode "
+                f"{mode!r}"
             )
         if log_weights.ndim != 2 or log_weights.shape[0] != td.shape[0]:
             raise ValueError(
@@ -97,7 +94,7 @@ class SkillWeightedSampler:
             raise ValueError("SkillWeightedSampler: a skill has no finite weight")
         self.data = td.select(*keys, strict=True)
         self.num_skills = log_weights.shape[1]
-        self.fits = int(fits)
+        self.fits = fits
         self.mode = mode
         self.device = resolve_device(device)
         self.generator = torch.Generator().manual_seed(int(seed))
