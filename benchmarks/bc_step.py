@@ -1,5 +1,5 @@
 """Cost of weighted-BC updates with one network per skill: skill-major batches vs every member,
-and F fits trained together vs one at a time.
+and one fit per skill against a stack of sixteen.
 
 One update = a batch from ``SkillWeightedSampler`` (``"sample"`` mode: B/|Z| rows per skill,
 skill-major), forward of ``WeightedBCLoss`` on a per-skill actor (``make_actor(per_skill=True)``,
@@ -7,15 +7,16 @@ skill-major), forward of ``WeightedBCLoss`` on a per-skill actor (``make_actor(p
 (``SkillEnsembleMLP``) runs such a batch one ``bmm`` per layer, each block of rows through its
 own member; the general path it replaces sends every row through every member and keeps its own
 skill's output. Both are timed in the same run, on the same batches, and their first update's
-losses and gradients are compared. Then, at |Z| = 3, one update of F fits stacked as F·Z
-networks (``SkillWeightedSampler(fits=F)``, what ``train_policy`` does for ``extraction.select``
-= F candidates) against F updates of one fit each.
+losses and gradients are compared. Then, at |Z| = 3, the update the extraction makes (one
+network per skill, dropout 0.3) against sixteen fits per skill trained as one stack of 48
+networks fed 16 × 512 rows (the mean of sixteen fits that dropout replaced, built here from the
+same pieces).
 
     python benchmarks/bc_step.py [--quick] [--device cuda] [--threads N]
 
 The last line is JSON: ``step_ms`` per |Z| for both paths, ``every_member_vs_skill_major`` per
-|Z| (how many times slower the general path is), ``fits_step_ms`` (F fits: together, one at a
-time) and ``one_at_a_time_vs_together`` per F.
+|Z| (how many times slower the general path is), ``extraction_step_ms`` (one fit with dropout,
+sixteen stacked fits) and ``sixteen_fits_vs_one``.
 """
 
 from __future__ import annotations
@@ -28,30 +29,43 @@ from timing import median_ms, parse_benchmark_args
 
 from doi_torchrl.models import make_actor
 from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
-from doi_torchrl.pipeline.config import _skill_networks
 from doi_torchrl.trainers.extraction import SkillWeightedSampler
 
 OBS, ACT, ROWS, BATCH, CELLS = 48, 12, 20_000, 512, (256, 256)
 
 
-def update_fn(z: int, every_member: bool, data: TensorDict, device: torch.device, fits: int = 1):
+def update_fn(
+    z: int,
+    every_member: bool,
+    data: TensorDict,
+    device: torch.device,
+    fits: int = 1,
+    dropout: float = 0.0,
+):
     """One weighted-BC update of a fresh per-skill actor (seeded: both paths start equal); with
-    ``fits`` F > 1, of a stack of F fits' networks on F·B rows."""
+    ``fits`` F > 1, of a stack of F fits' networks (F·Z members) on F·B rows."""
     torch.manual_seed(0)
-    actor = make_actor(OBS, ACT, fits * z, hidden=CELLS, per_skill=True).to(device)
+    actor = make_actor(OBS, ACT, fits * z, hidden=CELLS, per_skill=True, dropout=dropout)
+    actor = actor.to(device).train()
     if every_member:  # the general path, for every batch
-        _skill_networks(actor)._skill_major = lambda skill: False
+        actor.module[0].module.body._skill_major = lambda skill: False
     loss = WeightedBCLoss(actor)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)  # as extract_policy
-    log_weights = torch.randn(ROWS, z, generator=torch.Generator().manual_seed(1))
+    gen = torch.Generator().manual_seed(1)
+    log_weights = torch.randn(ROWS, fits * z, generator=gen)
     sampler = SkillWeightedSampler(
-        data, log_weights, BATCH, keys=["observation", "action"], device=device, seed=0, fits=fits
+        data,
+        log_weights,
+        fits * BATCH,
+        keys=["observation", "action"],
+        device=device,
+        seed=0,
     )
 
     def step() -> tuple[float, list[torch.Tensor]]:
         out = loss(sampler.sample())
         optimizer.zero_grad()
-        (out["loss_actor"] * fits).backward()
+        out["loss_actor"].backward()
         grads = [p.grad.detach().clone() for p in loss.parameters() if p.grad is not None]
         optimizer.step()
         return float(out["loss_actor"].detach()), grads
@@ -88,15 +102,12 @@ def main() -> None:
             f"ratio {ratio[z]:.2f}   first update: |Δloss| {agree[z]['loss_abs_diff']:.1e}, "
             f"max |Δgrad| {agree[z]['grad_max_abs_diff']:.1e}"
         )
-    together, alone, saving = {}, {}, {}
-    for fits in (3, 8):
-        together[fits] = median_ms(update_fn(3, False, data, device, fits), reps, warmup, device)
-        alone[fits] = fits * fast[3]
-        saving[fits] = alone[fits] / together[fits]
-        print(
-            f"F={fits} fits, |Z|=3  together {together[fits]:7.2f} ms   one at a time "
-            f"{alone[fits]:7.2f} ms   ratio {saving[fits]:.2f}"
-        )
+    one = median_ms(update_fn(3, False, data, device, dropout=0.3), reps, warmup, device)
+    sixteen = median_ms(update_fn(3, False, data, device, fits=16), reps, warmup, device)
+    print(
+        f"|Z|=3  one fit per skill, dropout 0.3 {one:7.2f} ms   sixteen stacked fits "
+        f"{sixteen:7.2f} ms   ratio {sixteen / one:.2f}"
+    )
     result = {
         "device": str(device),
         "threads": torch.get_num_threads(),
@@ -106,11 +117,11 @@ def main() -> None:
         "every_member_step_ms": {str(z): round(v, 3) for z, v in slow.items()},
         "every_member_vs_skill_major": {str(z): round(v, 3) for z, v in ratio.items()},
         "first_update_agreement": {str(z): v for z, v in agree.items()},
-        "fits_step_ms": {
-            str(f): {"together": round(together[f], 3), "one_at_a_time": round(alone[f], 3)}
-            for f in together
+        "extraction_step_ms": {
+            "one_fit_dropout_0.3": round(one, 3),
+            "sixteen_fits": round(sixteen, 3),
         },
-        "one_at_a_time_vs_together": {str(f): round(v, 3) for f, v in saving.items()},
+        "sixteen_fits_vs_one": round(sixteen / one, 3),
     }
     print(json.dumps(result))
 

@@ -40,7 +40,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from doi_torchrl.config import DOIRecipeConfig, validate_config
 from doi_torchrl.data.sampling import TransitionSampler
-from doi_torchrl.io import atomic_save_torch, atomic_write_json, load_torch, read_json
+from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics import RunHistory, RunMetrics
 from doi_torchrl.metrics.behavior import HEIGHT_KEY, column_diagnostics, weighted_rank
 from doi_torchrl.pipeline import (
@@ -157,18 +157,13 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
 
     # 4. skill policies by weighted BC on the fixed η_z
     policy_file = out_dir / "checkpoints" / "policy.pt"
-    selection_file = out_dir / "checkpoints" / "policy_selection.json"
     if resumed and policy_file.exists():
-        actor = actor_from_config(cfg, data, cfg.num_skills, extraction=cfg.extraction)
-        actor = actor.to(device)
+        actor = actor_from_config(cfg, data, cfg.num_skills, cfg.extraction).to(device)
         actor.load_state_dict(load_torch(policy_file, "skill policy", map_location=device))
-        if selection_file.exists():
-            actor.selection_scores = read_json(selection_file, "policy selection scores")
     else:
         actor = train_policy(
             cfg, data, log_eta, device, cfg.extraction, seed=cfg.seed, logger=logger
         )
-        atomic_write_json(getattr(actor, "selection_scores", None), selection_file)
         atomic_save_torch(actor.state_dict(), policy_file)
     lap("policy_extraction")
 
@@ -215,10 +210,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
             "expert_classifier": _spec_json(task.expert_features, cfg.expert_features),
             "skill_discriminator": _spec_json(task.skill_features, cfg.skill_features),
         },
-        extraction={
-            **dataclasses.asdict(cfg.extraction),
-            "selection_scores": getattr(actor, "selection_scores", None),
-        },
+        extraction=dataclasses.asdict(cfg.extraction),
         device=str(device),
         expert_eta_mass_by_behavior=ratios.info.get("expert_eta_mass_by_behavior"),
         expert_eta_mass_before_fall=ratios.info.get("expert_eta_mass_before_fall"),

@@ -1,48 +1,26 @@
-"""What each policy-extraction choice buys, on finished DOI runs (same η_z, same seeds).
+"""What dropout in policy extraction buys, on finished DOI runs (same η_z, same seeds).
 
-    python recipes/extraction_study.py outputs/sweeps/quick/*-eps1.0-z3-s* [--out table.md]
+    python recipes/extraction_study.py outputs/sweeps/quick/*-eps1.0-z3-s* [--dropout 0 0.3] \
+        [--out table.md]
 
 For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI checkpoint gives
-η_z(s, a) over D_O; each variant below then fits fresh skill policies to those fixed weights
-(Lemma 3.2) and evaluates them in Solo12Env exactly like the recipe:
+η_z(s, a) over D_O; for each ``extraction.dropout`` p given (default 0, 0.1, 0.3 and 0.5) the
+study fits fresh skill policies to those fixed weights (Lemma 3.2) exactly like the recipe
+(:func:`doi_torchrl.pipeline.config.train_policy`, this version's extraction settings otherwise)
+and evaluates them in Solo12Env like the recipe.
 
-* ``single_fit``: one BC run at a constant learning rate, rows drawn ∝ η_z (weight-proportional
-  sampling), one network per skill (batched), the gait-phase clock in the input;
-* ``weighted_loss``: uniform rows, loss −η_z log π (the textbook estimator);
-* ``no_phase_clock``: ``single_fit`` without the clock features;
-* ``tempered_0.5``: rows ∝ η_z^0.5 (lower variance, biased towards D_O);
-* ``mixture_3``: ``single_fit`` with a 3-component Tanh-Gaussian mixture head (deterministic
-  action: the most probable component's mean);
-* ``bc_steps_x2``: ``single_fit`` with twice the preset's BC steps;
-* ``shared_network``: ``single_fit`` with one network reading the one-hot skill;
-* ``shared_best_of_3``: ``shared_network`` with three BC seeds on 90% of D_O, the one with the
-  highest held-out η-weighted log-likelihood kept;
-* ``crn_best_of_3``: ``best_of_3`` with common random numbers across skills
-  (``extraction.common_random_numbers``): the skills' networks start from one initialisation and
-  their rows come from shared uniforms (inverse CDF of each skill's η_z), so skills with
-  identical weights get identical policies;
-* ``best_of_3`` (``extraction.select=3 combine=best lr_schedule=constant``): three BC seeds on
-  90% of D_O, and for each skill the candidate with the highest held-out
-  ``E[η_z log π(a|s, z)]`` kept (offline data only; the skills' networks are independent, so the
-  choice is per skill);
-* ``average_of_3``: the same three fits, kept together (``extraction.combine=average``): every
-  skill acts by the mean of its three candidates' deterministic actions (a deep ensemble);
-* ``cosine_best_of_3`` / ``cosine_average_of_3``: ``best_of_3`` / ``average_of_3`` with the BC
-  learning rate annealed to 0 (``extraction.lr_schedule=cosine``);
-* ``cosine_average_of_5`` / ``cosine_average_of_8`` / ``cosine_average_of_16``:
-  ``cosine_average_of_3`` with five / eight / sixteen fits (``extraction.select=5`` / ``8`` /
-  ``16``); ``cosine_average_of_16`` is the recipe's default.
-
-Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
+Reported per p: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
 absolute error, and each policy's rank among its weights' data heights): the extraction is where
-skills that differ in η_z can end up alike (docs/algorithm.md, "Pitfalls").
+skills that differ in η_z can end up alike, and skills with the same η_z apart
+(docs/algorithm.md, "Pitfalls"). The variants measured before the extraction was decided (means
+of several fits, iterate averaging, larger batches, observation noise) are in docs/RESULTS.md
+with the commit that reruns them.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 import os
@@ -57,71 +35,23 @@ from doi_torchrl.config import DOISolo12Config, ExtractionConfig, validate_confi
 from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, read_json
 from doi_torchrl.metrics.behavior import weighted_rank
 from doi_torchrl.pipeline import dataset_skill_log_weights, doi_loss_from_config
-from doi_torchrl.pipeline.config import (
-    best_candidate,
-    evaluate_from_config,
-    expert_stage,
-    train_policy,
-)
+from doi_torchrl.pipeline.config import evaluate_from_config, expert_stage, train_policy
 from doi_torchrl.pipeline.runs import resolve_device
 
-VARIANTS = {
-    "single_fit": {},
-    "weighted_loss": {"mode": "weighted"},
-    "no_phase_clock": {"phase_clock": False},
-    "tempered_0.5": {"temperature": 0.5},
-    "mixture_3": {"components": 3},
-    "bc_steps_x2": {"preset.bc_steps": 12000},
-    "shared_network": {"per_skill_networks": False},
-    "shared_best_of_3": {"per_skill_networks": False, "select": 3},
-    "crn_best_of_3": {"select": 3, "common_random_numbers": True},
-    "best_of_3": {"select": 3},
-    "average_of_3": {"select": 3, "combine": "average"},
-    "cosine_best_of_3": {"select": 3, "lr_schedule": "cosine"},
-    "cosine_average_of_3": {"select": 3, "combine": "average", "lr_schedule": "cosine"},
-    "cosine_average_of_5": {"select": 5, "combine": "average", "lr_schedule": "cosine"},
-    "cosine_average_of_8": {"select": 8, "combine": "average", "lr_schedule": "cosine"},
-    # the recipe default
-    "cosine_average_of_16": {"select": 16, "combine": "average", "lr_schedule": "cosine"},
-}
+#: the dropout rates the study fits by default (0: plain weighted BC; 0.3: the recipe's default)
+DEFAULT_DROPOUT = (0.0, 0.1, 0.3, 0.5)
 
 
-#: every variant changes this single fit (one BC run on all of D_O, constant learning rate)
-SINGLE_FIT = ExtractionConfig(select=1, combine="best", lr_schedule="constant")
-
-
-def fit(cfg, data, log_eta, device, seed: int, variant: dict, fits: dict | None = None):
-    """``variant``: ExtractionConfig fields, and ``preset.<field>`` entries for the preset.
-
-    ``fits`` caches the candidates of every ``select > 1`` fit, so that the variants that only
-    combine the same candidates differently (``best_of_3``, ``average_of_3``) share one fit."""
-    preset = {k.removeprefix("preset."): v for k, v in variant.items() if k.startswith("preset.")}
-    fields = {k: v for k, v in variant.items() if not k.startswith("preset.")}
-    extraction = dataclasses.replace(SINGLE_FIT, **fields)
-    if preset:
-        cfg = dataclasses.replace(cfg, preset=dataclasses.replace(cfg.preset, **preset))
-    if extraction.select > 1:  # fit the candidates once, as an ensemble, then combine them
-        ensemble = dataclasses.replace(extraction, combine="average")
-        key = repr((ensemble, cfg.preset))
-        fits = {} if fits is None else fits
-        if key not in fits:
-            fits[key] = train_policy(cfg, data, log_eta, device, ensemble, seed=seed)
-        cached = fits[key]
-        scores = cached.selection_scores
-        if extraction.combine == "average":
-            actor = cached
-        else:  # best_candidate writes into its first candidate: work on copies
-            actor = best_candidate(copy.deepcopy(list(cached.members)), scores)
-    else:
-        actor = train_policy(cfg, data, log_eta, device, extraction, seed=seed)
-        scores = None
-    return actor, ({"held_out_log_likelihood": scores} if scores else {})
-
-
-def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
+def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
     signature = read_json(run_dir / "config.json", "run config")
     # a run recorded before the option existed was trained without absorbing states
     signature.setdefault("absorbing_states", False)
+    # extraction settings of an earlier version are not this version's: take this one's
+    signature["extraction"] = {
+        k: v
+        for k, v in signature.get("extraction", {}).items()
+        if k in {f.name for f in dataclasses.fields(ExtractionConfig)}
+    }
     cfg: DOISolo12Config = validate_config({**signature, "progress": False}, DOISolo12Config)
     data, ratios = expert_stage(cfg, device)
     loss = doi_loss_from_config(data, cfg)
@@ -137,9 +67,10 @@ def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
     eta = log_eta[:n].exp()
     height = data.transitions_td["base_height"].reshape(-1, 1)
     data_heights = (eta * height).sum(0) / eta.sum(0)
-    rows, fits = [], {}
-    for name, variant in variants.items():
-        actor, extra = fit(cfg, data, log_eta, device, int(cfg.seed), variant, fits)
+    rows = []
+    for rate in rates:
+        extraction = dataclasses.replace(cfg.extraction, dropout=float(rate))
+        actor = train_policy(cfg, data, log_eta, device, extraction, seed=int(cfg.seed))
         result, _ = evaluate_from_config(cfg, data, actor, cfg.num_skills, device)
         heights = torch.tensor([s["base_height"] for s in result.per_skill])
         corr = torch.corrcoef(torch.stack([heights, data_heights.float()]))[0, 1]
@@ -148,7 +79,7 @@ def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
                 "run": run_dir.name,
                 "seed": int(cfg.seed),
                 "epsilon": float(cfg.epsilon),
-                "variant": name,
+                "dropout": float(rate),
                 "return_pct_expert": result.return_pct_expert,
                 "height_span_cm": 100 * float(heights.max() - heights.min()),
                 "base_height_std_cm": 100 * result.base_height_std,
@@ -158,7 +89,6 @@ def study_run(run_dir: Path, variants: dict, device) -> list[dict]:
                 "skill_heights": heights.tolist(),
                 "weighted_data_heights": data_heights.tolist(),
                 "policy_height_ranks": weighted_rank(eta, height, heights.tolist()),
-                **extra,
             }
         )
         print(json.dumps(rows[-1]), flush=True)
@@ -174,9 +104,9 @@ def table(rows: list[dict]) -> str:
         "height_corr_with_weights",
         "height_abs_error_cm",
     ]
-    lines = ["| variant | runs | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
-    for name in dict.fromkeys(r["variant"] for r in rows):
-        sel = [r for r in rows if r["variant"] == name]
+    lines = ["| dropout | runs | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for name in dict.fromkeys(r["dropout"] for r in rows):
+        sel = [r for r in rows if r["dropout"] == name]
         cells = []
         for c in cols:
             v = torch.tensor([float(r[c]) for r in sel])
@@ -192,7 +122,13 @@ def table(rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="finished doi_solo12 run directories")
-    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument(
+        "--dropout",
+        nargs="+",
+        type=float,
+        default=list(DEFAULT_DROPOUT),
+        help="extraction.dropout rates to fit",
+    )
     parser.add_argument("--out", type=Path, default=None, help="markdown table (and .json)")
     parser.add_argument("--device", default="auto")
     args = parser.parse_args(argv)
@@ -202,7 +138,7 @@ def main(argv: list[str] | None = None) -> str:
             sys.exit(f"extraction_study: {run} holds no DOI checkpoint (checkpoints/checkpoint.pt)")
     rows = []
     for run in args.runs:
-        rows += study_run(run, {k: VARIANTS[k] for k in args.variants}, device)
+        rows += study_run(run, args.dropout, device)
     text = table(rows)
     print(text)
     if args.out is not None:

@@ -6,8 +6,8 @@
 Imitation from expert *states* only and a mostly random D_O (Ma et al. 2022; the paper's eq. 4):
   1. state discriminator c(s) on (v_x, v_y, ω_z)        -> reward R_E = log c/(1-c)
   2. SMODICE value V_E (KL dual, eq. 11)                  -> η_Ẽ(s, a) for every transition
-  3. weighted BC on η_Ẽ: the DOI recipe's extraction with |Z| = 1 (``extraction.*``; by default
-     the mean action of 3 fits with a cosine learning rate, ``extraction.select=1``: one fit)
+  3. weighted BC on η_Ẽ: the DOI recipe's extraction with |Z| = 1 (``extraction.*``: one
+     network, observation noise, a cosine learning rate)
   4. evaluation in Solo12Env: return as % of the scripted expert's, with the same initial states.
 It shares the data, the cached expert ratios and the presets with recipes/doi_solo12.py.
 """
@@ -75,7 +75,7 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     # 3. weighted BC on η_Ẽ (one "skill")
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
-        actor = actor_from_config(cfg, data, 1, extraction=cfg.extraction).to(device)
+        actor = actor_from_config(cfg, data, 1, cfg.extraction).to(device)
         actor.load_state_dict(load_torch(policy_file, "policy", map_location=device))
     else:
         actor = train_policy(

@@ -330,7 +330,7 @@ def test_policy_extraction_never_reads_absorbing_rows(monkeypatch):
     )
     log_w = torch.zeros(total, 2)
     log_w[n:] = 30.0  # all the mass on s_abs: extraction must still ignore it
-    train_policy(cfg, data, log_w, "cpu", ExtractionConfig(select=1))
+    train_policy(cfg, data, log_w, "cpu", ExtractionConfig())
     (sampler,) = seen
     assert sampler.data.shape == (n,) and sampler.weights.shape == (n, 2)
     torch.testing.assert_close(sampler.weights.mean(0), torch.ones(2))

@@ -680,8 +680,9 @@ def test_smodice_recipe_resumes_its_policy(data_dir, tmp_path):
 
 
 def test_extraction_study_refits_a_finished_runs_weights(tiny_run, tmp_path, monkeypatch):
-    """``recipes/extraction_study.py`` on a finished run: one row per variant, each policy's rank
-    among its weights' data heights, and the table written where ``--out`` says."""
+    """``recipes/extraction_study.py`` on a finished run: one row per dropout rate, each policy's
+    rank among its weights' data heights, and the table written where ``--out`` says; with and
+    without dropout the fits differ."""
     spec = importlib.util.spec_from_file_location(
         "extraction_study", DOI_RECIPE.with_name("extraction_study.py")
     )
@@ -690,35 +691,12 @@ def test_extraction_study_refits_a_finished_runs_weights(tiny_run, tmp_path, mon
     monkeypatch.chdir(tmp_path)  # the expert-ratio cache of a user's data_dir is cwd-relative
     out_dir, _ = tiny_run
     out = tmp_path / "study" / "table.md"
-    variants = ["single_fit", "crn_best_of_3", "best_of_3", "average_of_3"]
-    text = study.main([str(out_dir), "--variants", *variants, "--out", str(out)])
+    text = study.main([str(out_dir), "--dropout", "0", "0.3", "--out", str(out)])
     rows = json.loads(out.with_suffix(".json").read_text())
-    assert [r["variant"] for r in rows] == variants
+    assert [r["dropout"] for r in rows] == [0.0, 0.3]
     for row in rows:
         assert len(row["skill_heights"]) == NUM_SKILLS
         assert all(0.0 <= r <= 1.0 for r in row["policy_height_ranks"])
         assert row["height_span_cm"] >= 0.0 and row["falls"] >= 0
-    assert len(rows[1]["held_out_log_likelihood"]) == 3  # three candidates, a score per skill each
-    # best_of_3 and average_of_3 combine the same three fits (one fit, two policies)
-    assert rows[2]["held_out_log_likelihood"] == rows[3]["held_out_log_likelihood"]
-    assert rows[2]["held_out_log_likelihood"] != rows[1]["held_out_log_likelihood"]
-    assert out.read_text() == text + "\n" and "| crn_best_of_3 | 1 |" in text
-
-
-def test_averaged_extraction_runs_resumes_and_exports(recipe, data_dir, tmp_path):
-    """``extraction.combine=average``: the saved policy holds every candidate, a resumed run
-    loads it instead of fitting again, and the exported programs act like the ensemble."""
-    out_dir = tmp_path / "average"
-    cfg = compose_cfg(
-        tiny_overrides(data_dir, out_dir, "logger=none", "extraction.combine=average")
-    )
-    first = recipe.run(cfg)
-    policy = out_dir / "checkpoints" / "policy.pt"
-    state = torch.load(policy, weights_only=True)
-    fits = {str(k) for k in range(cfg.extraction.select)}  # members.<k>.…: one per fit
-    assert cfg.extraction.select == 16 and {k.split(".")[1] for k in state} == fits
-    assert first["extraction"]["combine"] == "average"
-    stamp = policy.stat().st_mtime_ns
-    second = recipe.run(cfg)
-    assert policy.stat().st_mtime_ns == stamp  # loaded, not fitted again
-    assert without_times(second) == without_times(first)
+    assert rows[0]["skill_heights"] != rows[1]["skill_heights"]
+    assert out.read_text() == text + "\n" and "| 0.3 | 1 |" in text

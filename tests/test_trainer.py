@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 import re
 
@@ -320,7 +321,9 @@ def test_extract_policy_logs_and_fits_the_weighted_skills(problem, tmp_path):
     logger = CSVLogger("bc", log_dir=str(tmp_path))
     hist = extract_policy(actor, sampler, 120, lr=0.1, progress=False, logger=logger, log_every=50)
     assert hist["step"] == [0, 50, 100, 119] and list(hist) == ["step", "loss_actor", "lr"]
-    assert hist["lr"] == pytest.approx([0.1] * 4)  # extract_policy's default: a constant rate
+    # the rate anneals from lr to 0 over the steps (cosine)
+    cosine = [0.05 * (1 + math.cos(math.pi * k / 120)) for k in (0, 50, 100, 119)]
+    assert hist["lr"] == pytest.approx(cosine)
     assert hist["loss_actor"][-1] < hist["loss_actor"][0]
     logged = tmp_path / "bc" / "scalars" / "extraction"
     assert sorted(p.name for p in logged.iterdir()) == ["loss_actor.csv", "lr.csv"]

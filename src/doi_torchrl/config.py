@@ -7,12 +7,12 @@ there, with the key), and :func:`validate_config` builds the dataclasses, whose
 ``__post_init__`` checks the ranges, before the recipe writes anything.
 
 The command line keeps the flat layout users' scripts and sweep files rely on (``epsilon=``,
-``seed=``, ``preset.batch_size=``, ``extraction.select=``): a recipe's config inherits the flat
+``seed=``, ``preset.batch_size=``, ``extraction.temperature=``): a recipe's config inherits the flat
 stage dataclasses (:class:`RunConfig`, :class:`DataConfig`, :class:`ExpertRatioConfig`,
 :class:`DOIConfig`) and nests :class:`PresetConfig` (the sizes of every stage) and
 :class:`ExtractionConfig`.
 
-    python recipes/doi_solo12.py preset=tiny epsilon=2 extraction.select=1 preset.bc_steps=500
+    python recipes/doi_solo12.py preset=tiny epsilon=2 extraction.temperature=0.5 seed=1
     python recipes/doi.py task=minari task.offline=<id> task.expert=<id> preset=tiny
 """
 
@@ -193,64 +193,22 @@ class DOIConfig:
         return errors
 
 
-#: the values of ``extraction.mode``, ``extraction.combine`` and ``extraction.lr_schedule``
-#: (``SkillWeightedSampler`` and ``extract_policy`` accept the same)
-EXTRACTION_MODES = ("sample", "weighted")
-EXTRACTION_COMBINES = ("best", "average")
-LR_SCHEDULES = ("constant", "cosine")
-
-
 @dataclass
 class ExtractionConfig:
-    """Stage 4: skill policies π(a|s, z) by weighted BC on the fixed η_z (``extraction.*``)."""
+    """Stage 4: skill policies π(a|s, z) by weighted BC on the fixed η_z (``extraction.*``): one
+    network per skill, rows drawn ∝ η_z^τ over all of D_O, a cosine learning rate."""
 
-    mode: str = "sample"  # sample: rows drawn ∝ η_z | weighted: uniform rows, loss η_z·log π
+    # dropout on the policy's hidden units while BC fits it, none when it acts: without it skills
+    # with the same weights walk up to 10 cm apart (docs/RESULTS.md, "Policy extraction")
+    dropout: float = 0.3
     temperature: float = 1.0  # η_z^τ; τ < 1 lowers variance, biased towards D_O (1: unbiased)
-    phase_clock: bool = True  # the policy reads the gait-phase clock (sin, cos)
-    # Gaussian components of π's head (1: one Tanh-Gaussian; K > 1: a mixture whose
-    # deterministic action is the most probable component's mean, for multimodal weighted data)
-    components: int = 1
-    # one network per skill, run batched (the skills share no parameters; with select > 1 each
-    # skill keeps its own best candidate) | false: one network reading the one-hot skill
-    per_skill_networks: bool = True
-    # common random numbers across skills: the per-skill networks start from one initialisation
-    # and every skill's rows come from one set of uniforms (inverse CDF of its own η_z), so
-    # identical η_z give identical policies; nearly identical η_z still diverge in training
-    # (recipes/extraction_study.py, variant crn_best_of_3), hence off by default
-    common_random_numbers: bool = False
-    # fit this many BC seeds on 1 - held_out of D_O, each scored by its held-out η-weighted
-    # log-likelihood, and combine them as `combine` says (1: one fit on all of D_O); with one
-    # network per skill they train together, as one stack of select·Z networks. Sixteen: where
-    # the skills' weights coincide (ε = 0), the skills' means of sixteen fits walk within 0.3-1.2
-    # cm of each other, where eight fits left up to 2.3 cm (docs/RESULTS.md, "Policy extraction")
-    select: int = 16
-    held_out: float = 0.1  # share of D_O held out for that selection
-    # what the select candidates become: average (every skill acts by the mean of its
-    # candidates' deterministic actions, a deep ensemble) | best (each skill keeps its candidate
-    # with the best held-out score); recipes/extraction_study.py measures both
-    combine: str = "average"
-    # BC learning rate over the steps: cosine (annealed to 0 at the last step, so the policy is
-    # not one noisy iterate of a constant-rate Adam) | constant
-    lr_schedule: str = "cosine"
 
     def __post_init__(self) -> None:
         errors = []
-        if self.mode not in EXTRACTION_MODES:
-            errors.append(f"extraction.mode must be sample | weighted, got {self.mode!r}")
+        if not (_is_number(self.dropout) and 0 <= self.dropout < 1):
+            errors.append(f"extraction.dropout must lie in [0, 1), got {self.dropout!r}")
         if not 0.0 < self.temperature <= 1.0:
             errors.append(f"extraction.temperature must lie in (0, 1], got {self.temperature!r}")
-        if self.combine not in EXTRACTION_COMBINES:
-            errors.append(f"extraction.combine must be best | average, got {self.combine!r}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            errors.append(
-                f"extraction.lr_schedule must be constant | cosine, got {self.lr_schedule!r}"
-            )
-        if self.select < 1:
-            errors.append(f"extraction.select must be an integer >= 1, got {self.select!r}")
-        if self.components < 1:
-            errors.append(f"extraction.components must be an integer >= 1, got {self.components!r}")
-        if self.select > 1 and not 0.0 < self.held_out < 1.0:
-            errors.append(f"extraction.held_out must lie in (0, 1), got {self.held_out!r}")
         _refuse(errors)
 
 
@@ -327,7 +285,7 @@ class SMODICESolo12Config(RunConfig, DataConfig, ExpertRatioConfig):
     """``recipes/smodice_solo12.py``: data, expert ratios, one policy, evaluation."""
 
     preset: PresetConfig = field(default_factory=PresetConfig)
-    # the policy's weighted BC on η_Ẽ: DOI's extraction with one skill (the mean of 3 fits)
+    # the policy's weighted BC on η_Ẽ: DOI's extraction with one skill
     extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
 
     def __post_init__(self) -> None:

@@ -19,14 +19,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
-
-from doi_torchrl.distributions import TanhGaussianMixture, most_probable_mean
 
 __all__ = [
     "AbsorbingInput",
-    "ActorAverage",
     "DeployablePolicy",
     "ExportedPolicy",
     "FeatureProjection",
@@ -79,12 +75,23 @@ class SkillEnsembleMLP(nn.Module):
     rows, skill 0 first: what :class:`~doi_torchrl.trainers.extraction.SkillWeightedSampler`
     draws in ``"sample"`` mode) runs each block through its own member only, one ``bmm`` per
     layer: the same outputs up to float rounding, for 1/Z of the arithmetic.
+
+    ``dropout`` p: in training mode (``module.train()``) every hidden unit is zeroed with
+    probability p (and the others scaled by 1/(1 − p)) after its ReLU; in ``eval()`` mode none.
     """
 
     def __init__(
-        self, in_features: int, out_features: int, hidden: Sequence[int], num_members: int
+        self,
+        in_features: int,
+        out_features: int,
+        hidden: Sequence[int],
+        num_members: int,
+        dropout: float = 0.0,
     ) -> None:
         super().__init__()
+        if not 0.0 <= dropout < 1.0:  # NaN fails too
+            raise ValueError(f"SkillEnsembleMLP: dropout must lie in [0, 1), got {dropout!r}")
+        self.dropout = float(dropout)
         sizes = [int(in_features), *[int(h) for h in hidden], int(out_features)]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -96,33 +103,6 @@ class SkillEnsembleMLP(nn.Module):
             self.biases.append(
                 nn.Parameter(torch.empty(num_members, fan_out).uniform_(-bound, bound))
             )
-
-    @torch.no_grad()
-    def broadcast_member(self, member: int = 0) -> None:
-        """Give every member member ``member``'s parameters (one initialisation for all skills:
-        members trained on the same rows then stay equal)."""
-        for param in [*self.weights, *self.biases]:
-            param.copy_(param[member : member + 1].expand_as(param))
-
-    @torch.no_grad()
-    def copy_member(self, member: int, source: SkillEnsembleMLP) -> None:
-        """Overwrite member ``member``'s parameters with ``source``'s member of the same index."""
-        self.copy_members(source, member, member, 1)
-
-    @torch.no_grad()
-    def copy_members(self, source: SkillEnsembleMLP, start: int, source_start: int, count: int):
-        """Overwrite members ``start … start + count − 1`` with ``source``'s members
-        ``source_start …`` (e.g. one fit's Z networks into or out of a stack of several fits'
-        networks). Layer sizes must agree."""
-        for mine, theirs in zip(
-            [*self.weights, *self.biases], [*source.weights, *source.biases], strict=True
-        ):
-            if mine.shape[1:] != theirs.shape[1:]:
-                raise ValueError(
-                    f"copy_members: layer shapes differ, {tuple(mine.shape[1:])} here and "
-                    f"{tuple(theirs.shape[1:])} in the source"
-                )
-            mine[start : start + count].copy_(theirs[source_start : source_start + count])
 
     def forward(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]  # any leading batch dimensions
@@ -154,15 +134,22 @@ class SkillEnsembleMLP(nn.Module):
         h = x.reshape(members, -1, x.shape[-1])
         h = torch.bmm(h, self.weights[0]) + self.biases[0].unsqueeze(1)
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = torch.bmm(torch.relu(h), w) + b.unsqueeze(1)
+            h = torch.bmm(self.hidden_activation(h), w) + b.unsqueeze(1)
         return h.reshape(-1, h.shape[-1])
+
+    def hidden_activation(self, h: torch.Tensor) -> torch.Tensor:
+        """ReLU, then dropout in training mode."""
+        h = torch.relu(h)
+        if self.dropout and self.training:
+            h = nn.functional.dropout(h, self.dropout, training=True)
+        return h
 
     def _forward_every_member(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """Every row through every member, each row keeping its skill's output (any mix of
         skills, also soft ones)."""
         h = torch.einsum("bi,zio->bzo", x, self.weights[0]) + self.biases[0]
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = torch.einsum("bzi,zio->bzo", torch.relu(h), w) + b
+            h = torch.einsum("bzi,zio->bzo", self.hidden_activation(h), w) + b
         return (h * skill.to(h.dtype).unsqueeze(-1)).sum(-2)
 
 
@@ -216,8 +203,7 @@ def make_value_network(
 
 
 class _SkillActorNet(nn.Module):
-    """``[standardise(obs), skill] -> (loc, scale)`` for a Gaussian head, or
-    ``(logits [B, K], loc [B, K, A], scale [B, K, A])`` for a K-component mixture head."""
+    """``[standardise(obs), skill] -> (loc, scale)`` of a Tanh-Gaussian head."""
 
     def __init__(
         self,
@@ -227,52 +213,40 @@ class _SkillActorNet(nn.Module):
         stats: tuple[torch.Tensor, torch.Tensor] | None,
         hidden: Sequence[int],
         obs_indices: Sequence[int] | None = None,
-        components: int = 1,
         per_skill: bool = False,
+        dropout: float = 0.0,
     ) -> None:
         super().__init__()
-        if int(components) < 1:
-            raise ValueError(f"the actor's components must be an integer >= 1, got {components}")
         idx = torch.arange(obs_dim) if obs_indices is None else torch.as_tensor(obs_indices)
         if idx.numel() == 0 or int(idx.min()) < 0 or int(idx.max()) >= obs_dim:
             raise ValueError(f"obs_indices must select features of the {obs_dim}-dim observation")
+        if dropout and not per_skill:
+            raise ValueError("dropout needs per_skill=True")
         self.obs_dim = int(obs_dim)
         self.register_buffer("obs_indices", idx.long())
         if stats is not None:
             stats = (torch.as_tensor(stats[0])[idx], torch.as_tensor(stats[1])[idx])
         self.standardize = _stats(stats, idx.numel())
-        self.components = int(components)
         self.action_dim = int(action_dim)
-        extra = 0 if self.components == 1 else self.components  # the mixture's logits
-        out_features = 2 * action_dim * self.components + extra
         self.per_skill = bool(per_skill)
         if self.per_skill:  # one network per skill, run batched
-            self.body = SkillEnsembleMLP(idx.numel(), out_features, hidden, num_skills)
+            self.body = SkillEnsembleMLP(
+                idx.numel(), 2 * action_dim, hidden, num_skills, dropout=dropout
+            )
         else:  # one network reading [s, one-hot z]
-            self.body = mlp(idx.numel() + num_skills, out_features, hidden)
+            self.body = mlp(idx.numel() + num_skills, 2 * action_dim, hidden)
         self.params = NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-3)
 
     def forward(self, obs: torch.Tensor, skill: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        obs = obs.index_select(-1, self.obs_indices)
+        x = self.standardize(obs.index_select(-1, self.obs_indices))
         if self.per_skill:
-            out = self.body(self.standardize(obs), skill)
-        else:
-            out = self.body(torch.cat([self.standardize(obs), skill.to(obs.dtype)], dim=-1))
-        if self.components == 1:
-            return self.params(out)
-        k, a = self.components, self.action_dim
-        logits, rest = out[..., :k], out[..., k:]
-        loc, scale = self.params(rest.reshape(*rest.shape[:-1], k, 2 * a))
-        return logits, loc, scale
+            return self.params(self.body(x, skill))
+        return self.params(self.body(torch.cat([x, skill.to(x.dtype)], dim=-1)))
 
     def deterministic_action(self, obs: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
-        """``tanh`` of the mean of the (most probable) component: what the actor does in its
-        deterministic mode."""
-        if self.components == 1:
-            loc, _ = self(obs, skill)
-            return torch.tanh(loc)
-        logits, loc, _ = self(obs, skill)
-        return torch.tanh(most_probable_mean(logits, loc))
+        """``tanh(loc)``: what the actor does in its deterministic mode."""
+        loc, _ = self(obs, skill)
+        return torch.tanh(loc)
 
 
 def make_actor(
@@ -284,32 +258,29 @@ def make_actor(
     obs_key: NestedKey = "observation",
     hidden: Sequence[int] = (256, 256),
     obs_indices: Sequence[int] | None = None,
-    components: int = 1,
     per_skill: bool = False,
+    dropout: float = 0.0,
 ) -> ProbabilisticActor:
     """π(a | s, z): a Tanh-Gaussian ``ProbabilisticActor`` on ``[-1, 1]`` reading ``obs_key`` and
     ``"skill"`` (one-hot ``[B, Z]``). Its deterministic action is ``tanh(loc)``.
 
-    ``components`` K > 1 gives a mixture of K Tanh-Gaussians
-    (:class:`~doi_torchrl.distributions.TanhGaussianMixture`, writing ``"logits"``, ``"loc"``
-    ``[B, K, A]`` and ``"scale"``), whose deterministic action is ``tanh`` of the most probable
-    component's mean: for weighted data with several modes per state. ``per_skill=True`` gives
-    every skill its own network (:class:`SkillEnsembleMLP`) instead of one network reading the
-    one-hot skill.
+    ``per_skill=True`` gives every skill its own network (:class:`SkillEnsembleMLP`: the skills
+    share no parameters; what policy extraction fits) instead of one network reading the
+    one-hot skill. ``dropout`` p (with ``per_skill``): dropout on the hidden units in training
+    mode (:class:`SkillEnsembleMLP`); put the actor in ``eval()`` mode to act.
 
-    ``obs_indices`` restricts the policy to some features of the observation (e.g. without the
-    gait-phase clock); the full observation is still what it is fed, so exported policies keep
-    the env's observation layout."""
+    ``obs_indices`` restricts the policy to some features of the observation; the full
+    observation is still what it is fed, so exported policies keep the env's observation
+    layout."""
     net = _SkillActorNet(
-        obs_dim, action_dim, num_skills, stats, hidden, obs_indices, components, per_skill
+        obs_dim, action_dim, num_skills, stats, hidden, obs_indices, per_skill, dropout
     )
-    dist_keys = ["loc", "scale"] if net.components == 1 else ["logits", "loc", "scale"]
-    module = TensorDictModule(net, in_keys=[obs_key, "skill"], out_keys=dist_keys)
+    module = TensorDictModule(net, in_keys=[obs_key, "skill"], out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
-        in_keys=dist_keys,
+        in_keys=["loc", "scale"],
         out_keys=["action"],
-        distribution_class=TanhNormal if net.components == 1 else TanhGaussianMixture,
+        distribution_class=TanhNormal,
         distribution_kwargs={"low": -1.0, "high": 1.0},
         return_log_prob=False,
     )
@@ -374,41 +345,6 @@ class FeatureProjection(TensorDictModuleBase):
         return td
 
 
-class ActorAverage(TensorDictModuleBase):
-    """A deep ensemble of K actors built alike (:func:`make_actor`) acting as one π(a|s, z).
-
-    Deterministic (no exploration type set, or ``ExplorationType.DETERMINISTIC``): the mean of
-    the members' deterministic actions, which cancels much of the fit-to-fit noise of
-    weighted BC (independent seeds of one skill can walk at gait heights several cm apart).
-    ``ExplorationType.RANDOM``: the ensemble's predictive mixture, each row a sample of one
-    member drawn uniformly. Any other type is passed to the members and their actions averaged.
-    Reads the members' ``in_keys``, writes ``"action"``.
-    """
-
-    def __init__(self, actors: Sequence[ProbabilisticActor]) -> None:
-        super().__init__()
-        actors = list(actors)
-        if not actors:
-            raise ValueError("ActorAverage needs at least one actor")
-        keys = [list(a.in_keys) for a in actors]
-        if any(k != keys[0] for k in keys):
-            raise ValueError(f"ActorAverage: the actors read different keys: {keys}")
-        self.members = nn.ModuleList(actors)
-        self.in_keys = keys[0]
-        self.out_keys = ["action"]
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        inputs = td.select(*self.in_keys)
-        actions = torch.stack([m(inputs.copy()).get("action") for m in self.members])
-        if exploration_type() == ExplorationType.RANDOM:  # one member per row
-            pick = torch.randint(len(self.members), actions.shape[1:-1], device=actions.device)
-            action = actions.gather(0, pick[None, ..., None].expand_as(actions[:1]))[0]
-        else:
-            action = actions.mean(0)
-        td.set("action", action)
-        return td
-
-
 class SkillConditionedPolicy(TensorDictModuleBase):
     """Writes a fixed skill (one-hot ``"skill"``) per batch element, then runs the actor.
 
@@ -462,9 +398,7 @@ def _actor_net(actor: nn.Module, what: str = "expected") -> _SkillActorNet:
 
 class DeployablePolicy(nn.Module):
     """A plain ``observation -> action`` module for export (``torch.export``): the actor's
-    deterministic action (``tanh(loc)``; a mixture's most probable component; for an
-    :class:`ActorAverage`, the mean of its members' actions) for one fixed skill, normalisation
-    included.
+    deterministic action (``tanh(loc)``) for one fixed skill, normalisation included.
 
     Input: ``observation [B, obs_dim]``. Inside the exported program the observation is cast
     to float32 (a float64 observation is accepted, an exact copy for float32) and a NaN or inf
@@ -473,15 +407,10 @@ class DeployablePolicy(nn.Module):
     torch's shape guards; :func:`load_policy` gives the clear message).
     """
 
-    def __init__(
-        self, actor: ProbabilisticActor | ActorAverage, skill: int, num_skills: int
-    ) -> None:
+    def __init__(self, actor: ProbabilisticActor, skill: int, num_skills: int) -> None:
         super().__init__()
-        members = actor.members if isinstance(actor, ActorAverage) else [actor]
-        what = "DeployablePolicy expects an ActorAverage or"
-        nets = [_actor_net(m, what) for m in members]
-        self.nets = nn.ModuleList(nets)  # an ActorAverage: the mean of its members' actions
-        self.obs_dim = nets[0].obs_dim
+        self.net = _actor_net(actor, "DeployablePolicy expects")
+        self.obs_dim = self.net.obs_dim
         self.skill_index = int(skill)
         onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
         self.register_buffer("skill", onehot)
@@ -497,8 +426,7 @@ class DeployablePolicy(nn.Module):
             "float32 values",
         )
         skill = self.skill.expand(*observation.shape[:-1], self.skill.shape[-1])
-        actions = [net.deterministic_action(observation, skill) for net in self.nets]
-        return actions[0] if len(actions) == 1 else torch.stack(actions).mean(0)
+        return self.net.deterministic_action(observation, skill)
 
 
 class ExportedPolicy(nn.Module):

@@ -281,7 +281,7 @@ class RunMetrics(_JSONRecord):
         expert_ratios: diagnostics of the expert-ratio stage (free-form object).
         weights: weight diagnostics (ESS, max weight) as a flat object.
         features: the projections the discriminators read.
-        extraction: the policy-extraction settings and selection scores.
+        extraction: the policy-extraction settings.
         device: the device the run used.
         timings_s: seconds per stage.
         total_time_s: seconds for the whole run.

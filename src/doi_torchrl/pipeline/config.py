@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from doi_torchrl.config import ExtractionConfig
-from doi_torchrl.models import ActorAverage, _actor_net, make_actor
+from doi_torchrl.models import make_actor
 from doi_torchrl.pipeline.data import TaskData, build_task_data
 from doi_torchrl.pipeline.expert import ExpertRatios, train_expert_ratios
 
@@ -121,41 +121,16 @@ def expert_stage(
 
 
 def actor_from_config(
-    cfg: Any,
-    data: TaskData,
-    num_skills: int,
-    *,
-    phase_clock: bool = True,
-    components: int = 1,
-    per_skill: bool = False,
-    extraction: ExtractionConfig | None = None,
-    member: bool = False,
+    cfg: Any, data: TaskData, num_skills: int, extraction: ExtractionConfig
 ) -> torch.nn.Module:
-    """π(a|s, z) on the full observation, on the task's ``policy_observation`` indices, or
-    without the trailing gait-phase clock; a ``components``-Gaussian mixture head if > 1; one
-    network per skill with ``per_skill``. ``extraction`` (an :class:`ExtractionConfig`) gives
-    those three settings instead (the network that config trains, e.g. to load its weights);
-    with ``extraction.combine="average"`` that is an :class:`~doi_torchrl.models.ActorAverage`
-    of ``extraction.select`` such actors (``member=True``: one of them, as BC fits it)."""
-    if extraction is not None:
-        phase_clock = extraction.phase_clock
-        components = extraction.components
-        per_skill = extraction.per_skill_networks
-        if not member and extraction.combine == "average" and extraction.select > 1:
-            return ActorAverage(
-                [
-                    actor_from_config(cfg, data, num_skills, extraction=extraction, member=True)
-                    for _ in range(extraction.select)
-                ]
-            )
-    obs_indices = None
+    """The skill policy π(a|s, z) that extraction fits: one network per skill
+    (``make_actor(per_skill=True, dropout=extraction.dropout)``) on the full observation, or on
+    the task's ``policy_observation`` indices, with the preset's hidden widths; in ``eval()``
+    mode (no dropout: how it acts)."""
     task = getattr(data, "task", None)
+    obs_indices = None
     if task is not None and task.policy_observation is not None:
         obs_indices = [int(i) for i in task.policy_observation]
-    elif not phase_clock and "phase" in data.offline.observation_keys:
-        if data.offline.observation_keys[-1] != "phase":
-            raise ValueError("the gait-phase clock must be the last observation key to drop it")
-        obs_indices = list(range(data.obs_dim - 2))
     return make_actor(
         data.obs_dim,
         data.action_dim,
@@ -163,9 +138,9 @@ def actor_from_config(
         stats=data.observation_stats,
         hidden=tuple(cfg.preset.hidden),
         obs_indices=obs_indices,
-        components=components,
-        per_skill=per_skill,
-    )
+        per_skill=True,
+        dropout=extraction.dropout,
+    ).eval()
 
 
 def train_policy(
@@ -179,127 +154,35 @@ def train_policy(
     logger: Any = None,
 ) -> torch.nn.Module:
     """Weighted BC of a fresh π(a|s, z) on fixed log-weights ``[N, Z]`` (Lemma 3.2), as
-    ``extraction`` says. ``log_weights`` may hold the working copy's s_abs rows after D_O's N
-    transitions (``[N + K, Z]``): BC reads rows ``[:N]``, renormalised over them.
-
-    ``extraction.select > 1``: fit ``select`` policies (seeds ``seed + 1000 k``) on a random
-    ``1 − held_out`` of D_O and score each by its held-out η-weighted log-likelihood
-    (:func:`~doi_torchrl.trainers.extraction.held_out_log_likelihood`). ``extraction.combine``:
-    ``"best"`` keeps the highest-scoring one (model selection with offline data only), for each
-    skill separately with ``extraction.per_skill_networks`` (its own held-out term
-    ``E[η_z log π(a|s, z)]``, since the skills' networks share nothing); ``"average"`` keeps them
-    all as an :class:`~doi_torchrl.models.ActorAverage` (each skill acts by the mean of its
-    candidates' deterministic actions). Either way the scores are ``actor.selection_scores``.
-    """
-    from doi_torchrl.trainers.extraction import held_out_log_likelihood
-
-    # D_O's transitions only: the s_abs rows of a working copy with absorbing states have no
-    # action to imitate (weight 0, never sampled)
-    transitions = data.transitions_td
-    log_weights = log_weights[: transitions.shape[0]]
-    select, held_out = extraction.select, extraction.held_out
-    if select <= 1:
-        return _fit_policies(cfg, data, log_weights, device, extraction, [seed], logger)[0]
-    gen = torch.Generator().manual_seed(seed)
-    held = torch.rand(log_weights.shape[0], generator=gen) < held_out
-    rows = held.nonzero().squeeze(1)
-    train_weights = log_weights.masked_fill(held.unsqueeze(1), float("-inf"))
-    per_skill = extraction.per_skill_networks
-    seeds = [seed + 1000 * k for k in range(select)]
-    candidates = _fit_policies(cfg, data, train_weights, device, extraction, seeds, logger)
-    scores = [
-        held_out_log_likelihood(
-            actor, transitions, log_weights, rows, device=device, per_skill=per_skill
-        )
-        for actor in candidates
-    ]
-    if extraction.combine == "average":  # a deep ensemble of every candidate
-        actor = ActorAverage(candidates)
-    else:
-        actor = best_candidate(candidates, scores)
-    actor.selection_scores = scores  # held-out log-likelihood of every candidate (per skill)
-    return actor
-
-
-def best_candidate(candidates: list, scores: list) -> torch.nn.Module:
-    """The highest-scoring of ``candidates`` (actors of :func:`train_policy`'s fits, ``scores``
-    their held-out log-likelihoods). Per-skill scores (lists, one network per skill): for each
-    skill its best candidate's member, gathered in the first candidate (which is modified)."""
-    select = len(candidates)
-    if not isinstance(scores[0], list):  # one network for all skills: keep the best candidate
-        return candidates[max(range(select), key=lambda k: scores[k])]
-    best = candidates[0]  # independent networks: each skill keeps its best candidate's member
-    body = _skill_networks(best)
-    for z in range(len(scores[0])):
-        k = max(range(select), key=lambda k, z=z: scores[k][z])
-        body.copy_member(z, _skill_networks(candidates[k]))
-    return best
-
-
-def _skill_networks(actor: torch.nn.Module):
-    """The :class:`~doi_torchrl.models.SkillEnsembleMLP` of an actor built with one network per
-    skill (``actor_from_config(..., per_skill=True)``)."""
-    return _actor_net(actor).body
-
-
-def _fit_policies(cfg, data, log_weights, device, extraction: ExtractionConfig, seeds, logger):
-    """One BC fit per seed: the seed sets the fit's initialisation (and its sampler's stream).
-    With one network per skill in ``"sample"`` mode all fits train at once, as one stack of
-    F·Z networks fed F·B rows a step (``SkillWeightedSampler(fits=F)``), each fit's own B rows
-    through its own networks: F fits for the Python overhead of one. Otherwise one at a time."""
+    ``extraction`` says, on all of D_O. ``log_weights`` may hold the working copy's s_abs rows
+    after D_O's N transitions (``[N + K, Z]``): BC reads rows ``[:N]``, renormalised over them
+    (the s_abs rows have no action to imitate). ``seed`` sets the initialisation, the dropout
+    masks and the sampler's stream. Returns the actor in ``eval()`` mode."""
     from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 
-    crn = extraction.common_random_numbers
-    num_skills = log_weights.shape[1]
-    actors = []
-    for seed in seeds:  # each fit's initialisation, as a fit of its own would start
-        torch.manual_seed(seed)
-        actor = actor_from_config(cfg, data, num_skills, extraction=extraction, member=True)
-        if crn and extraction.per_skill_networks:  # one initialisation for every skill
-            _skill_networks(actor).broadcast_member(0)
-        actors.append(actor.to(device))
-    together = extraction.per_skill_networks and extraction.mode == "sample" and len(seeds) > 1
-    pairs = zip(actors, seeds, strict=True)
-    groups = [(actors, seeds[0])] if together else [([actor], s) for actor, s in pairs]
-    for group, seed in groups:
-        fits = len(group)
-        if fits == 1:
-            trained = group[0]
-        else:  # network f·Z + z of the stack is fit f's network of skill z
-            trained = actor_from_config(
-                cfg, data, fits * num_skills, extraction=extraction, member=True
-            ).to(device)
-            for f, actor in enumerate(group):
-                _skill_networks(trained).copy_members(
-                    _skill_networks(actor), f * num_skills, 0, num_skills
-                )
-        sampler = SkillWeightedSampler(
-            data.transitions_td,
-            log_weights,
-            cfg.preset.batch_size,
-            keys=["observation", "action"],
-            mode=extraction.mode,
-            temperature=extraction.temperature,
-            seed=seed,
-            device=device,
-            common_random_numbers=crn,
-            fits=fits,
-        )
-        extract_policy(
-            trained,
-            sampler,
-            cfg.preset.bc_steps,
-            lr=cfg.preset.lr,
-            lr_schedule=extraction.lr_schedule,
-            progress=cfg.progress,
-            logger=logger,
-        )
-        if fits > 1:
-            for f, actor in enumerate(group):
-                _skill_networks(actor).copy_members(
-                    _skill_networks(trained), 0, f * num_skills, num_skills
-                )
-    return actors
+    transitions = data.transitions_td
+    log_weights = log_weights[: transitions.shape[0]]
+    torch.manual_seed(seed)
+    actor = actor_from_config(cfg, data, log_weights.shape[1], extraction).to(device)
+    sampler = SkillWeightedSampler(
+        transitions,
+        log_weights,
+        cfg.preset.batch_size,
+        keys=["observation", "action"],
+        temperature=extraction.temperature,
+        seed=seed,
+        device=device,
+    )
+    actor.train()  # dropout while fitting
+    extract_policy(
+        actor,
+        sampler,
+        cfg.preset.bc_steps,
+        lr=cfg.preset.lr,
+        progress=cfg.progress,
+        logger=logger,
+    )
+    return actor.eval()
 
 
 def evaluate_from_config(

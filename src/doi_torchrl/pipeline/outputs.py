@@ -86,10 +86,16 @@ def plot_training(
     return save_figure(fig, path)
 
 
+#: control steps per video frame of :func:`write_skill_videos`
+VIDEO_FRAME_EVERY = 2
+
+
 def write_skill_videos(
     make_env, actor, num_skills: int, out_dir: str | os.PathLike, *, steps: int, seed: int = 0
 ) -> list[Path]:
-    """One MP4 per skill (env 0 of a 1-env ``Solo12Env``, tracking camera)."""
+    """One MP4 per skill (env 0 of a 1-env ``Solo12Env``, tracking camera), a frame every
+    :data:`VIDEO_FRAME_EVERY` control steps (25 fps at SOLO12's 50 Hz control: off-screen
+    rendering costs most of the time, about 30 ms a frame on a CPU)."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from doi_torchrl.envs import render_rollout
@@ -103,7 +109,7 @@ def write_skill_videos(
         policy = SkillConditionedPolicy(actor, torch.tensor([z], device=env.device), num_skills)
         path = out_dir / f"skill_{z}.mp4"
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            render_rollout(env, policy, path, max_steps=steps)
+            render_rollout(env, policy, path, max_steps=steps, every=VIDEO_FRAME_EVERY)
         env.close()
         paths.append(path if path.exists() else path.with_suffix(".gif"))
     return paths

@@ -12,11 +12,7 @@
 
 from doi_torchrl.io import atomic_save_torch as atomic_save
 from doi_torchrl.trainers.doi import DEFAULT_LRS, DOITrainer, default_device
-from doi_torchrl.trainers.extraction import (
-    SkillWeightedSampler,
-    extract_policy,
-    held_out_log_likelihood,
-)
+from doi_torchrl.trainers.extraction import SkillWeightedSampler, extract_policy
 from doi_torchrl.trainers.loop import logged_scalars, optimize, train_loop
 from doi_torchrl.trainers.pretrain import (
     precompute_expert_log_weights,
@@ -32,7 +28,6 @@ __all__ = [
     "atomic_save",
     "default_device",
     "extract_policy",
-    "held_out_log_likelihood",
     "logged_scalars",
     "optimize",
     "precompute_expert_log_weights",

@@ -7,7 +7,3 @@ preset:
   bc_steps: 3000
 extraction:
   temperature: 0.5
-  select: 3   # best of 3 BC fits per skill: one fit left a skill at the start (ε = 2, seed 2)
-  # docs/pointmaze.md was measured with the best of the 3 fits, at a constant BC learning rate
-  combine: best
-  lr_schedule: constant
