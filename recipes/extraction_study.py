@@ -31,7 +31,19 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   learning rate annealed to 0 (``extraction.lr_schedule=cosine``);
 * ``cosine_average_of_5`` / ``cosine_average_of_8`` / ``cosine_average_of_16``:
   ``cosine_average_of_3`` with five / eight / sixteen fits (``extraction.select=5`` / ``8`` /
-  ``16``); ``cosine_average_of_16`` is the recipe's default.
+  ``16``); ``cosine_average_of_16`` is the recipe's default;
+* iterate averaging of one fit (``extraction.averaging``): ``ema`` (an exponential moving average
+  of the parameters, decay 0.999, evaluated on the averaged copy; constant rate), ``ema_cosine``,
+  ``swa_cosine_tail`` (the plain mean of the iterates over the second half of a cosine rate),
+  ``crn_ema`` (with common random numbers);
+* a larger batch: ``cosine_batch_x4`` / ``ema_batch_x4`` / ``crn_ema_batch_x4`` (2048 rows a
+  step, the same number of steps);
+* cheaper ensembles: ``cosine_average_of_4`` / ``ema_average_of_4`` (four fits),
+  ``average_of_16_steps_1500`` / ``average_of_16_steps_750`` / ``average_of_8_steps_3000``
+  (fewer steps), ``average_of_16_batch_128`` (129 rows a step);
+* observation noise: ``noise_0.1`` / ``noise_0.3`` (one cosine-rate fit whose BC observations get
+  Gaussian noise of 0.1 / 0.3 times each feature's std over D_O), ``ema_noise_0.1`` /
+  ``ema_noise_0.3`` (with the EMA).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -81,6 +93,48 @@ VARIANTS = {
     "cosine_average_of_3": {"select": 3, "combine": "average", "lr_schedule": "cosine"},
     "cosine_average_of_5": {"select": 5, "combine": "average", "lr_schedule": "cosine"},
     "cosine_average_of_8": {"select": 8, "combine": "average", "lr_schedule": "cosine"},
+    "ema": {"averaging": "ema"},
+    "ema_cosine": {"averaging": "ema", "lr_schedule": "cosine"},
+    "swa_cosine_tail": {"averaging": "swa", "lr_schedule": "cosine"},
+    "cosine_single": {"lr_schedule": "cosine"},
+    "cosine_batch_x4": {"lr_schedule": "cosine", "preset.batch_size": 2048},
+    "ema_batch_x4": {"averaging": "ema", "preset.batch_size": 2048},
+    "crn_ema": {"averaging": "ema", "common_random_numbers": True},
+    "crn_ema_batch_x4": {
+        "averaging": "ema",
+        "common_random_numbers": True,
+        "preset.batch_size": 2048,
+    },
+    "cosine_average_of_4": {"select": 4, "combine": "average", "lr_schedule": "cosine"},
+    "ema_average_of_4": {"select": 4, "combine": "average", "averaging": "ema"},
+    "average_of_16_steps_1500": {
+        "select": 16,
+        "combine": "average",
+        "lr_schedule": "cosine",
+        "preset.bc_steps": 1500,
+    },
+    "average_of_8_steps_3000": {
+        "select": 8,
+        "combine": "average",
+        "lr_schedule": "cosine",
+        "preset.bc_steps": 3000,
+    },
+    "average_of_16_batch_128": {
+        "select": 16,
+        "combine": "average",
+        "lr_schedule": "cosine",
+        "preset.batch_size": 129,
+    },
+    "average_of_16_steps_750": {
+        "select": 16,
+        "combine": "average",
+        "lr_schedule": "cosine",
+        "preset.bc_steps": 750,
+    },
+    "noise_0.1": {"lr_schedule": "cosine", "obs_noise": 0.1},
+    "noise_0.3": {"lr_schedule": "cosine", "obs_noise": 0.3},
+    "ema_noise_0.1": {"averaging": "ema", "obs_noise": 0.1},
+    "ema_noise_0.3": {"averaging": "ema", "obs_noise": 0.3},
     # the recipe default
     "cosine_average_of_16": {"select": 16, "combine": "average", "lr_schedule": "cosine"},
 }
@@ -95,6 +149,26 @@ def fit(cfg, data, log_eta, device, seed: int, variant: dict, fits: dict | None 
 
     ``fits`` caches the candidates of every ``select > 1`` fit, so that the variants that only
     combine the same candidates differently (``best_of_3``, ``average_of_3``) share one fit."""
+    variant = dict(variant)
+    noise = variant.pop("obs_noise", 0.0)
+    if noise:
+        from doi_torchrl.trainers import extraction as _ex
+
+        std = data.transitions_td["observation"].float().std(0)
+        plain = _ex.SkillWeightedSampler.sample
+
+        def noisy(self, plain=plain, std=std):
+            batch = plain(self)
+            obs = batch["observation"]
+            eps = torch.randn(obs.shape, generator=self.generator).to(obs.device)
+            batch.set("observation", obs + noise * std.to(obs.device) * eps)
+            return batch
+
+        _ex.SkillWeightedSampler.sample = noisy
+        try:
+            return fit(cfg, data, log_eta, device, seed, variant, fits)
+        finally:
+            _ex.SkillWeightedSampler.sample = plain
     preset = {k.removeprefix("preset."): v for k, v in variant.items() if k.startswith("preset.")}
     fields = {k: v for k, v in variant.items() if not k.startswith("preset.")}
     extraction = dataclasses.replace(SINGLE_FIT, **fields)

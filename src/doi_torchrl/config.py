@@ -232,6 +232,10 @@ class ExtractionConfig:
     # BC learning rate over the steps: cosine (annealed to 0 at the last step, so the policy is
     # not one noisy iterate of a constant-rate Adam) | constant
     lr_schedule: str = "cosine"
+    # iterate averaging of the BC parameters (none | ema | swa; recipes/extraction_study.py)
+    averaging: str = "none"
+    ema_decay: float = 0.999  # the EMA's decay per step
+    swa_start: float = 0.5  # SWA averages from this share of the steps on
 
     def __post_init__(self) -> None:
         errors = []

@@ -292,6 +292,9 @@ def _fit_policies(cfg, data, log_weights, device, extraction: ExtractionConfig, 
             lr=cfg.preset.lr,
             lr_schedule=extraction.lr_schedule,
             progress=cfg.progress,
+            averaging=extraction.averaging,
+            ema_decay=extraction.ema_decay,
+            swa_start=extraction.swa_start,
             logger=logger,
         )
         if fits > 1:

@@ -30,6 +30,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from doi_torchrl.config import EXTRACTION_MODES, LR_SCHEDULES
 from doi_torchrl.device import resolve_device
@@ -164,6 +165,9 @@ def extract_policy(
     progress: bool = True,
     logger: Any = None,
     log_every: int = 100,
+    averaging: str = "none",
+    ema_decay: float = 0.999,
+    swa_start: float = 0.5,
 ) -> dict[str, list[float]]:
     """Train ``actor`` (a ``ProbabilisticActor`` reading ``"skill"``) by weighted BC.
 
@@ -194,6 +198,15 @@ def extract_policy(
     )
 
     fits = sampler.fits
+    # iterate averaging (extraction study only): "ema" keeps an exponential moving average of
+    # the parameters, "swa" their plain mean from step swa_start·steps on; the actor ends with
+    # the averaged parameters
+    averaged = None
+    if averaging == "ema":
+        averaged = AveragedModel(actor, multi_avg_fn=get_ema_multi_avg_fn(ema_decay))
+    elif averaging == "swa":
+        averaged = AveragedModel(actor)
+    first_avg = int(swa_start * steps) if averaging == "swa" else 0
 
     def update(step: int) -> TensorDictBase:
         rate = optimizer.param_groups[0]["lr"]  # this step's learning rate
@@ -202,12 +215,14 @@ def extract_policy(
         out = optimize(out, [optimizer], who="extract_policy", where=f"step {step}")
         if schedule is not None:
             schedule.step()
+        if averaged is not None and step >= first_avg:
+            averaged.update_parameters(actor)
         metrics = out.select("loss_actor")
         metrics.set("loss_actor", metrics.get("loss_actor") / fits)
         metrics.set("lr", torch.tensor(rate))
         return metrics
 
-    return train_loop(
+    history = train_loop(
         update,
         steps,
         logger=logger,
@@ -216,6 +231,11 @@ def extract_policy(
         desc="policy extraction",
         progress=progress,
     )
+    if averaged is not None:
+        with torch.no_grad():
+            for p, q in zip(actor.parameters(), averaged.module.parameters(), strict=True):
+                p.copy_(q)
+    return history
 
 
 @torch.no_grad()
