@@ -41,8 +41,8 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 * cheaper ensembles: ``cosine_average_of_4`` / ``ema_average_of_4`` (four fits),
   ``average_of_16_steps_1500`` / ``average_of_16_steps_750`` / ``average_of_8_steps_3000``
   (fewer steps), ``average_of_16_batch_128`` (129 rows a step);
-* observation noise: ``noise_0.1`` / ``noise_0.3`` (one cosine-rate fit whose BC observations get
-  Gaussian noise of 0.1 / 0.3 times each feature's std over D_O), ``ema_noise_0.1`` /
+* observation noise: ``noise_0.1`` / ``noise_0.3`` / ``noise_0.5`` (one cosine-rate fit whose BC
+  observations get Gaussian noise of 0.1 / 0.3 / 0.5 times each feature's std over D_O), ``ema_noise_0.1`` /
   ``ema_noise_0.3`` (with the EMA).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
@@ -133,6 +133,7 @@ VARIANTS = {
     },
     "noise_0.1": {"lr_schedule": "cosine", "obs_noise": 0.1},
     "noise_0.3": {"lr_schedule": "cosine", "obs_noise": 0.3},
+    "noise_0.5": {"lr_schedule": "cosine", "obs_noise": 0.5},
     "ema_noise_0.1": {"averaging": "ema", "obs_noise": 0.1},
     "ema_noise_0.3": {"averaging": "ema", "obs_noise": 0.3},
     # the recipe default
