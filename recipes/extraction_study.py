@@ -42,8 +42,11 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   ``average_of_16_steps_1500`` / ``average_of_16_steps_750`` / ``average_of_8_steps_3000``
   (fewer steps), ``average_of_16_batch_128`` (129 rows a step);
 * observation noise: ``noise_0.1`` / ``noise_0.3`` / ``noise_0.5`` (one cosine-rate fit whose BC
-  observations get Gaussian noise of 0.1 / 0.3 / 0.5 times each feature's std over D_O), ``ema_noise_0.1`` /
-  ``ema_noise_0.3`` (with the EMA).
+  observations get Gaussian noise of 0.1 / 0.3 / 0.5 times each feature's std over D_O),
+  ``ema_noise_0.1`` / ``ema_noise_0.3`` (with the EMA), ``crn_noise_0.3`` / ``crn_noise_0.5``
+  (with common random numbers: one initialisation for every skill, and every skill's rows and
+  noise from one draw per slot), ``noise_0.3_average_of_4`` / ``noise_0.5_average_of_4`` (the
+  mean of four noisy fits).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -134,6 +137,20 @@ VARIANTS = {
     "noise_0.1": {"lr_schedule": "cosine", "obs_noise": 0.1},
     "noise_0.3": {"lr_schedule": "cosine", "obs_noise": 0.3},
     "noise_0.5": {"lr_schedule": "cosine", "obs_noise": 0.5},
+    "crn_noise_0.3": {"lr_schedule": "cosine", "common_random_numbers": True, "obs_noise": 0.3},
+    "crn_noise_0.5": {"lr_schedule": "cosine", "common_random_numbers": True, "obs_noise": 0.5},
+    "noise_0.3_average_of_4": {
+        "select": 4,
+        "combine": "average",
+        "lr_schedule": "cosine",
+        "obs_noise": 0.3,
+    },
+    "noise_0.5_average_of_4": {
+        "select": 4,
+        "combine": "average",
+        "lr_schedule": "cosine",
+        "obs_noise": 0.5,
+    },
     "ema_noise_0.1": {"averaging": "ema", "obs_noise": 0.1},
     "ema_noise_0.3": {"averaging": "ema", "obs_noise": 0.3},
     # the recipe default
@@ -161,7 +178,13 @@ def fit(cfg, data, log_eta, device, seed: int, variant: dict, fits: dict | None 
         def noisy(self, plain=plain, std=std):
             batch = plain(self)
             obs = batch["observation"]
-            eps = torch.randn(obs.shape, generator=self.generator).to(obs.device)
+            if getattr(self, "common_random_numbers", False):  # one draw per slot, all skills
+                block = torch.randn(
+                    self.fits, 1, self.per_skill, obs.shape[-1], generator=self.generator
+                ).expand(self.fits, self.num_skills, self.per_skill, obs.shape[-1])
+                eps = block.reshape(obs.shape).to(obs.device)
+            else:
+                eps = torch.randn(obs.shape, generator=self.generator).to(obs.device)
             batch.set("observation", obs + noise * std.to(obs.device) * eps)
             return batch
 
