@@ -41,8 +41,9 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
 * cheaper ensembles: ``cosine_average_of_4`` / ``ema_average_of_4`` (four fits),
   ``average_of_16_steps_1500`` / ``average_of_16_steps_750`` / ``average_of_8_steps_3000``
   (fewer steps), ``average_of_16_batch_128`` (129 rows a step);
-* observation noise: ``noise_0.1`` / ``noise_0.3`` / ``noise_0.5`` (one cosine-rate fit whose BC
-  observations get Gaussian noise of 0.1 / 0.3 / 0.5 times each feature's std over D_O),
+* observation noise: ``noise_0.1`` / ``noise_0.3`` / ``noise_0.5`` / ``noise_0.75`` /
+  ``noise_1.0`` (one cosine-rate fit whose BC observations get Gaussian noise of that many times
+  each feature's std over D_O),
   ``ema_noise_0.1`` / ``ema_noise_0.3`` (with the EMA), ``crn_noise_0.3`` / ``crn_noise_0.5``
   (with common random numbers: one initialisation for every skill, and every skill's rows and
   noise from one draw per slot), ``noise_0.3_average_of_4`` / ``noise_0.5_average_of_4`` (the
@@ -137,6 +138,8 @@ VARIANTS = {
     "noise_0.1": {"lr_schedule": "cosine", "obs_noise": 0.1},
     "noise_0.3": {"lr_schedule": "cosine", "obs_noise": 0.3},
     "noise_0.5": {"lr_schedule": "cosine", "obs_noise": 0.5},
+    "noise_0.75": {"lr_schedule": "cosine", "obs_noise": 0.75},
+    "noise_1.0": {"lr_schedule": "cosine", "obs_noise": 1.0},
     "crn_noise_0.3": {"lr_schedule": "cosine", "common_random_numbers": True, "obs_noise": 0.3},
     "crn_noise_0.5": {"lr_schedule": "cosine", "common_random_numbers": True, "obs_noise": 0.5},
     "noise_0.3_average_of_4": {
