@@ -47,7 +47,9 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   ``ema_noise_0.1`` / ``ema_noise_0.3`` (with the EMA), ``crn_noise_0.3`` / ``crn_noise_0.5``
   (with common random numbers: one initialisation for every skill, and every skill's rows and
   noise from one draw per slot), ``noise_0.3_average_of_4`` / ``noise_0.5_average_of_4`` (the
-  mean of four noisy fits).
+  mean of four noisy fits);
+* dropout: ``dropout_0.1`` / ``dropout_0.3`` (one cosine-rate fit with dropout of that rate on its
+  hidden units while fitting, none when acting).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -154,6 +156,8 @@ VARIANTS = {
         "lr_schedule": "cosine",
         "obs_noise": 0.5,
     },
+    "dropout_0.1": {"lr_schedule": "cosine", "dropout": 0.1},
+    "dropout_0.3": {"lr_schedule": "cosine", "dropout": 0.3},
     "ema_noise_0.1": {"averaging": "ema", "obs_noise": 0.1},
     "ema_noise_0.3": {"averaging": "ema", "obs_noise": 0.3},
     # the recipe default
@@ -171,6 +175,15 @@ def fit(cfg, data, log_eta, device, seed: int, variant: dict, fits: dict | None 
     ``fits`` caches the candidates of every ``select > 1`` fit, so that the variants that only
     combine the same candidates differently (``best_of_3``, ``average_of_3``) share one fit."""
     variant = dict(variant)
+    dropout = variant.pop("dropout", 0.0)
+    if dropout:
+        from doi_torchrl.models import SkillEnsembleMLP
+
+        SkillEnsembleMLP.train_dropout = dropout
+        try:
+            return fit(cfg, data, log_eta, device, seed, variant, fits)
+        finally:
+            SkillEnsembleMLP.train_dropout = 0.0
     noise = variant.pop("obs_noise", 0.0)
     if noise:
         from doi_torchrl.trainers import extraction as _ex

@@ -81,6 +81,10 @@ class SkillEnsembleMLP(nn.Module):
     layer: the same outputs up to float rounding, for 1/Z of the arithmetic.
     """
 
+    #: dropout on the hidden units of skill-major (training) batches; 0 outside the extraction
+    #: study's ``dropout_*`` variants, which set it while fitting
+    train_dropout = 0.0
+
     def __init__(
         self, in_features: int, out_features: int, hidden: Sequence[int], num_members: int
     ) -> None:
@@ -154,7 +158,10 @@ class SkillEnsembleMLP(nn.Module):
         h = x.reshape(members, -1, x.shape[-1])
         h = torch.bmm(h, self.weights[0]) + self.biases[0].unsqueeze(1)
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
-            h = torch.bmm(torch.relu(h), w) + b.unsqueeze(1)
+            h = torch.relu(h)
+            if SkillEnsembleMLP.train_dropout:  # extraction study only: dropout while fitting
+                h = torch.nn.functional.dropout(h, SkillEnsembleMLP.train_dropout, training=True)
+            h = torch.bmm(h, w) + b.unsqueeze(1)
         return h.reshape(-1, h.shape[-1])
 
     def _forward_every_member(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
