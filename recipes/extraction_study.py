@@ -48,8 +48,8 @@ For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI chec
   (with common random numbers: one initialisation for every skill, and every skill's rows and
   noise from one draw per slot), ``noise_0.3_average_of_4`` / ``noise_0.5_average_of_4`` (the
   mean of four noisy fits);
-* dropout: ``dropout_0.1`` / ``dropout_0.3`` (one cosine-rate fit with dropout of that rate on its
-  hidden units while fitting, none when acting).
+* dropout: ``dropout_0.1`` / ``dropout_0.3`` / ``dropout_0.5`` (one cosine-rate fit with dropout
+  of that rate on its hidden units while fitting, none when acting).
 
 Reported per variant: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -158,6 +158,7 @@ VARIANTS = {
     },
     "dropout_0.1": {"lr_schedule": "cosine", "dropout": 0.1},
     "dropout_0.3": {"lr_schedule": "cosine", "dropout": 0.3},
+    "dropout_0.5": {"lr_schedule": "cosine", "dropout": 0.5},
     "ema_noise_0.1": {"averaging": "ema", "obs_noise": 0.1},
     "ema_noise_0.3": {"averaging": "ema", "obs_noise": 0.3},
     # the recipe default
