@@ -54,3 +54,22 @@ def test_open_run_dir_refuses_a_folder_this_or_another_process_holds(tmp_path):
             open_run_dir(out, {"epsilon": 1}, overwrite=True)
         assert json.loads((out / "config.json").read_text()) == {"epsilon": 1}
     assert prepare_out_dir(out, {"epsilon": 1}, overwrite=False) is True  # released
+
+
+def test_the_numerics_signature_names_threads_cpu_kernels_and_torch():
+    """Caches keyed on ``numerics_signature`` are not shared across thread counts, CPU vector
+    instruction sets or torch versions (each changes floating-point sums)."""
+    import torch
+
+    from doi_torchrl.device import numerics_signature
+
+    threads = torch.get_num_threads()
+    one = numerics_signature("cpu")
+    assert one == (
+        f"cpu:{threads}:{torch.backends.cpu.get_cpu_capability()}:torch{torch.__version__}"
+    )
+    torch.set_num_threads(threads + 1)
+    try:
+        assert numerics_signature("cpu") != one
+    finally:
+        torch.set_num_threads(threads)

@@ -24,8 +24,14 @@ def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
 
 
 def numerics_signature(device: str | torch.device | None = "auto") -> str:
-    """What a computation's floating-point results depend on besides its inputs and seeds:
-    ``"cpu:<torch threads>"`` (the thread count splits the reductions) or ``"cuda"``. A cache
-    keyed on it hands a run only results it would compute itself."""
+    """What a computation's floating-point results depend on besides its inputs and seeds: the
+    torch version and, on a CPU, the thread count (it may split the reductions) and the vector
+    instructions torch's kernels use (``torch.backends.cpu.get_cpu_capability()``, e.g. AVX2 or
+    AVX512: they order the sums differently), as ``"cpu:<threads>:<capability>:torch<version>"``;
+    on CUDA ``"cuda:<device name>:torch<version>"``. A cache keyed on it hands a run only
+    results it would compute itself."""
     device = resolve_device(device)
-    return f"cpu:{torch.get_num_threads()}" if device.type == "cpu" else device.type
+    if device.type == "cpu":
+        capability = torch.backends.cpu.get_cpu_capability()
+        return f"cpu:{torch.get_num_threads()}:{capability}:torch{torch.__version__}"
+    return f"{device.type}:{torch.cuda.get_device_name(device)}:torch{torch.__version__}"
