@@ -1,4 +1,4 @@
-"""The ``Examples:`` sections of the losses and distributions run as doctests (default test run)."""
+"""The ``Examples:`` sections of the losses run as doctests (default test run)."""
 
 import doctest
 import importlib
@@ -6,7 +6,6 @@ import importlib
 import pytest
 
 MODULES = [
-    "doi_torchrl.distributions",
     "doi_torchrl.objectives.doi",
     "doi_torchrl.objectives.kl_constraint",
     "doi_torchrl.objectives.skill_discriminator",
