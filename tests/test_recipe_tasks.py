@@ -326,7 +326,7 @@ def test_pointmaze_quick_calibration_leaves_other_tasks_and_presets_alone():
     maze = composed("task=pointmaze")
     assert (maze.preset.state_disc_steps, maze.preset.smodice_steps) == (2000, 4000)
     assert (maze.preset.doi_iterations, maze.preset.bc_steps) == (120, 3000)
-    assert maze.extraction.temperature == 0.5
+    assert (maze.extraction.temperature, maze.extraction.dropout) == (0.5, 0.0)
     # the command line still wins; other presets and tasks keep their own sizes
     assert composed("task=pointmaze", "preset.bc_steps=7").preset.bc_steps == 7
     for cfg in (composed("task=pointmaze", "preset=tiny"), composed("task=solo12"), composed()):
@@ -334,4 +334,4 @@ def test_pointmaze_quick_calibration_leaves_other_tasks_and_presets_alone():
         assert (cfg.preset.state_disc_steps, cfg.preset.doi_iterations, cfg.preset.bc_steps) == (
             preset
         )
-        assert cfg.extraction.temperature == 1.0
+        assert (cfg.extraction.temperature, cfg.extraction.dropout) == (1.0, 0.3)
