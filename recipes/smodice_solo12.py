@@ -7,7 +7,7 @@ Imitation from expert *states* only and a mostly random D_O (Ma et al. 2022; the
   1. state discriminator c(s) on (v_x, v_y, ω_z)        -> reward R_E = log c/(1-c)
   2. SMODICE value V_E (KL dual, eq. 11)                  -> η_Ẽ(s, a) for every transition
   3. weighted BC on η_Ẽ: the DOI recipe's extraction with |Z| = 1 (``extraction.*``: one
-     network, observation noise, a cosine learning rate)
+     network fitted with dropout, a cosine learning rate)
   4. evaluation in Solo12Env: return as % of the scripted expert's, with the same initial states.
 It shares the data, the cached expert ratios and the presets with recipes/doi_solo12.py.
 """

@@ -103,6 +103,5 @@ def bc_task(td: TensorDict, *, bc_steps: int = 40, batch_size: int = 48) -> tupl
         action_dim=td["action"].shape[-1],
         observation_stats=None,
         task=None,
-        offline=SimpleNamespace(observation_keys=["observation"]),
     )
     return cfg, data

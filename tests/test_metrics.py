@@ -117,7 +117,7 @@ def _doi_metrics(z: int = 2) -> dict:
         "expert_ratios": {"ess": 0.1},
         "weights": {"ess/0": 0.1, "eta_l1": 0.4},
         "features": {"expert_classifier": [], "skill_discriminator": []},
-        "extraction": {"observation_noise": 0.3, "temperature": 1.0},
+        "extraction": {"dropout": 0.3, "temperature": 1.0},
         "device": "cpu",
         "timings_s": {"doi": 1.5},
         "total_time_s": 3.0,

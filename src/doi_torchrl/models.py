@@ -73,7 +73,7 @@ class SkillEnsembleMLP(nn.Module):
     batch mixing skills costs one pass (Z times the arithmetic of one MLP, no loop over skills)
     and the skills share no parameters. A batch laid out skill-major (Z equal blocks of one-hot
     rows, skill 0 first: what :class:`~doi_torchrl.trainers.extraction.SkillWeightedSampler`
-    draws in ``"sample"`` mode) runs each block through its own member only, one ``bmm`` per
+    draws) runs each block through its own member only, one ``bmm`` per
     layer: the same outputs up to float rounding, for 1/Z of the arithmetic.
 
     ``dropout`` p: in training mode (``module.train()``) every hidden unit is zeroed with
@@ -227,7 +227,6 @@ class _SkillActorNet(nn.Module):
         if stats is not None:
             stats = (torch.as_tensor(stats[0])[idx], torch.as_tensor(stats[1])[idx])
         self.standardize = _stats(stats, idx.numel())
-        self.action_dim = int(action_dim)
         self.per_skill = bool(per_skill)
         if self.per_skill:  # one network per skill, run batched
             self.body = SkillEnsembleMLP(
