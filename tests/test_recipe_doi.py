@@ -354,6 +354,7 @@ def test_different_config_in_the_same_out_dir_is_refused(
         ("gamma=1", "gamma"),
         ("gamma=0", "gamma"),  # SMODICELoss needs γ in (0, 1)
         ("extraction.temperature=0", "extraction.temperature"),
+        ("extraction.dropout=1", "extraction.dropout"),
         ("preset.lr=0", "preset.lr"),
         ("logger=tensorboard", "logger"),
         ("preset.doi_iterations=0", "preset.doi_iterations"),
