@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
+
+from read_only import MODES, read_only, tree_state
 
 pytest.importorskip("gymnasium_robotics")
 pytest.importorskip("minari")
@@ -13,6 +18,7 @@ from doi_torchrl.collect.pointmaze import (  # noqa: E402
     POINTMAZE_PRESETS,
     PointMazePreset,
     collect_pointmaze,
+    dataset_ids,
 )
 from doi_torchrl.data import from_minari  # noqa: E402
 from doi_torchrl.envs.pointmaze import (  # noqa: E402
@@ -127,3 +133,50 @@ def test_collection_is_deterministic(store, monkeypatch, tmp_path):
     with pytest.raises(FileExistsError, match="overwrite=True"):
         collect_pointmaze("tiny", seed=3)
     assert set(POINTMAZE_PRESETS) >= {"tiny", "quick"}
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_read_only_store_that_holds_the_datasets_is_read_without_a_lock(
+    store, monkeypatch, tmp_path, mode
+):
+    """``task=pointmaze`` on a store that already holds its datasets, as the recipe loads it:
+    no ``PermissionError`` on the namespace folder's ``.lock``, and nothing in the store
+    changes (no lock file, no file added, no modification time moved)."""
+    from hydra import compose, initialize_config_dir
+
+    from doi_torchrl.config import validate_config
+    from doi_torchrl.tasks import make_task
+    from test_recipe_doi import CONFIG_DIR
+
+    collection = collect_pointmaze("tiny", 0)
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = validate_config(compose("doi", ["task=pointmaze", "preset=tiny", "logger=none"]))
+    monkeypatch.chdir(tmp_path)  # the expert ratios' cache (outputs/cache) goes here
+    before = tree_state(store)
+    with read_only(store, mode) as view:
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(view))
+        task = make_task(cfg, torch.device("cpu"))
+        assert (task.expert_path, task.offline_path) == (
+            collection.expert_id,
+            collection.offline_id,
+        )
+        assert len(task.offline) == 3_000 and task.policy_observation == [4, 5, 6, 7]
+    assert tree_state(store) == before
+    assert not list(store.rglob(".lock"))
+
+
+def test_collecting_removes_what_a_killed_collection_left_in_the_namespace(store, capsys):
+    from doi_torchrl.tasks.pointmaze import ensure_pointmaze_datasets
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    namespace = store / "doi_torchrl" / "pointmaze"
+    staged = namespace / f".tiny-seed0-expert-v0.tmp-{dead.pid}-0badcafe"  # to_minari's staging
+    (staged / "doi_torchrl" / "pointmaze" / "tiny-seed0-expert-v0" / "data").mkdir(parents=True)
+    old = namespace / ".tiny-seed0-offline-v0.old-deadbeef"  # set aside by a replace
+    old.mkdir()
+    notes = namespace / ".notes"
+    notes.write_text("mine")
+    assert ensure_pointmaze_datasets("tiny", 0) == dataset_ids("tiny", 0)
+    assert "collecting the PointMaze datasets (tiny, seed 0)" in capsys.readouterr().out
+    assert not staged.exists() and not old.exists() and notes.read_text() == "mine"

@@ -31,7 +31,6 @@ evaluation env with them so that its observation matches the data's.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import hashlib
 import json
@@ -50,6 +49,7 @@ from doi_torchrl.io import (
     DirLock,
     atomic_write_text,
     remove_stale_staging,
+    remove_stale_staging_tree,
     replace_dir,
     staging_dir,
 )
@@ -363,7 +363,8 @@ def collect_datasets(
     exp_sources = expert_sources(expert_params)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_staging(out_dir)
+    remove_stale_staging(out_dir)  # what a killed collection left beside out_dir
+    remove_stale_staging_tree(out_dir)  # and inside it (an old dataset a crash set aside)
     tmp = staging_dir(out_dir)
     tmp.mkdir()
     summary: dict[str, Any] = {
@@ -545,25 +546,27 @@ def ensure_datasets(
     ``cache=True`` and a folder this function created as a cache (it holds
     :data:`CACHE_MARKER`) is a mismatch refreshed instead, after printing why.
 
-    Concurrent calls on the same ``data_dir`` take turns (an OS lock, ``<data_dir>/.lock``):
-    the first one collects, the others then find its datasets.
+    Datasets that are there and complete are only read: no lock is taken and nothing is
+    written, so a read-only ``data_dir`` (a cache folder included) works; a collection into it
+    that is still running is waited for first. Collecting (and refreshing) takes an OS lock,
+    ``<data_dir>/.lock``: concurrent calls on the same ``data_dir`` take turns, the first one
+    collects and the others then find its datasets.
     """
     data_dir = Path(data_dir)
     cfg = resolve_config(preset, seed, config)
-    if not _is_empty(data_dir) and not cache:
-        # A folder of the user's: read it, never write into it (it may be read-only). Wait for
-        # a collection into it that is still running (its lock file is there).
-        lock = DirLock(data_dir, what="data dir")
-        if (data_dir / DirLock.FILE).is_file():
-            with contextlib.suppress(OSError):
-                lock.acquire(wait=True)
-        try:
+    if not _is_empty(data_dir):
+        # Read without the lock, never writing (the folder may be read-only), once a collection
+        # into it that is still running has finished.
+        DirLock(data_dir).wait_released()
+        if not cache:  # a folder of the user's: used as it is, or refused with the reason
             _check_existing(data_dir, cfg, cache=False)
-        finally:
-            lock.release()
-        if verbose:
-            print(f"using the datasets in {data_dir} (preset {cfg['preset']}, seed {seed})")
-        return data_dir / "expert", data_dir / "offline"
+            if verbose:
+                print(f"using the datasets in {data_dir} (preset {cfg['preset']}, seed {seed})")
+            return data_dir / "expert", data_dir / "offline"
+        if _check_existing(data_dir, cfg, cache) is None:
+            if verbose:
+                print(f"using cached datasets in {data_dir} (preset {cfg['preset']}, seed {seed})")
+            return data_dir / "expert", data_dir / "offline"
     with DirLock(data_dir, what="data cache").acquire(wait=True):
         if cache and _is_empty(data_dir):
             atomic_write_text(

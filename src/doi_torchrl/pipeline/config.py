@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 from pathlib import Path
 from typing import Any
 
@@ -45,16 +46,18 @@ EXTERNAL_EXPERT_CACHE = Path("outputs") / "cache" / "expert_ratios"
 
 def expert_cache_dir(data_dir: Path) -> Path:
     """``<data_dir>/cache`` for a data cache the project made (it holds
-    :data:`~doi_torchrl.collect.CACHE_MARKER`); for a folder of the user's, a folder under
+    :data:`~doi_torchrl.collect.CACHE_MARKER`) and may write to; for a folder of the user's or a
+    read-only cache, a folder under
     :data:`EXTERNAL_EXPERT_CACHE` named after the folder's resolved path and its cards' sizes and
     modification times, so a user's data folder is never written to."""
     from doi_torchrl.collect import CACHE_MARKER
 
     data_dir = Path(data_dir)
-    if (data_dir / CACHE_MARKER).exists():
-        return data_dir / "cache"
+    if (data_dir / CACHE_MARKER).exists() and os.access(data_dir, os.W_OK):
+        return data_dir / "cache"  # (a read-only cache is treated as the user's folder)
     stamp = [str(data_dir.resolve())]
-    for card in sorted(data_dir.glob("*/metadata.json")):
+    # hidden folders are staging or replaced copies of a dataset, not datasets
+    for card in sorted(c for c in data_dir.glob("*/metadata.json") if c.parent.name[0] != "."):
         st = card.stat()
         stamp.append(f"{card.parent.name}:{st.st_size}:{st.st_mtime_ns}")
     return EXTERNAL_EXPERT_CACHE / hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from doi_torchrl.io import atomic_write, atomic_write_json
+from doi_torchrl.io import atomic_save_program, atomic_write_json
 from doi_torchrl.plotting import pyplot, save_figure
 
 __all__ = [
@@ -136,7 +136,7 @@ def export_policies(
         module = copy.deepcopy(DeployablePolicy(actor, z, num_skills)).to("cpu").eval()
         program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
         path = out_dir / f"skill_{z}.pt2"
-        atomic_write(path, lambda tmp, program=program: torch.export.save(program, tmp))
+        atomic_save_program(program, path)
         paths.append(path)
     input_spec = {
         "shape": ["B", obs_dim],

@@ -3,8 +3,9 @@
 * data: D_E and D_O of :func:`doi_torchrl.collect.pointmaze.collect_pointmaze` for
   ``(preset.data_preset, data_seed)``, read from the local Minari store
   (``$MINARI_DATASETS_PATH``; when unset, the project's store :data:`POINTMAZE_STORE`,
-  ``outputs/minari``), collected there first if absent. Jobs that share a store wait for one
-  another (an OS lock on the datasets' namespace folder) instead of collecting twice;
+  ``outputs/minari``), collected there first if absent. A store that holds them is only read
+  (it may be read-only); jobs that collect into a store wait for one another (an OS lock on
+  the datasets' namespace folder) instead of collecting twice;
 * Π of c(s) and of q(z|s): the point's ``(x, y)`` (``achieved_goal``); the policy observes
   ``(x, y, vx, vy)`` (``obs_observation``); the exported policies read the whole flat
   observation;
@@ -49,19 +50,28 @@ def pointmaze_store() -> Path:
 
 def ensure_pointmaze_datasets(preset: str, seed: int) -> tuple[str, str]:
     """``(expert_id, offline_id)`` of the PointMaze datasets for ``(preset, seed)`` in the local
-    Minari store, collected into it first when either is absent (under a lock: a second job
-    waits for the first one's collection and then reads it)."""
+    Minari store, collected into it first when either is absent.
+
+    When both are complete (each has its ``data/metadata.json``; ``to_minari`` moves a dataset
+    into the store only once it is whole), the store is only read: no lock, no write, so a
+    read-only store works. Otherwise the namespace folder's lock is taken (a second job waits for
+    the first one's collection), the check repeated under it, staging a killed collection left in
+    the namespace folder removed, and the datasets collected."""
     from doi_torchrl.collect.pointmaze import collect_pointmaze, dataset_ids
     from doi_torchrl.data.minari import _is_local, minari_dataset_path
-    from doi_torchrl.io import DirLock
+    from doi_torchrl.io import DirLock, remove_stale_staging_tree
 
     root = pointmaze_store()
     expert_id, offline_id = dataset_ids(preset, seed)
-    lock = DirLock(minari_dataset_path(expert_id).parent, what="data cache")
+    if _is_local(expert_id) and _is_local(offline_id):
+        return expert_id, offline_id
+    namespace = minari_dataset_path(expert_id).parent
+    lock = DirLock(namespace, what="data cache")
     lock.acquire(wait=True)
     try:
         if not (_is_local(expert_id) and _is_local(offline_id)):
             print(f"collecting the PointMaze datasets ({preset}, seed {seed}) into {root}")
+            remove_stale_staging_tree(namespace)  # what a killed collection left there
             collect_pointmaze(preset, seed, overwrite=True)
     finally:
         lock.release()
