@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -38,7 +39,7 @@ from omegaconf import DictConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.config import DOIRecipeConfig, validate_config
+from doi_torchrl.config import DOIRecipeConfig, note_multirun, validate_config
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics import RunHistory, RunMetrics
@@ -58,7 +59,9 @@ from doi_torchrl.pipeline.config import (
 )
 from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
 from doi_torchrl.pipeline.runs import (
+    check_datasets,
     close_logger,
+    finished_metrics,
     log_files,
     make_logger,
     open_run_dir,
@@ -113,7 +116,6 @@ def run(dict_cfg: DictConfig) -> dict:
 
 def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, device) -> dict:
     P = cfg.preset
-    logger = make_logger(cfg, out_dir, signature)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
 
@@ -122,6 +124,16 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
 
     # 0-2. datasets and projections Π; expert classifier c(s) and SMODICE log η_Ẽ (cached)
     task: Task = make_task(cfg, device)
+    datasets = {"D_E": task.expert_path, "D_O": task.offline_path}
+    resumed = check_datasets(
+        out_dir, datasets, resumed, overwrite=cfg.overwrite, signature=signature
+    )
+    finished = finished_metrics(out_dir, cfg.evaluate) if resumed else None
+    if finished is not None:  # a finished run is not redone: its files stay as they are
+        print(f"the run in {out_dir} is finished: its metrics.json and exports are kept")
+        print_summary(finished, out_dir, task)
+        return finished
+    logger = make_logger(cfg, out_dir, signature)
     data, ratios = expert_stage(cfg, device, logger, task=task)
     lap("data_and_expert_ratios")
 
@@ -168,11 +180,11 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     lap("policy_extraction")
 
     # 5. evaluation in the task's env (SOLO12: every skill at once, the expert gait beside it)
-    evaluation = task.evaluate(data, actor, cfg.num_skills, device)
+    evaluation = task.evaluate(data, actor, cfg.num_skills, device) if cfg.evaluate else None
     lap("evaluation")
 
     # 6. outputs
-    ev = dict(evaluation.metrics)
+    ev = dict(evaluation.metrics) if evaluation else _not_evaluated(cfg.num_skills)
     for z, skill in enumerate(ev["per_skill"]):  # where each skill's η_z goes in D_O
         skill.update(column_diagnostics(offline, z))
     heights = data.transitions_td.get(HEIGHT_KEY, None)
@@ -234,8 +246,10 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
             title=f"η_z over D_O by behaviour (ε = {cfg.epsilon})",
         )
     RunHistory.from_dict(history, num_skills=cfg.num_skills).write(out_dir / "history.json")
-    task_plots, videos = task.pictures(cfg, data, actor, cfg.num_skills, out_dir, evaluation)
-    plots.update(task_plots)
+    videos: dict[str, Path] = {}
+    if evaluation is not None:
+        task_plots, videos = task.pictures(cfg, data, actor, cfg.num_skills, out_dir, evaluation)
+        plots.update(task_plots)
     export_policies(
         actor,
         cfg.num_skills,
@@ -254,13 +268,20 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     record.write(out_dir / "metrics.json")
     metrics = record.to_dict()
     if logger is not None:
-        scalars = {"eta_l1_distance": float(metrics["eta_l1_distance"]), **evaluation.scalars}
+        scalars = {"eta_l1_distance": float(metrics["eta_l1_distance"])}
+        scalars.update(evaluation.scalars if evaluation else {})
         for key, value in scalars.items():
             logger.log_scalar(f"eval/{key}", value, step=trainer.iteration)
         log_files(logger, plots, videos)
         close_logger(logger)
     print_summary(metrics, out_dir, task)
     return metrics
+
+
+def _not_evaluated(num_skills: int) -> dict:
+    """The evaluation's entries of ``metrics.json`` for a run with ``evaluate=false``."""
+    skills = [{"skill": z, "return_pct_expert": None} for z in range(num_skills)]
+    return {"return_pct_expert": None, "per_skill": skills}
 
 
 def _spec_json(spec, configured) -> list:
@@ -272,19 +293,23 @@ def _spec_json(spec, configured) -> list:
 
 
 def print_summary(metrics: dict, out_dir: Path, task: Task) -> None:
-    if task.summary is not None:
+    evaluated = metrics.get("return_pct_expert") is not None
+    if task.summary is not None and evaluated:
         task.summary(metrics, out_dir)
         return
     print(
         f"\nDOI on {task.name}: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
         f"α = {metrics['diversity_scale']}  ->  {out_dir}"
     )
-    print(
-        f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   return "
-        f"{metrics['return_pct_expert']:.1f}% of expert"
+    result = (
+        f"return {metrics['return_pct_expert']:.1f}% of expert"
+        if evaluated
+        else "not evaluated (evaluate=false)"
     )
+    print(f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   {result}")
     for s, phi in zip(metrics["per_skill"], metrics["kl_estimate"], strict=True):
-        print(f"  skill {s['skill']}: return {s['return_pct_expert']:.1f}%  φ_z {phi:.2f}")
+        ret = f"return {s['return_pct_expert']:.1f}%  " if evaluated else ""
+        print(f"  skill {s['skill']}: {ret}φ_z {phi:.2f}")
     print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
 
 
@@ -295,4 +320,5 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    note_multirun(sys.argv[1:])  # names a sweep's folders from its overrides
     main()

@@ -14,6 +14,7 @@ The stages and the configuration are described in ``recipes/doi.py``; the config
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import hydra
@@ -26,6 +27,7 @@ _spec.loader.exec_module(doi)
 run = doi.run
 default_out_dir = doi.default_out_dir
 validate_config = doi.validate_config
+note_multirun = doi.note_multirun
 
 
 @hydra.main(config_path="config/doi", config_name="doi_solo12", version_base="1.3")
@@ -35,4 +37,5 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    note_multirun(sys.argv[1:])  # names a sweep's folders from its overrides
     main()

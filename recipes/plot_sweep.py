@@ -1,6 +1,6 @@
 """Plot an ε sweep of ``recipes/doi_solo12.py``: the paper's Fig. 2b, 3 and 4 and a table.
 
-    python recipes/plot_sweep.py multirun/doi_solo12/2025-01-01_12-00-00
+    python recipes/plot_sweep.py multirun/doi_solo12/epsilon=0,0.5,1,2,4-seed=0,1,2
     python recipes/plot_sweep.py outputs/doi_solo12/quick --out plots/quick --wandb
 
 Every folder under the given directories holding a ``metrics.json`` is a run (Hydra multirun

@@ -15,6 +15,7 @@ It shares the data, the cached expert ratios and the presets with recipes/doi_so
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from omegaconf import DictConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.config import SMODICESolo12Config, validate_config
+from doi_torchrl.config import SMODICESolo12Config, note_multirun, validate_config
 from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics import SMODICERunMetrics
 from doi_torchrl.pipeline import (
@@ -40,6 +41,7 @@ from doi_torchrl.pipeline.config import (
 )
 from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
 from doi_torchrl.pipeline.runs import (
+    check_datasets,
     close_logger,
     log_files,
     make_logger,
@@ -47,7 +49,10 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
+from doi_torchrl.progress import setup_console
 from doi_torchrl.threads import apply_thread_policy
+
+setup_console()  # in a log file: one line per warning (before @hydra.main, which may warn)
 
 
 def run(dict_cfg: DictConfig) -> dict:
@@ -71,6 +76,10 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
 
     # 1-2. expert classifier and SMODICE ratios (shared cache with the DOI recipe)
     data, ratios = expert_stage(cfg, device, logger, skill_features=False)
+    datasets = {"D_E": data.task.expert_path, "D_O": data.task.offline_path}
+    resumed = check_datasets(
+        out_dir, datasets, resumed, overwrite=cfg.overwrite, signature=signature
+    )
 
     # 3. weighted BC on η_Ẽ (one "skill")
     policy_file = out_dir / "checkpoints" / "policy.pt"
@@ -149,4 +158,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    note_multirun(sys.argv[1:])  # names a sweep's folders from its overrides
     main()

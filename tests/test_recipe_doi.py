@@ -164,7 +164,7 @@ def test_tiny_end_to_end_outputs(tiny_run):
         assert path.is_file() and path.stat().st_size > 0, f"missing or empty: {path}"
     for png in (out_dir / "plots").glob("*.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
-    assert not list(out_dir.rglob(".tmp*")), "a temporary file of an atomic write was left"
+    assert not list(out_dir.rglob("*.tmp-*")), "a temporary file of an atomic write was left"
     # the CSV logger's scalars: DOI training, SMODICE, extraction and evaluation
     logged = {p.relative_to(out_dir / "logs").as_posix() for p in (out_dir / "logs").rglob("*.csv")}
     for name in ("train/eta_l1.csv", "extraction/loss_actor.csv", "eval/sf_l2_distance.csv"):
@@ -318,11 +318,11 @@ def test_different_config_in_the_same_out_dir_is_refused(
         assert (out_dir / "metrics.json").read_bytes() == metrics, "a refused run touched it"
         assert json.loads((out_dir / "config.json").read_text()) == signature
 
-    # keys that do not change the results (logger, progress, device) do not count: it resumes
+    # keys that do not change the results (logger, progress, device) do not count: it is the
+    # same run, finished, returned and kept as it is
     same = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=csv", "device=cpu"))
     same.progress = True
-    with pytest.raises(_Stop):
-        recipe.run(same)
+    assert without_times(recipe.run(same)) == without_times(json.loads(metrics))
     assert (out_dir / "metrics.json").read_bytes() == metrics
 
     # overwrite=true replaces the old run
@@ -400,7 +400,7 @@ def test_hydra_multirun(data_dir, tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir())
-    assert [p.name for p in jobs] == ["0-eps0-z3-s0", "1-eps2-z3-s0"]
+    assert [p.name for p in jobs] == ["epsilon=0", "epsilon=2"]  # the swept key's values
     for job, epsilon in zip(jobs, (0, 2), strict=True):
         metrics = json.loads((job / "metrics.json").read_text())
         assert metrics["epsilon"] == epsilon
@@ -448,7 +448,7 @@ def test_joblib_launcher_runs_the_jobs_side_by_side(tmp_path):
     assert proc.returncode == 0, output[-4000:]
     assert "Joblib.Parallel(n_jobs=2,backend=loky" in output, output[-4000:]
     jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir())
-    assert [p.name for p in jobs] == ["0-eps1.0-z3-s0", "1-eps1.0-z3-s1"]
+    assert [p.name for p in jobs] == ["seed=0", "seed=1"]
     records = [RunMetrics.read(job / "metrics.json") for job in jobs]
     assert [r.seed for r in records] == [0, 1]
     # two worker processes, neither of them the launcher: the pid each run's folder lock holds
@@ -701,3 +701,27 @@ def test_extraction_study_refits_a_finished_runs_weights(tiny_run, tmp_path, mon
         assert row["height_span_cm"] >= 0.0 and row["falls"] >= 0
     assert rows[0]["skill_heights"] != rows[1]["skill_heights"]
     assert out.read_text() == text + "\n" and "| 0.3 | 1 |" in text
+
+
+def test_changed_data_dir_is_refused_on_resume(recipe, data_dir, tmp_path, monkeypatch):
+    """A run on a ``data_dir`` of the user's, then one file of D_O rewritten in place (same
+    size, other values): the same config refuses, naming D_O, the file and what changed."""
+    from doi_torchrl.collect import CACHE_MARKER
+    from doi_torchrl.data import DatasetError
+
+    mine = tmp_path / "my-data"  # a folder of the user's: no cache marker, no cache inside
+    shutil.copytree(data_dir, mine, ignore=shutil.ignore_patterns(CACHE_MARKER, "cache"))
+    monkeypatch.chdir(tmp_path)  # the user folder's expert-ratio cache goes under outputs/
+    out_dir = tmp_path / "run"
+    overrides = tiny_overrides(mine, out_dir, "logger=none", *FAST)
+    recipe.run(compose_cfg(overrides))
+    metrics = (out_dir / "metrics.json").read_bytes()
+    reward = mine / "offline" / "next" / "reward.memmap"
+    values = reward.read_bytes()  # float32 rewards in reverse order
+    reward.write_bytes(b"".join(values[i : i + 4] for i in range(len(values) - 4, -1, -4)))
+    with pytest.raises(DatasetError) as info:
+        recipe.run(compose_cfg(overrides))
+    message = str(info.value)
+    assert "D_O changed since the run" in message and str(mine / "offline") in message
+    assert "next/reward.memmap: content differs (same size)" in message
+    assert (out_dir / "metrics.json").read_bytes() == metrics

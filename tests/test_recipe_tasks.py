@@ -123,7 +123,14 @@ def test_minari_task_end_to_end(store, tmp_path):
     assert len(caches) == 1
     assert not list(root.rglob("expert_ratios*"))
 
-    # the same command again resumes the run and reuses the cached ratios: same metrics
+    # the same command again: the run is finished, its files are kept as they are
+    written = (out_dir / "metrics.json").read_bytes()
+    again = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert "is finished: its metrics.json and exports are kept" in again.stdout
+    assert (out_dir / "metrics.json").read_bytes() == written
+    # without metrics.json it resumes: the checkpoints and the cached ratios give the same metrics
+    (out_dir / "metrics.json").unlink()
     again = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert "using cached expert ratios" in again.stdout

@@ -18,7 +18,10 @@ stage dataclasses (:class:`RunConfig`, :class:`DataConfig`, :class:`ExpertRatioC
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import re
 from dataclasses import dataclass, field
 from typing import Any  # noqa: UP035  (OmegaConf reads typing generics)
 
@@ -26,6 +29,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 __all__ = [
+    "NON_RESULT_KEYS",
+    "SWEEP_NAME_ENV",
     "ConfigError",
     "DOIConfig",
     "DOIRecipeConfig",
@@ -38,10 +43,26 @@ __all__ = [
     "RunConfig",
     "SMODICESolo12Config",
     "TaskConfig",
+    "job_dirname",
+    "note_multirun",
+    "sweep_name",
     "validate_config",
 ]
 
 LOGGERS = ("wandb", "csv", "none")
+
+#: Config keys that do not change a run's results: a run resumes whatever they are, and they
+#: leave a multirun's folder name alone.
+NON_RESULT_KEYS = (
+    "logger",
+    "progress",
+    "overwrite",
+    "out_dir",
+    "device",
+    "num_threads",
+    "wandb_project",
+    "evaluate",  # trains the same networks; a finished run without evaluation is evaluated later
+)
 
 
 class ConfigError(ValueError):
@@ -89,7 +110,15 @@ class RunConfig:
             errors.append(f"num_threads must be null or an integer >= 1, got {self.num_threads!r}")
         if self.seed < 0:
             errors.append(f"seed must be an integer >= 0, got {self.seed!r}")
+        errors += _folder_errors("out_dir", self.out_dir)
         return errors
+
+
+def _folder_errors(key: str, value: str | None) -> list[str]:
+    """A folder key that names an existing file (not a folder) is refused as such."""
+    if value is not None and os.path.exists(value) and not os.path.isdir(value):
+        return [f"{key} must be a folder, but {value!r} is a file; choose another {key}"]
+    return []
 
 
 @dataclass
@@ -113,6 +142,7 @@ class DataConfig:
         errors = []
         if self.data_seed < 0:
             errors.append(f"data_seed must be an integer >= 0, got {self.data_seed!r}")
+        errors += _folder_errors("data_dir", self.data_dir)
         errors += _feature_errors("expert_features", self.expert_features)
         return errors
 
@@ -127,9 +157,19 @@ def _feature_errors(key: str, spec: Any) -> list[str]:
         )
         for pair in spec
     )
-    if ok:
-        return []
-    return [f"{key} must be a non-empty list of [observation key, indices | null], got {spec!r}"]
+    if not ok:
+        return [
+            f"{key} must be a non-empty list of [observation key, indices | null], got {spec!r}"
+        ]
+    return _index_errors(key, [i for pair in spec for i in pair[1] or ()])
+
+
+def _index_errors(key: str, indices: Any) -> list[str]:
+    """Feature indices count from 0 (a negative one would silently read from the end)."""
+    negative = [i for i in indices if isinstance(i, int) and i < 0]
+    if negative:
+        return [f"{key}: feature indices must be >= 0, got {negative}"]
+    return []
 
 
 @dataclass
@@ -300,7 +340,14 @@ class DOISolo12Config(SMODICESolo12Config, DOIConfig):
     """``recipes/doi_solo12.py``: every stage of DOI on SOLO12."""
 
     def errors(self) -> list[str]:
-        return SMODICESolo12Config.errors(self) + DOIConfig.errors(self)
+        errors = SMODICESolo12Config.errors(self) + DOIConfig.errors(self)
+        if self.preset.batch_size < self.num_skills:  # each skill's BC rows are B // |Z|
+            errors.append(
+                f"preset.batch_size ({self.preset.batch_size}) must be >= num_skills "
+                f"({self.num_skills}): policy extraction draws batch_size // num_skills rows "
+                "per skill"
+            )
+        return errors
 
 
 @dataclass
@@ -322,6 +369,9 @@ class TaskConfig:
     # minari: indices into the flat observation the policy reads (null: all of it)
     policy_observation: list[int] | None = None
     success_key: str = "success"  # minari: the env's info entry that says the episode succeeded
+    # minari: the Gymnasium env id to evaluate in (null: the env D_O's Minari metadata records;
+    # data written without an env spec record none)
+    env: str | None = None
 
     def errors(self) -> list[str]:
         from doi_torchrl.tasks import TASKS
@@ -337,8 +387,13 @@ class TaskConfig:
                         f"(task.{key}=<namespace/name-v0>), got {getattr(self, key)!r}"
                     )
         for key in ("expert_features", "skill_features"):
-            if getattr(self, key) is not None and len(getattr(self, key)) == 0:
+            spec = getattr(self, key)
+            if spec is not None and len(spec) == 0:
                 errors.append(f"task.{key} must be null or a non-empty list")
+            elif spec is not None:  # indices, key names or [key, indices | null] pairs
+                pairs = [x[1] or () for x in spec if isinstance(x, list | tuple) and len(x) == 2]
+                flat = [x for x in spec if isinstance(x, int)] + [i for p in pairs for i in p]
+                errors += _index_errors(f"task.{key}", flat)
         if self.policy_observation is not None and any(i < 0 for i in self.policy_observation):
             errors.append(
                 f"task.policy_observation must list indices >= 0, got {self.policy_observation!r}"
@@ -352,10 +407,89 @@ class DOIRecipeConfig(DOISolo12Config):
     is this with ``task=solo12``)."""
 
     task: TaskConfig = field(default_factory=TaskConfig)
+    # stage 5, the evaluation in the task's env, and its plots and videos (false: train and write
+    # the offline metrics only, for data without an env; rerun with true to evaluate the run)
+    evaluate: bool = True
 
     def errors(self) -> list[str]:
         return DOISolo12Config.errors(self) + self.task.errors()
 
+
+#: Carry a multirun's folder name and its swept keys from the sweeper, which computes them
+#: first, to its jobs (run in the same process, or in launcher workers started from it, which
+#: inherit the environment).
+SWEEP_NAME_ENV = "DOI_TORCHRL_SWEEP_NAME"
+SWEEP_KEYS_ENV = "DOI_TORCHRL_SWEEP_KEYS"  # the swept keys, comma-separated
+_NAME_MAX = 96
+
+
+def _parsed(overrides: Any) -> list:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides([str(o) for o in overrides or ()])
+    return [o for o in parsed if o.key_or_group not in NON_RESULT_KEYS]
+
+
+def _name(parts: list[str]) -> str:
+    name = re.sub(r"[/\\\s]+", "_", "-".join(parts)) or "default"
+    if len(name) > _NAME_MAX:
+        digest = hashlib.sha256(name.encode()).hexdigest()[:12]
+        name = f"{name[: _NAME_MAX - 13]}-{digest}"
+    return name
+
+
+def sweep_name(overrides: Any) -> str:
+    """A multirun's folder name from its command-line overrides (``hydra.overrides.task``): the
+    overrides of result keys (:data:`NON_RESULT_KEYS` left out) sorted, so that their order does
+    not matter, joined by ``-``, ``/`` replaced (``epsilon=0,1-preset=tiny-seed=0,1``);
+    ``default`` without any; past 96 characters the first ones and a hash. The same command
+    names the same folder, so an interrupted sweep resumes there.
+
+    Hydra resolves the sweep folder for the sweep and again inside each job, where the
+    overrides are the job's own: the first name computed in a process is kept in
+    :data:`SWEEP_NAME_ENV` (and the swept keys in :data:`SWEEP_KEYS_ENV`) and returned from
+    then on.
+    """
+    known = os.environ.get(SWEEP_NAME_ENV)
+    if known:
+        return known
+    parsed = _parsed(overrides)
+    name = _name(sorted(o.input_line for o in parsed))
+    os.environ[SWEEP_NAME_ENV] = name
+    os.environ[SWEEP_KEYS_ENV] = ",".join(o.key_or_group for o in parsed if o.is_sweep_override())
+    return name
+
+
+def note_multirun(argv: list[str]) -> None:
+    """Before Hydra starts (a recipe's ``__main__``): for a multirun (``-m``), set
+    :data:`SWEEP_NAME_ENV` and :data:`SWEEP_KEYS_ENV` from the command line's overrides, so the
+    sweep's folder and every job's folder are named from the sweep's overrides even when
+    ``hydra.sweep.dir`` is given, in launcher workers too (they inherit the environment)."""
+    if not any(a in ("-m", "--multirun") for a in argv):
+        return
+    overrides = [
+        a for a in argv if "=" in a and not a.startswith(("-", "hydra.", "hydra/", "+hydra"))
+    ]
+    parsed = _parsed(overrides)
+    os.environ[SWEEP_NAME_ENV] = _name(sorted(o.input_line for o in parsed))
+    os.environ[SWEEP_KEYS_ENV] = ",".join(o.key_or_group for o in parsed if o.is_sweep_override())
+
+
+def job_dirname(overrides: Any) -> str:
+    """A multirun job's folder name from the job's own overrides (``hydra.overrides.task``
+    inside the job): the swept keys' values (``epsilon=0-seed=1``) where the sweep's keys are
+    known (:data:`SWEEP_KEYS_ENV`), else every result key's override, formed as in
+    :func:`sweep_name`."""
+    swept = os.environ.get(SWEEP_KEYS_ENV)
+    parsed = _parsed(overrides)
+    if swept:
+        keys = swept.split(",")
+        parsed = [o for o in parsed if o.key_or_group in keys]
+    return _name(sorted(o.input_line for o in parsed))
+
+
+OmegaConf.register_resolver("doi_sweep_name", sweep_name, replace=True)
+OmegaConf.register_resolver("doi_job_dirname", job_dirname, replace=True)
 
 _store = ConfigStore.instance()
 _store.store(name="doi_schema", node=DOIRecipeConfig)

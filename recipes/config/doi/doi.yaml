@@ -17,8 +17,10 @@ hydra:
   output_subdir: null     # the recipe writes its own config.json into out_dir
   run:
     dir: .
-  sweep:                  # multirun (-m): one out_dir per job
-    dir: multirun/doi_${task.name}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}-eps${epsilon}-z${num_skills}-s${seed}
+  # multirun (-m): one out_dir per job, named after the sweep's and the job's overrides
+  # (src/doi_torchrl/config.py, sweep_name): the same command resumes in the same folders
+  sweep:
+    dir: multirun/doi_${task.name}/${doi_sweep_name:${hydra.overrides.task}}
+    subdir: ${doi_job_dirname:${hydra.overrides.task}}
   job:
     chdir: false

@@ -11,8 +11,10 @@ hydra:
   output_subdir: null
   run:
     dir: .
+  # multirun (-m): one out_dir per job, named after the sweep's and the job's overrides
+  # (src/doi_torchrl/config.py, sweep_name): the same command resumes in the same folders
   sweep:
-    dir: multirun/smodice_solo12/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}-s${seed}
+    dir: multirun/smodice_solo12/${doi_sweep_name:${hydra.overrides.task}}
+    subdir: ${doi_job_dirname:${hydra.overrides.task}}
   job:
     chdir: false

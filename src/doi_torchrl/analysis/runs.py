@@ -2,7 +2,7 @@
 :func:`discover_runs`.
 
 A *run* is any folder holding a ``metrics.json`` written by the DOI recipe (a Hydra multirun job
-``multirun/doi_solo12/<date>/<job>-eps<ε>-z<Z>-s<seed>/``, a default
+``multirun/doi_solo12/<sweep>/epsilon=<ε>-seed=<seed>/``, a default
 ``outputs/doi_solo12/<preset>/eps<ε>-z<Z>-a<α>-s<seed>/``, or any other ``out_dir``), with its
 ``history.json`` beside it when present; both are read through
 :class:`~doi_torchrl.metrics.RunMetrics` and :class:`~doi_torchrl.metrics.RunHistory`, so the
@@ -248,8 +248,15 @@ def discover_runs(dirs: Iterable[str | os.PathLike], *, verbose: bool = True) ->
     found: dict[Path, RunRecord] = {}
     skipped: list[Path] = []
     run_dirs: set[Path] = set()
+
+    def visible(files: Iterable[Path], d: Path) -> list[Path]:
+        # hidden folders (staging of a writer, a copy set aside) hold no run to report
+        return sorted(
+            f for f in files if not any(p.startswith(".") for p in f.relative_to(d).parts)
+        )
+
     for d in dirs:
-        for metrics_file in sorted(d.rglob("metrics.json")):
+        for metrics_file in visible(d.rglob("metrics.json"), d):
             run_dir = metrics_file.parent.resolve()
             run_dirs.add(run_dir)
             if run_dir in found:
@@ -260,7 +267,7 @@ def discover_runs(dirs: Iterable[str | os.PathLike], *, verbose: bool = True) ->
             else:
                 found[run_dir] = record
     for d in dirs:
-        for summary in sorted(d.rglob("wandb-summary.json")):
+        for summary in visible(d.rglob("wandb-summary.json"), d):
             files_dir = summary.parent
             if files_dir.name != "files" or not (files_dir / "config.yaml").exists():
                 continue

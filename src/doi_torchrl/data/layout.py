@@ -547,17 +547,20 @@ def validate_pair(
     expert: Any,
     offline: Any,
     keys: Sequence[NestedKey],
+    *,
+    paths: tuple[Any, Any] = (None, None),
 ) -> None:
     """Refuse a discriminator's feature ``keys`` missing or shaped differently in the two datasets.
 
     ``expert`` and ``offline`` are :class:`~doi_torchrl.data.OfflineDataset` instances or
     TensorDicts. Feature shapes (all but the batch dimension) and dtypes must agree, so one
-    discriminator can read both (docs/algorithm.md, "Data layout").
+    discriminator can read both (docs/algorithm.md, "Data layout"). ``paths`` name datasets
+    that are not files of their own (e.g. Minari ids) in the errors.
     """
     sides = []
-    for data in (expert, offline):
+    for data, name in zip((expert, offline), paths, strict=True):
         td = data if isinstance(data, TensorDictBase) else data.td
-        sides.append((td, getattr(data, "path", None)))
+        sides.append((td, getattr(data, "path", None) or name))
     (e_td, e_path), (o_td, o_path) = sides
     pair_path = f"expert {e_path or '<in-memory>'} / offline {o_path or '<in-memory>'}"
     for key in keys:

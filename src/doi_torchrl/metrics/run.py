@@ -191,7 +191,7 @@ class SkillMetrics(_JSONRecord):
     renormalised on them). A task's own entries (e.g. ``success_rate``) are kept in ``extra``,
     after the schema's keys."""
 
-    return_pct_expert: float
+    return_pct_expert: float | None  # None: evaluate=false
     base_height: float | None = None
     skill: int | None = None
     forward_velocity: float | None = None
@@ -234,7 +234,7 @@ class SkillMetrics(_JSONRecord):
             return None if d.get(name) is None else check(d[name], path, f"{key}.{name}")
 
         return cls(
-            return_pct_expert=_number(d["return_pct_expert"], path, f"{key}.return_pct_expert"),
+            return_pct_expert=opt("return_pct_expert", _number),
             base_height=opt("base_height", _number),
             skill=opt("skill", _integer),
             forward_velocity=opt("forward_velocity", _number),
@@ -266,7 +266,8 @@ class RunMetrics(_JSONRecord):
         num_skills: |Z|.
         seed: the run's seed.
         eta_l1_distance: offline diversity, mean pairwise ``E_{D_O}|η_zi − η_zj|`` (0 … 2).
-        return_pct_expert: mean over skills of the return as % of the expert's.
+        return_pct_expert: mean over skills of the return as % of the expert's (``None``:
+            a run with ``evaluate=false``).
         per_skill: one :class:`SkillMetrics` per skill, in skill order.
         sf_l2_distance: online diversity, mean pairwise successor-feature distance.
         base_height_std: std over skills of each skill's mean base height (m) (SOLO12).
@@ -297,7 +298,7 @@ class RunMetrics(_JSONRecord):
     num_skills: int
     seed: int
     eta_l1_distance: float
-    return_pct_expert: float
+    return_pct_expert: float | None  # None: evaluate=false
     per_skill: list[SkillMetrics]
     sf_l2_distance: float | None = None
     base_height_std: float | None = None
@@ -388,7 +389,9 @@ class RunMetrics(_JSONRecord):
             num_skills=z,
             seed=_integer(d["seed"], path, "seed"),
             eta_l1_distance=_number(d["eta_l1_distance"], path, "eta_l1_distance"),
-            return_pct_expert=_number(d["return_pct_expert"], path, "return_pct_expert"),
+            return_pct_expert=None
+            if d["return_pct_expert"] is None
+            else _number(d["return_pct_expert"], path, "return_pct_expert"),
             sf_l2_distance=opt("sf_l2_distance", _number),
             base_height_std=opt("base_height_std", _number),
             per_skill=[
@@ -428,6 +431,8 @@ class RunMetrics(_JSONRecord):
     @property
     def skill_returns(self) -> list[float]:
         """Each skill's return (% of the expert), skill order."""
+        if any(s.return_pct_expert is None for s in self.per_skill):
+            return []  # a run with evaluate=false
         return [float(s.return_pct_expert) for s in self.per_skill]
 
 

@@ -33,7 +33,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-from doi_torchrl.data import OfflineDataset, validate_pair
+from doi_torchrl.data import DatasetError, OfflineDataset, validate_pair
 from doi_torchrl.data.absorbing import ABSORBING, NEXT_ABSORBING, add_absorbing_states
 from doi_torchrl.data.layout import (
     ACTION,
@@ -167,6 +167,23 @@ class TaskData:
 SoloData = TaskData
 
 
+def _check_indices(name: str, spec: FeatureSpec, td: Any, path: Any) -> None:
+    """Refuse a projection index outside its key's features, naming the config key."""
+    for key, indices in spec:
+        if indices is None:
+            continue
+        width = td.get(key).shape[-1] if td.get(key).ndim > 1 else 1
+        bad = [i for i in indices if not 0 <= int(i) < width]
+        if bad:
+            raise DatasetError(
+                f"{name}: feature indices {bad} of {key!r} are out of range",
+                key=key,
+                expected=f"indices in 0..{width - 1} ({width} features)",
+                found=list(indices),
+                path=path,
+            )
+
+
 def build_task_data(
     expert: OfflineDataset,
     offline: OfflineDataset,
@@ -189,12 +206,17 @@ def build_task_data(
     one source named ``"offline"``.
     """
     feature_keys = sorted({k for k, _ in (*expert_features, *skill_features)} | set(keep_keys))
-    validate_pair(expert, offline, feature_keys)
+    validate_pair(expert, offline, feature_keys, paths=(expert_path, offline_path))
     if expert.td[OBSERVATION].shape[-1] != offline.td[OBSERVATION].shape[-1]:
-        raise ValueError(
-            f"'observation' has {expert.td[OBSERVATION].shape[-1]} features in {expert_path} "
-            f"but {offline.td[OBSERVATION].shape[-1]} in {offline_path}"
+        raise DatasetError(
+            "the expert and offline flat observations have different widths",
+            key=OBSERVATION,
+            expected=f"{expert.td[OBSERVATION].shape[-1]} features (expert {expert_path})",
+            found=f"{offline.td[OBSERVATION].shape[-1]} (offline {offline_path})",
+            path=f"expert {expert_path} / offline {offline_path}",
         )
+    for name, spec in (("expert_features", expert_features), ("skill_features", skill_features)):
+        _check_indices(name, spec, offline.td, offline_path)
     state_keys = [k for k in feature_keys if k != OBSERVATION]
     source_names = [s.name for s in offline.card.sources]
     offline_keys = list(OFFLINE_KEYS)

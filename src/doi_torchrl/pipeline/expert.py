@@ -19,6 +19,7 @@ from tensordict import TensorDict
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.data.stamp import dataset_stamp
 from doi_torchrl.device import numerics_signature
 from doi_torchrl.io import load_torch
 from doi_torchrl.metrics.behavior import behavior_diagnostics
@@ -76,10 +77,13 @@ def _collection_hash(card: Any) -> str | None:
 
 def _cache_key(data: TaskData, settings: dict[str, Any]) -> str:
     card, expert = data.offline.card, data.expert.card
+    task = getattr(data, "task", None)  # the datasets' files, by content (data.stamp)
+    refs = [getattr(task, "expert_path", None), getattr(task, "offline_path", None)]
     blob = json.dumps(
         {
             "offline": [card.num_transitions, card.seed, _collection_hash(card)],
             "expert": [expert.num_transitions, expert.seed, _collection_hash(expert)],
+            "content": [dataset_stamp(r) if r is not None else None for r in refs],
             "settings": settings,
         },
         sort_keys=True,

@@ -29,19 +29,23 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from doi_torchrl.config import NON_RESULT_KEYS
 from doi_torchrl.device import resolve_device  # noqa: F401  (re-exported for the recipes)
 from doi_torchrl.io import (
     DirLock,
     ReadBackError,
     atomic_write_json,
     read_json,
-    remove_stale_staging,
+    remove_stale_staging_tree,
 )
 
 __all__ = [
+    "DATASETS_FILE",
     "NON_RESULT_KEYS",
     "RUN_ENTRIES",
+    "check_datasets",
     "close_logger",
+    "finished_metrics",
     "log_files",
     "make_logger",
     "open_run_dir",
@@ -52,21 +56,15 @@ __all__ = [
     "wandb_mode",
 ]
 
-#: Config keys that do not change a run's results (everything else must match to resume).
-NON_RESULT_KEYS = (
-    "logger",
-    "progress",
-    "overwrite",
-    "out_dir",
-    "device",
-    "num_threads",
-    "wandb_project",
-)
+
+#: The content stamps of the datasets a run read (:func:`check_datasets`).
+DATASETS_FILE = "datasets.json"
 
 #: What a recipe writes into its run folder: the only entries ``overwrite`` may remove.
 #: ``config.json`` comes last, so an interrupted removal still names the old config.
 RUN_ENTRIES = (
     "metrics.json",
+    DATASETS_FILE,
     "history.json",
     "checkpoints",
     "plots",
@@ -141,8 +139,7 @@ def open_run_dir(out_dir: Path, signature: dict, overwrite: bool) -> tuple[DirLo
 
 
 def _claim(out_dir: Path, config_file: Path, signature: dict, overwrite: bool) -> bool:
-    for name in RUN_ENTRIES:  # temporary files of atomic writes a killed run left behind
-        remove_stale_staging(out_dir / name)
+    remove_stale_staging_tree(out_dir)  # staging files a killed run left, in every subfolder
     if config_file.exists():
         try:
             previous = read_json(config_file, "run config")
@@ -176,6 +173,78 @@ def _claim(out_dir: Path, config_file: Path, signature: dict, overwrite: bool) -
         _clear_run(out_dir)
     atomic_write_json(signature, config_file)
     return False
+
+
+def check_datasets(
+    out_dir: Path,
+    datasets: dict[str, Any],
+    resumed: bool,
+    *,
+    overwrite: bool = False,
+    signature: dict | None = None,
+) -> bool:
+    """Record what the run reads, or refuse a resumed run whose data changed; returns whether
+    the run still resumes.
+
+    ``datasets``: ``{role: reference}``, e.g. ``{"D_E": "<Minari id>", "D_O": Path(...)}``
+    (:func:`doi_torchrl.data.stamp.dataset_stamp` reads each). A new run, or a resumed one
+    without progress, writes the stamps into ``out_dir/datasets.json``. A resumed run with
+    progress compares them with the recorded ones: a dataset that is another one or whose files
+    changed raises :class:`~doi_torchrl.data.DatasetError` naming it and what changed, before
+    anything trained on the old data is reused; with ``overwrite`` the run's files are replaced
+    instead (``config.json`` rewritten from ``signature``) and the run starts afresh.
+    """
+    from doi_torchrl.data import DatasetError
+    from doi_torchrl.data.stamp import dataset_root, dataset_stamp, stamp_changes
+
+    out_dir = Path(out_dir)
+    file = out_dir / DATASETS_FILE
+    now = {
+        role: {"ref": str(ref), "path": str(dataset_root(ref)), "stamp": dataset_stamp(ref)}
+        for role, ref in datasets.items()
+        if ref is not None
+    }
+    if resumed and file.exists() and _has_progress(out_dir):
+        before = read_json(file, "dataset stamps")
+        for role, entry in now.items():
+            old = before.get(role) if isinstance(before, dict) else None
+            if old is None or old.get("stamp") == entry["stamp"]:
+                continue
+            changes = stamp_changes(old.get("stamp", {}), entry["stamp"])
+            if old.get("path") != entry["path"]:
+                changes.insert(0, f"was {old.get('path')}")
+            what = f"{role} changed since the run in {out_dir} was trained on it"
+            detail = "; ".join(changes) or "another dataset"
+            if overwrite and signature is not None:
+                print(f"{what} ({detail}): replacing the run (overwrite=true)")
+                _clear_run(out_dir)
+                atomic_write_json(signature, out_dir / "config.json")
+                atomic_write_json(now, file)
+                return False
+            raise DatasetError(
+                f"{what} ({detail}): the run's checkpoints and metrics belong to the old data. "
+                "Pass overwrite=true to train again on the data as it is now, restore the old "
+                "data, or choose another out_dir",
+                path=f"{entry['ref']} ({entry['path']})",
+            )
+        return resumed
+    atomic_write_json(now, file)
+    return resumed
+
+
+def finished_metrics(out_dir: Path, evaluate: bool = True) -> dict | None:
+    """The ``metrics.json`` of a finished run in ``out_dir`` (``None`` if it is not finished):
+    a rerun of the same config returns it and leaves the run's files as they are. A run written
+    with ``evaluate=false`` is not finished for a rerun that evaluates."""
+    file = Path(out_dir) / "metrics.json"
+    if not file.exists():
+        return None
+    from doi_torchrl.metrics import RunMetrics
+
+    metrics = RunMetrics.read(file).to_dict()
+    if evaluate and metrics.get("return_pct_expert") is None:
+        return None
+    return metrics
 
 
 def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:

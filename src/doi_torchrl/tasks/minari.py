@@ -7,14 +7,16 @@
   flat observation, names of a dict observation's entries, or ``[key, indices | null]`` pairs
   (:func:`~doi_torchrl.tasks.feature_spec`; default: the whole flat observation);
 * evaluation: in the env Minari recovers from the offline dataset
-  (``minari.load_dataset(id).recover_environment()``), ``num_skills × preset.eval_rollouts``
-  episodes of at most ``preset.eval_steps`` steps run in lockstep (:class:`GymBatch`), the
-  policy's deterministic action clipped to the action space. Reported: ``return_pct_expert``
-  (each skill's mean episode return against the expert dataset's mean episode return),
-  ``success_rate`` where the env's ``info`` holds ``task.success_key``, and ``sf_l2_distance``
-  on the skill projection (standardised with D_O's statistics, as q(z|s) reads it);
-  ``plots/skill_features.png`` draws each skill's visited states in the first two skill
-  features, and ``videos/skill_<z>.mp4`` one episode per skill where the env renders.
+  (``minari.load_dataset(id).recover_environment()``), or in ``task.env`` (a Gymnasium id) for data
+  that records none (``gymnasium.make(task.env)``; ``module:Id`` imports the module that registers
+  it); ``evaluate=false`` trains without any env. ``num_skills × preset.eval_rollouts`` episodes of
+  at most ``preset.eval_steps`` steps run in lockstep (:class:`GymBatch`), the policy's
+  deterministic action clipped to the action space. Reported: ``return_pct_expert`` (each skill's
+  mean episode return against the expert dataset's mean episode return), ``success_rate`` where the
+  env's ``info`` holds ``task.success_key``, and ``sf_l2_distance`` on the skill projection
+  (standardised with D_O's statistics, as q(z|s) reads it); ``plots/skill_features.png`` draws each
+  skill's visited states in the first two skill features, and ``videos/skill_<z>.mp4`` one episode
+  per skill where the env renders.
 """
 
 from __future__ import annotations
@@ -48,17 +50,23 @@ MINARI_EXPERT_CACHE = Path("outputs") / "cache" / "expert_ratios"
 
 def minari_cache_dir(*dataset_ids: str) -> Path:
     """A folder under :data:`MINARI_EXPERT_CACHE` named after the datasets' resolved paths and
-    their files' sizes and modification times (a dataset written again gets a new folder)."""
+    their files' sizes and modification times (a dataset written again gets a new folder).
+    Hidden names (a writer's staging files, a lock) are not part of a dataset."""
     stamp = []
     for dataset_id in dataset_ids:
         root = minari_dataset_path(dataset_id).resolve()
         stamp.append(str(root))
-        for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        files = (p for p in root.rglob("*") if p.is_file())
+        for f in sorted(f for f in files if not _hidden(f.relative_to(root))):
             st = f.stat()
             stamp.append(f"{f.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}")
     return MINARI_EXPERT_CACHE / (
         "minari-" + hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
     )
+
+
+def _hidden(relative: Path) -> bool:
+    return any(part.startswith(".") for part in relative.parts)
 
 
 def expert_mean_return(expert: OfflineDataset, dataset_id: str) -> float:
@@ -308,6 +316,40 @@ def _videos(cfg, actor, num_skills: int, out_dir: Path, make_env) -> dict[str, P
     return videos
 
 
+def _env_factory(offline_id: str, env_id: str | None, evaluate: bool):
+    """``make_one(**kwargs)``: a gymnasium env of ``env_id`` if given, else the one D_O's Minari
+    metadata records. With ``evaluate``, one env is made and closed here, so that data without a
+    recoverable env is refused before any training, naming the dataset and the ways forward."""
+    import gymnasium as gym
+    import minari
+
+    if env_id:
+        make_one = lambda **kwargs: gym.make(env_id, **kwargs)  # noqa: E731
+        what = f"task.env={env_id}"
+    else:
+        dataset = minari.load_dataset(offline_id)
+        if dataset.spec.env_spec is None and evaluate:
+            raise DatasetError(
+                "D_O records no environment to evaluate the skill policies in (its Minari "
+                "metadata has env_spec None, as for data written from buffers); give one with "
+                "task.env=<Gymnasium env id>, or pass evaluate=false to train and write the "
+                "offline metrics only",
+                path=f"minari:{offline_id}",
+            )
+        make_one = dataset.recover_environment
+        what = f"the env recorded in minari:{offline_id}"
+    if evaluate:
+        try:
+            make_one().close()
+        except Exception as err:
+            raise DatasetError(
+                f"cannot make {what} to evaluate in ({type(err).__name__}: {err}); install what "
+                "it needs, give another with task.env=<Gymnasium env id>, or pass evaluate=false",
+                path=f"minari:{offline_id}",
+            ) from err
+    return make_one
+
+
 def minari_task(cfg: Any, device: Any) -> Task:
     """The task of ``cfg.task`` (``offline``, ``expert``, ``expert_features``,
     ``skill_features``, ``policy_observation``, ``success_key``)."""
@@ -320,8 +362,6 @@ def task_from_minari(cfg: Any, t: Any, name: str = "minari") -> Task:
     ``video_steps``, ``gamma``, ``seed``). A task built on Minari data (e.g. a maze with its own
     metrics) takes this one and replaces ``evaluate`` / ``pictures``
     (``dataclasses.replace``)."""
-    import minari
-
     offline = from_minari(t.offline, expert=False)
     expert = from_minari(t.expert, expert=True)
     action = offline.td[ACTION]
@@ -351,12 +391,13 @@ def task_from_minari(cfg: Any, t: Any, name: str = "minari") -> Task:
             f"task.policy_observation {list(t.policy_observation)} indexes beyond the flat "
             f"observation of {t.offline} ({obs_dim} features)"
         )
-    expert_return = expert_mean_return(expert, t.expert)
-    dataset = minari.load_dataset(t.offline)
+    evaluate = getattr(cfg, "evaluate", True)
+    expert_return = expert_mean_return(expert, t.expert) if evaluate else None
+    make_one = _env_factory(t.offline, getattr(t, "env", None), evaluate)
 
     def make_env(n: int, seed: int, device: Any = "cpu", render: bool = False) -> GymBatch:
         kwargs = {"render_mode": "rgb_array"} if render else {}
-        return GymBatch(lambda: dataset.recover_environment(**kwargs), n, keys)
+        return GymBatch(lambda: make_one(**kwargs), n, keys)
 
     def evaluate(data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
         return _evaluate(cfg, data, actor, num_skills, make_env, expert_return, t.success_key)

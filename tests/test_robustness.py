@@ -1,0 +1,283 @@
+"""Runs a user can trust after anything: data changed under a finished run, data without an env,
+sweeps interrupted and rerun, and refusals that come before any training, naming the key.
+
+Every run is a real ``recipes/doi.py`` subprocess on a tiny PointMaze D_E / D_O pair, written
+into a Minari store of the test's own (copied per test where a test changes it).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("minari")
+
+from test_recipe_doi import FAST, REPO, recipe_env  # noqa: E402
+
+DOI = REPO / "recipes" / "doi.py"
+TINY = [
+    "preset=tiny",
+    "logger=none",
+    "progress=false",
+    *FAST,
+    "preset.state_disc_steps=30",
+    "preset.smodice_steps=30",
+    "preset.eval_rollouts=2",
+    "preset.eval_steps=40",
+]
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """``(store, expert_id, offline_id)``: the tiny PointMaze pair in a store of this module."""
+    from doi_torchrl.collect.pointmaze import collect_pointmaze
+
+    root = tmp_path_factory.mktemp("minari-store")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(root))
+        c = collect_pointmaze("tiny", 0)
+    return root, c.expert_id, c.offline_id
+
+
+def doi(cwd: Path, store: Path, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    env = {**recipe_env(cwd), "MINARI_DATASETS_PATH": str(store)}
+    cmd = [sys.executable, str(DOI), *args]
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def minari_args(expert: str, offline: str, out_dir: Path, *extra: str) -> list[str]:
+    return [
+        "task=minari",
+        f"task.offline={offline}",
+        f"task.expert={expert}",
+        "task.expert_features=[achieved_goal]",
+        "task.skill_features=[0,1]",
+        f"out_dir={out_dir}",
+        *TINY,
+        *extra,
+    ]
+
+
+def output(proc: subprocess.CompletedProcess) -> str:
+    return proc.stdout[-4000:] + proc.stderr[-4000:]
+
+
+def rewrite(store: Path, dataset_id: str, *, keep_env: bool, new_id: str | None = None) -> None:
+    """Write ``dataset_id`` again (under ``new_id`` if given) through ``to_minari``: its first
+    half of episodes only when replacing it, with or without its env spec."""
+    import os
+
+    import minari
+
+    from doi_torchrl.data import OfflineDataset, from_minari, to_minari
+
+    os.environ["MINARI_DATASETS_PATH"] = str(store)
+    try:
+        ds = from_minari(dataset_id)
+        env = minari.load_dataset(dataset_id).spec.env_spec if keep_env else None
+        if new_id is None:  # the same id, half the episodes
+            td = ds.td
+            episodes = td["episode"].reshape(-1)
+            td = td[episodes < episodes.unique()[len(episodes.unique()) // 2]]
+            ds = OfflineDataset.from_tensordict(
+                td.to_tensordict(),
+                observation_keys=ds.card.observation_keys,
+                sources=[{"name": s.name, "params": s.params} for s in ds.card.sources],
+            )
+        to_minari(ds, new_id or dataset_id, env=env, overwrite=new_id is None)
+    finally:
+        del os.environ["MINARI_DATASETS_PATH"]
+
+
+# ------------------------------------------------------------------------- changed data
+def test_changed_dataset_is_refused_on_resume_naming_it(pair, tmp_path):
+    """A finished run, then D_O rewritten under the same id: the same command refuses before
+    reusing anything trained on the old data, names D_O and what changed, and leaves the run's
+    files as they are; ``overwrite=true`` trains afresh on the new data. (A rerun on unchanged
+    data skips the finished run: the sweep test below.)"""
+    root, expert_id, offline_id = pair
+    store = tmp_path / "store"
+    shutil.copytree(root, store)
+    out_dir = tmp_path / "run"
+    first = doi(tmp_path, store, *minari_args(expert_id, offline_id, out_dir))
+    assert first.returncode == 0, output(first)
+    stamps = json.loads((out_dir / "datasets.json").read_text())
+    assert set(stamps) == {"D_E", "D_O"} and stamps["D_O"]["ref"] == offline_id
+    assert any(name.endswith(".hdf5") for name in stamps["D_O"]["stamp"])
+    metrics = (out_dir / "metrics.json").read_bytes()
+
+    rewrite(store, offline_id, keep_env=True)
+    proc = doi(tmp_path, store, *minari_args(expert_id, offline_id, out_dir))
+    assert proc.returncode != 0
+    err = proc.stderr
+    assert "D_O changed since the run" in err and offline_id in err, err[-3000:]
+    assert "main_data.hdf5" in err and "bytes" in err and "overwrite=true" in err, err[-3000:]
+    assert "DOI resumed" not in proc.stdout
+    assert (out_dir / "metrics.json").read_bytes() == metrics
+    # overwrite=true trains again on the new data
+    fresh = doi(tmp_path, store, *minari_args(expert_id, offline_id, out_dir, "overwrite=true"))
+    assert fresh.returncode == 0, output(fresh)
+    now = json.loads((out_dir / "datasets.json").read_text())
+    assert now["D_O"]["stamp"] != stamps["D_O"]["stamp"]
+    assert now["D_E"]["stamp"] == stamps["D_E"]["stamp"]
+
+
+# ------------------------------------------------------------------- data without an env
+def test_offline_data_without_env_is_refused_before_training(pair, tmp_path):
+    """D_O written without an env spec: refused at once naming the dataset and both ways
+    forward; ``evaluate=false`` trains and writes the offline metrics; ``task.env=`` evaluates
+    in the env given."""
+    root, expert_id, offline_id = pair
+    store = tmp_path / "store"
+    shutil.copytree(root, store)
+    bare = "test/pointmaze-noenv-offline-v0"
+    rewrite(store, offline_id, keep_env=False, new_id=bare)
+
+    out_dir = tmp_path / "run"
+    proc = doi(tmp_path, store, *minari_args(expert_id, bare, out_dir))
+    assert proc.returncode != 0
+    err = proc.stderr
+    assert "records no environment" in err and bare in err, err[-3000:]
+    assert "task.env=" in err and "evaluate=false" in err
+    assert not (out_dir / "checkpoints").exists()  # refused before any training
+
+    offline_only = doi(tmp_path, store, *minari_args(expert_id, bare, out_dir, "evaluate=false"))
+    assert offline_only.returncode == 0, output(offline_only)
+    assert "not evaluated (evaluate=false)" in offline_only.stdout
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    assert metrics["return_pct_expert"] is None and metrics["eta_l1_distance"] > 0
+    assert [s["skill"] for s in metrics["per_skill"]] == [0, 1, 2]
+    assert all(s["return_pct_expert"] is None for s in metrics["per_skill"])
+    assert not (out_dir / "videos").exists() and (out_dir / "policies" / "skill_0.pt2").is_file()
+
+    # the same run, evaluated in an env given by id (module:Id registers gymnasium-robotics)
+    env_dir = tmp_path / "run-env"
+    env = "task.env=gymnasium_robotics:PointMaze_UMaze-v3"
+    evaluated = doi(tmp_path, store, *minari_args(expert_id, bare, env_dir, env))
+    assert evaluated.returncode == 0, output(evaluated)
+    metrics = json.loads((env_dir / "metrics.json").read_text())
+    assert metrics["return_pct_expert"] is not None and "success_rate" in metrics
+
+
+# -------------------------------------------------------------------------------- sweeps
+def test_interrupted_sweep_resumes_with_the_same_command(pair, tmp_path):
+    """The default sweep folder is named after the overrides, not the clock: the same command
+    again finds the finished jobs and skips them, and redoes only the unfinished one."""
+    root, expert_id, offline_id = pair
+    args = [a for a in minari_args(expert_id, offline_id, tmp_path) if not a.startswith("out_dir")]
+    sweep = ["-m", "epsilon=0,1", *args]
+    first = doi(tmp_path, root, *sweep)
+    assert first.returncode == 0, output(first)
+    sweeps = list((tmp_path / "multirun" / "doi_minari").iterdir())
+    assert len(sweeps) == 1 and sweeps[0].name.startswith("epsilon=0,1-"), sweeps
+    jobs = sorted(p for p in sweeps[0].iterdir() if p.is_dir())
+    assert [j.name for j in jobs] == ["epsilon=0", "epsilon=1"]
+    kept = {j: (j / "metrics.json").stat().st_mtime_ns for j in jobs}
+    exported = (jobs[0] / "policies" / "skill_0.pt2").stat().st_mtime_ns
+    # an interrupted sweep: the second job had not finished
+    (jobs[1] / "metrics.json").unlink()
+    again = doi(tmp_path, root, *sweep)
+    assert again.returncode == 0, output(again)
+    assert list((tmp_path / "multirun" / "doi_minari").iterdir()) == sweeps
+    assert again.stdout.count("is finished: its metrics.json and exports are kept") == 1
+    assert "DOI resumed at iteration 2/2" in again.stdout  # the unfinished job, from its checkpoint
+    assert (jobs[0] / "metrics.json").stat().st_mtime_ns == kept[jobs[0]]
+    assert (jobs[0] / "policies" / "skill_0.pt2").stat().st_mtime_ns == exported
+    assert (jobs[1] / "metrics.json").is_file()
+
+
+def test_sweep_names_do_not_depend_on_override_order(monkeypatch):
+    from doi_torchrl.config import SWEEP_KEYS_ENV, SWEEP_NAME_ENV, job_dirname, sweep_name
+
+    monkeypatch.delenv(SWEEP_NAME_ENV, raising=False)
+    monkeypatch.delenv(SWEEP_KEYS_ENV, raising=False)
+    name = sweep_name(["seed=0,1", "logger=none", "epsilon=0,1", "data_dir=/a/b"])
+    assert name == "data_dir=_a_b-epsilon=0,1-seed=0,1"
+    # inside a job the overrides are the job's own: the sweep's name is kept, and the job's
+    # folder names the swept keys only
+    assert sweep_name(["seed=0", "epsilon=1", "data_dir=/a/b"]) == name
+    assert (
+        job_dirname(["seed=0", "logger=none", "epsilon=1", "data_dir=/a/b"]) == "epsilon=1-seed=0"
+    )
+    monkeypatch.delenv(SWEEP_NAME_ENV)
+    monkeypatch.delenv(SWEEP_KEYS_ENV)
+    assert sweep_name(["epsilon=0,1", "seed=0,1", "data_dir=/a/b"]) == name
+    monkeypatch.delenv(SWEEP_NAME_ENV)
+    long = sweep_name([f"task.offline={'x' * 200}-v0", "epsilon=0,1"])
+    assert len(long) == 96 and long.startswith("epsilon=0,1-task.offline=xxx")
+
+
+# ------------------------------------------------------------------ refusals up front
+def test_out_of_range_feature_indices_are_refused_naming_the_key(pair, tmp_path):
+    root, expert_id, offline_id = pair
+    out_dir = tmp_path / "run"
+    proc = doi(
+        tmp_path, root, *minari_args(expert_id, offline_id, out_dir, "task.skill_features=[0,99]")
+    )
+    assert proc.returncode != 0
+    err = proc.stderr
+    assert "skill_features: feature indices [99] of 'observation' are out of range" in err, err[
+        -2000:
+    ]
+    assert "0..7 (8 features)" in err and offline_id in err
+    assert not (out_dir / "checkpoints").exists()
+    neg = doi(
+        tmp_path, root, *minari_args(expert_id, offline_id, out_dir, "task.expert_features=[-1]")
+    )
+    assert neg.returncode != 0
+    assert "task.expert_features: feature indices must be >= 0, got [-1]" in neg.stderr
+
+
+def test_config_refusals_before_anything_is_written(tmp_path):
+    from doi_torchrl.config import ConfigError, validate_config
+    from test_recipe_doi import compose_cfg
+
+    (tmp_path / "a_file").write_text("mine")
+    cases = {
+        "preset.batch_size (2) must be >= num_skills (3)": ["preset.batch_size=2"],
+        "out_dir must be a folder, but": [f"out_dir={tmp_path / 'a_file'}"],
+        "data_dir must be a folder, but": [f"data_dir={tmp_path / 'a_file'}"],
+        "expert_features: feature indices must be >= 0": ["expert_features=[[base_linvel,[-1]]]"],
+    }
+    for message, overrides in cases.items():
+        with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            validate_config(compose_cfg(["preset=tiny", *overrides]))
+    assert (tmp_path / "a_file").read_text() == "mine"
+
+
+def test_width_mismatch_names_both_minari_datasets(pair, tmp_path):
+    """Two Minari datasets whose flat observations differ: both ids in the refusal."""
+    import os
+
+    from doi_torchrl.data import DatasetError, from_minari
+    from doi_torchrl.pipeline.data import build_task_data
+
+    root, expert_id, offline_id = pair
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        expert = from_minari(expert_id, expert=True)
+        offline = from_minari(offline_id)
+    finally:
+        del os.environ["MINARI_DATASETS_PATH"]
+    narrow = expert.td.exclude("source").clone()
+    narrow.set("observation", narrow["observation"][:, :6])
+    narrow.set(("next", "observation"), narrow["next", "observation"][:, :6])
+    from doi_torchrl.data import OfflineDataset
+
+    expert6 = OfflineDataset.from_tensordict(narrow, expert=True, observation_keys=[])
+    with pytest.raises(DatasetError) as info:
+        build_task_data(
+            expert6,
+            offline,
+            [("observation", [0, 1])],
+            [("observation", [0, 1])],
+            expert_path=expert_id,
+            offline_path=offline_id,
+        )
+    assert expert_id in str(info.value) and offline_id in str(info.value)
+    assert "<in-memory>" not in str(info.value)
