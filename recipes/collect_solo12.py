@@ -23,6 +23,9 @@ from omegaconf import DictConfig, OmegaConf
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 
 from doi_torchrl.collect import collect_datasets
+from doi_torchrl.progress import setup_console
+
+setup_console()  # in a log file: one line per warning (before @hydra.main, which may warn)
 
 
 @hydra.main(config_path="config", config_name="collect_solo12", version_base="1.3")

@@ -68,9 +68,12 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
+from doi_torchrl.progress import setup_console
 from doi_torchrl.tasks import Task, make_task
 from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import DOITrainer
+
+setup_console()  # in a log file: one line per warning (before @hydra.main, which may warn)
 
 
 def task_name(cfg: DOIRecipeConfig | DictConfig) -> str:

@@ -39,9 +39,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from tqdm.auto import tqdm
 
 from doi_torchrl.data.layout import BEHAVIOR, BEHAVIORS, FLAG_KEYS
+from doi_torchrl.progress import progress_bar
 
 from .sources import SourceSpec, allocate_budgets, source_behavior
 
@@ -173,7 +173,7 @@ def collect_transitions(
         with_actions: keep ``"action"`` (``False`` for the states-only expert data).
         obs_keys: state keys to record at the root and under ``"next"``; default all leaves
             of ``env.observation_spec``.
-        progress: show a tqdm bar (transitions).
+        progress: show a progress bar (transitions; :func:`doi_torchrl.progress.progress_bar`).
     """
     num_envs = int(env.batch_size[0])
     device = env.device
@@ -234,7 +234,9 @@ def collect_transitions(
     low = env.action_spec.space.low.to(device)
     high = env.action_spec.space.high.to(device)
 
-    bar = tqdm(total=num_envs * steps, desc=desc, unit="tr", disable=not progress, leave=False)
+    bar = progress_bar(
+        total=num_envs * steps, desc=desc, unit="tr", disable=not progress, leave=False
+    )
     start = time.perf_counter()
     td = env.reset()
     for t in range(steps):

@@ -10,7 +10,8 @@ from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 from tensordict import TensorDictBase
-from tqdm.auto import tqdm
+
+from doi_torchrl.progress import progress_bar
 
 if TYPE_CHECKING:
     from .dataset import OfflineDataset
@@ -31,7 +32,7 @@ def chunks(
 
     ``data`` is a TensorDict with one batch dimension or an :class:`OfflineDataset`. Slices of a
     memory-mapped TensorDict are views: nothing is read until a chunk's entries are used.
-    ``progress=True`` shows a tqdm bar.
+    ``progress=True`` shows a progress bar (:func:`doi_torchrl.progress.progress_bar`).
     """
     td = data if isinstance(data, TensorDictBase) else data.td
     if chunk_size <= 0:
@@ -39,6 +40,6 @@ def chunks(
     n = td.shape[0]
     starts = range(0, n, chunk_size)
     if progress:
-        starts = tqdm(starts, desc=desc, total=len(starts))
+        starts = progress_bar(starts, desc=desc, total=len(starts))
     for start in starts:
         yield td[start : start + chunk_size]

@@ -24,7 +24,6 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
-from tqdm.auto import tqdm
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch, finite_float
@@ -37,6 +36,7 @@ from doi_torchrl.objectives.functional import (
     self_normalized_weights,
     state_values,
 )
+from doi_torchrl.progress import progress_bar
 
 __all__ = ["SMODICELoss", "dataset_log_weights"]
 
@@ -320,7 +320,8 @@ def dataset_log_weights(
     n_chunks = math.ceil(n / chunk_size)
     chunks = []
     with torch.no_grad():
-        for i in tqdm(range(n_chunks), desc="log weights", leave=False, disable=n_chunks < 4):
+        bar = progress_bar(range(n_chunks), desc="log weights", leave=False, disable=n_chunks < 4)
+        for i in bar:
             chunk = td[i * chunk_size : (i + 1) * chunk_size].to(device)
             if transform is not None:
                 chunk = transform(chunk)

@@ -1,5 +1,6 @@
 """Pre-computation for DOI (Algorithm 1's first lines): the state discriminator, SMODICE's expert
-ratios and the whole-dataset ``expert_log_weight`` key. Plain loops with tqdm.
+ratios and the whole-dataset ``expert_log_weight`` key, each through ``train_loop``
+(``doi_torchrl.trainers.loop``).
 """
 
 from __future__ import annotations
