@@ -36,9 +36,11 @@ while time.monotonic() < end:
 
 @pytest.fixture
 def torch_threads():
-    before = torch.get_num_threads()
+    """Restore torch's thread count and the process-wide governor after the test."""
+    before, governor = torch.get_num_threads(), threads.current_governor()
     yield
     torch.set_num_threads(before)
+    threads.install_governor(governor)
 
 
 # ------------------------------------------------------------------------------------ cores
@@ -305,3 +307,107 @@ def test_thread_governor_keeps_an_explicit_count(monkeypatch, torch_threads):
     assert gov.tick() == 3 and torch.get_num_threads() == 3
     with pytest.raises(ValueError, match="every must be > 0 seconds"):
         threads.ThreadGovernor(None, every=0)
+
+
+# ------------------------------------------------------- the governor in the training loop
+def _idle_two_cores(monkeypatch) -> None:
+    """The policy on a fake idle 2-core machine (CPUs 0-1, no OMP_NUM_THREADS cap)."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(threads, "available_cores", lambda: 2)
+    monkeypatch.setattr(threads, "_affinity", lambda: {0, 1})
+    monkeypatch.setattr(threads, "other_busy_cores", lambda seconds: 0.0)
+
+
+def test_train_loop_ticks_the_installed_governor(monkeypatch, torch_threads):
+    from doi_torchrl.trainers.loop import train_loop
+
+    _idle_two_cores(monkeypatch)
+    m = _FakeMachine()
+    gov = threads.ThreadGovernor(
+        None,
+        jobs=1,
+        every=2.0,
+        clock=lambda: m.now,
+        read_cpu_times=m.cpu_times,
+        read_own_ticks=lambda: m.own,
+    )
+    threads.install_governor(gov)
+    assert torch.get_num_threads() == 2
+    seen = []
+
+    def update(step):  # one simulated second per step; two busy processes in seconds 4-10
+        other = 2.0 if 4 <= step < 10 else 0.0
+        m.run(1.0, other=other, own=1.0 if other == 0 else 0.7)
+        seen.append(torch.get_num_threads())
+        return {"loss_x": torch.tensor(0.0)}
+
+    train_loop(update, 14, progress=False)
+    # a tick after every step, due at 2, 4, 6, ... simulated seconds: the load seen in [4, 6)
+    # drops the count at the tick after step 5, the idle [10, 12) brings it back after step 11
+    assert seen == [2] * 6 + [1] * 6 + [2] * 2
+    assert gov.changes == 2
+
+
+def test_an_explicit_count_installs_no_governor(monkeypatch, torch_threads):
+    from doi_torchrl.trainers.loop import train_loop
+
+    _idle_two_cores(monkeypatch)
+    assert apply_thread_policy(None) == 2
+    policy = threads.current_governor()
+    assert isinstance(policy, threads.ThreadGovernor) and not policy.fixed
+    m = _FakeMachine()  # a governor that would drop to one thread at its first tick
+    threads.install_governor(
+        threads.ThreadGovernor(
+            None,
+            jobs=1,
+            every=1.0,
+            clock=lambda: m.now,
+            read_cpu_times=m.cpu_times,
+            read_own_ticks=lambda: m.own,
+        )
+    )
+    with pytest.raises(ValueError, match="num_threads must be an integer"):
+        apply_thread_policy(0)
+    assert threads.current_governor() is not None  # a refused count changes nothing
+
+    assert apply_thread_policy(2) == 2
+    assert threads.current_governor() is None and threads.tick() is None
+
+    def update(step):
+        m.run(5.0, other=2.0, own=0.5)  # a busy machine: a governor would go to one thread
+        return {"loss_x": torch.tensor(0.0)}
+
+    train_loop(update, 5, progress=False)
+    assert torch.get_num_threads() == 2
+
+
+def test_a_tick_that_is_not_due_reads_nothing(monkeypatch, torch_threads):
+    _idle_two_cores(monkeypatch)
+    m = _FakeMachine()
+    reads = {"cpu": 0, "own": 0}
+
+    def cpu_times():
+        reads["cpu"] += 1
+        return m.cpu_times()
+
+    def own_ticks():
+        reads["own"] += 1
+        return m.own
+
+    gov = threads.ThreadGovernor(
+        None,
+        jobs=1,
+        every=2.0,
+        clock=lambda: m.now,
+        read_cpu_times=cpu_times,
+        read_own_ticks=own_ticks,
+    )
+    threads.install_governor(gov)
+    assert reads == {"cpu": 1, "own": 1}  # the first reading, when it is made
+    for _ in range(1000):
+        m.now += 0.001
+        assert threads.tick() == 2
+    assert reads == {"cpu": 1, "own": 1}
+    m.now += 1.0
+    threads.tick()
+    assert reads == {"cpu": 2, "own": 2}  # due: one reading

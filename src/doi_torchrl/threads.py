@@ -19,13 +19,29 @@ most its share of the cores even when its siblings have not started yet. ``OMP_N
 is a cap because a user or a launcher set it for this process (joblib's process workers get
 ``cores // n_jobs`` there). An explicit thread count always wins (:func:`apply_thread_policy`).
 
+During a run the rule is applied again: with no explicit count :func:`apply_thread_policy`
+installs a process-wide :class:`ThreadGovernor`, and :func:`tick` (called by
+:func:`doi_torchrl.trainers.loop.train_loop` after every step of every trainer: state
+discriminator, SMODICE, DOI, weighted BC) re-applies it every :data:`GOVERNOR_EVERY` seconds on
+the load measured since its last look. Thread changes are logged (``thread policy: 2 -> 1
+torch thread(s) (1.0 core(s) busy with other processes)``).
+
 Limits of the rule:
 
-* ``busy`` is one snapshot, taken when the policy is applied (a run's start). Load that starts
-  later is not seen, unless the training loop calls :meth:`ThreadGovernor.tick`, which
-  re-applies the rule every few seconds on the load measured since its last look.
-* The sample is short (0.25 s by default, in 1/100 s clock ticks): bursty load is caught or
-  missed by chance. Hypervisor steal time counts as busy.
+* ``busy`` is measured at a run's start (a 0.25 s sample) and then over each 2 s between two
+  looks of the governor, so load that starts during a run is seen 2 to 4 s later, and only
+  at a training step: between looks, and outside ``train_loop`` (collection, evaluation,
+  whole-dataset passes), the count is the last one. Measured (``benchmarks/busy_machine.py``,
+  a worker started alone at 2 threads on 2 cores, two single-thread spinners started beside it
+  later): the governor dropped to one thread 2.6-2.8 s after they started and the run kept
+  1/2.2-1/2.4 of its alone speed (1/1.8-1/2.0 from 4 s on); with the start-time count only it
+  kept 1/3.9-1/8.6. A tick that is not due is one clock reading (0.2-0.5 µs); a due one reads
+  ``/proc`` and the cgroup (0.2-0.5 ms, once per 2 s): both negligible against a 5-10 ms step.
+* The count may change in the middle of a run (``ThreadGovernor.changes`` counts it): a run
+  left to the policy is reproducible only with an explicit ``num_threads`` (no governor then),
+  and a result computed across a change was not computed at one thread count.
+* Each window is short (0.25 s at the start, 2 s later, in 1/100 s clock ticks): bursty load
+  is caught or missed by chance. Hypervisor steal time counts as busy.
 * Only CPU use is measured, not demand: ten runnable processes on two cores count as two busy
   cores — which is all that matters here, since either way no core is free.
 * Under a cgroup quota narrower than the CPU set, other tenants' use of the host cores is
@@ -35,8 +51,10 @@ Passive OpenMP waiting (``OMP_WAIT_POLICY=PASSIVE``, threads sleep instead of sp
 by the GNU OpenMP runtime once, when it is loaded with ``import torch``: it cannot be changed
 from inside a process that has imported torch. :func:`passive_wait_env` returns an environment
 for child processes with it set. Measured (``benchmarks/busy_machine.py``), passive waiting
-keeps torch's default thread count from collapsing on a busy machine but is slower than the
-policy's thread count there and up to 3.6x slower alone, so the policy does not use it.
+keeps a run at 2 threads from collapsing when spinners start beside it (it kept 1/1.4-1/2.5 of
+its alone speed, the governor 1/2.2-1/2.4) but costs alone: 125 / 138 steps/s against 216 / 220
+at 2 threads on the discriminator / BC stage. The governor needs no environment set before
+torch loads and keeps the alone speed, so the policy uses it and not passive waiting.
 """
 
 from __future__ import annotations
@@ -55,17 +73,23 @@ __all__ = [
     "apply_thread_policy",
     "available_cores",
     "cgroup_cpu_limit",
+    "current_governor",
     "default_num_threads",
+    "install_governor",
     "launcher_jobs",
     "other_busy_cores",
     "passive_wait_env",
     "resolve_jobs",
+    "tick",
 ]
 
 log = logging.getLogger(__name__)
 
 #: Default length of the load sample taken by :func:`default_num_threads`, in seconds.
 SAMPLE_SECONDS = 0.25
+
+#: How often the governor installed by :func:`apply_thread_policy` looks at the load, in seconds.
+GOVERNOR_EVERY = 2.0
 
 _CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
@@ -274,12 +298,7 @@ def default_num_threads(
     return max(1, threads)
 
 
-def apply_thread_policy(num_threads: int | None, *, jobs: int | None = None) -> int:
-    """Set torch's intra-op thread count and return it.
-
-    ``num_threads`` (an integer >= 1) always wins; ``None`` applies
-    :func:`default_num_threads` (``jobs`` defaults to :func:`launcher_jobs`).
-    """
+def _check_num_threads(num_threads: Any) -> None:
     if num_threads is not None and (
         isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1
     ):
@@ -287,10 +306,13 @@ def apply_thread_policy(num_threads: int | None, *, jobs: int | None = None) -> 
             f"num_threads must be an integer >= 1, or null for the thread policy "
             f"(the cores free for this run); got {num_threads!r}"
         )
+
+
+def _set_thread_count(num_threads: int | None, jobs: int) -> int:
+    """Set torch's thread count to ``num_threads``, or the policy's count when ``None``."""
     import torch
 
     if num_threads is None:
-        jobs = launcher_jobs() if jobs is None else int(jobs)
         threads = default_num_threads(jobs)
         log.info(
             "thread policy: %d torch thread(s) (%d core(s), %d parallel job(s))",
@@ -304,14 +326,36 @@ def apply_thread_policy(num_threads: int | None, *, jobs: int | None = None) -> 
     return threads
 
 
-class ThreadGovernor:
-    """The thread policy kept up to date during a run: call :meth:`tick` once per training step.
+def apply_thread_policy(num_threads: int | None, *, jobs: int | None = None) -> int:
+    """Set torch's intra-op thread count and return it.
 
-    At most every ``every`` seconds, :meth:`tick` measures other processes' load since its last
-    look (no extra sampling wait: two readings of ``/proc/stat`` apart by ``every`` seconds, this
-    process's own CPU time subtracted) and sets torch's thread count to what
-    :func:`default_num_threads` gives for it. A run that started on an idle machine so drops
-    to fewer threads when other processes start, and takes the cores back when they end.
+    ``num_threads`` (an integer >= 1) always wins and stays fixed: no governor is installed
+    (one installed before is removed). ``None`` applies :func:`default_num_threads` (``jobs``
+    defaults to :func:`launcher_jobs`) and installs a process-wide :class:`ThreadGovernor`
+    that keeps it up to date: :func:`tick`, called once per step by
+    :func:`doi_torchrl.trainers.loop.train_loop`, re-applies the rule every
+    :data:`GOVERNOR_EVERY` seconds on the load measured since its last look.
+    """
+    _check_num_threads(num_threads)
+    if num_threads is None:
+        governor = ThreadGovernor(None, jobs=jobs)
+        install_governor(governor)
+        return governor.threads
+    install_governor(None)
+    return _set_thread_count(num_threads, 1)
+
+
+class ThreadGovernor:
+    """The thread policy kept up to date during a run: :meth:`tick` once per training step.
+
+    :func:`apply_thread_policy` with no explicit count installs one for the process, which the
+    module-level :func:`tick` advances (``train_loop`` calls it after every step). At most
+    every ``every`` seconds (default :data:`GOVERNOR_EVERY`), :meth:`tick` measures other
+    processes' load since its last look (no extra sampling wait: two readings of ``/proc/stat``
+    apart by ``every`` seconds, this process's own CPU time subtracted) and sets torch's thread
+    count to what :func:`default_num_threads` gives for it. A run that started on an idle
+    machine so drops to fewer threads when other processes start, and takes the cores back
+    when they end.
     With an explicit ``num_threads`` the count is fixed and :meth:`tick` does nothing.
     ``torch.set_num_threads`` acts on the calling thread's OpenMP settings: call
     :meth:`tick` from the thread that runs the training.
@@ -322,20 +366,25 @@ class ThreadGovernor:
         num_threads: int | None,
         *,
         jobs: int | None = None,
-        every: float = 10.0,
+        every: float | None = None,
         clock: Callable[[], float] = time.monotonic,
         read_cpu_times: Callable[[], Mapping[int, tuple[int, int]]] = _read_cpu_times,
         read_own_ticks: Callable[[], int] = _read_own_ticks,
     ) -> None:
+        every = GOVERNOR_EVERY if every is None else every
         if not every > 0:
             raise ValueError(f"every must be > 0 seconds, got {every!r}")
+        _check_num_threads(num_threads)
         self.jobs = launcher_jobs() if jobs is None else int(jobs)
-        self.threads = apply_thread_policy(num_threads, jobs=self.jobs)
+        self.threads = _set_thread_count(num_threads, self.jobs)
         self.fixed = num_threads is not None
         self.every = float(every)
         self._clock, self._read_cpu, self._read_own = clock, read_cpu_times, read_own_ticks
         self._next = clock() + self.every
         self._last = self._reading()
+        #: how many times :meth:`tick` changed the thread count (a result computed across a
+        #: change did not run at one count: a cache keyed on the count should not keep it)
+        self.changes = 0
 
     def _reading(self) -> tuple[Mapping[int, tuple[int, int]], int] | None:
         try:
@@ -344,7 +393,10 @@ class ThreadGovernor:
             return None
 
     def tick(self) -> int:
-        """Re-apply the policy if ``every`` seconds have passed; return the thread count."""
+        """Re-apply the policy if ``every`` seconds have passed; return the thread count.
+
+        When not due this is one clock reading and a comparison (no ``/proc`` read).
+        """
         if self.fixed or self._clock() < self._next:
             return self.threads
         self._next = self._clock() + self.every
@@ -357,10 +409,39 @@ class ThreadGovernor:
         if threads != self.threads:
             import torch
 
-            log.info("thread policy: %d -> %d torch thread(s)", self.threads, threads)
+            log.info(
+                "thread policy: %d -> %d torch thread(s) (%.1f core(s) busy with other processes)",
+                self.threads,
+                threads,
+                busy,
+            )
             torch.set_num_threads(threads)
             self.threads = threads
+            self.changes += 1
         return self.threads
+
+
+#: The process-wide governor :func:`tick` advances (installed by :func:`apply_thread_policy`).
+_governor: ThreadGovernor | None = None
+
+
+def install_governor(governor: ThreadGovernor | None) -> ThreadGovernor | None:
+    """Make ``governor`` the one :func:`tick` advances (``None``: none); return the previous one."""
+    global _governor
+    previous, _governor = _governor, governor
+    return previous
+
+
+def current_governor() -> ThreadGovernor | None:
+    """The governor :func:`tick` advances, ``None`` when the thread count is fixed."""
+    return _governor
+
+
+def tick() -> int | None:
+    """Advance the process-wide governor (see :meth:`ThreadGovernor.tick`); its thread count,
+    or ``None`` when none is installed. Cheap when not due: one clock reading."""
+    governor = _governor
+    return None if governor is None else governor.tick()
 
 
 def passive_wait_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:

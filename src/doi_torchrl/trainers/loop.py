@@ -1,7 +1,8 @@
 """The pieces every trainer shares: one update step, one loop, one logger adapter.
 
 A trainer writes its own ``update`` closure (sample → loss → :func:`optimize`) and hands it to
-:func:`train_loop`, which draws the progress bar, logs and keeps the history::
+:func:`train_loop`, which draws the progress bar (:func:`doi_torchrl.progress.progress_bar`),
+logs, keeps the history and advances the thread governor (:func:`doi_torchrl.threads.tick`)::
 
     def update(step):
         out = loss(sampler.sample().to(device))
@@ -21,7 +22,9 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tqdm.auto import tqdm
+
+from doi_torchrl import threads
+from doi_torchrl.progress import progress_bar
 
 __all__ = ["logged_scalars", "optimize", "train_loop"]
 
@@ -98,22 +101,28 @@ def train_loop(
     postfix: Callable[[Metrics], Mapping[str, str]] | None = None,
     after_step: Callable[[int], None] | None = None,
 ) -> dict[str, list]:
-    """Call ``update(step)`` for ``step`` in ``range(start, steps)`` under a tqdm bar.
+    """Call ``update(step)`` for ``step`` in ``range(start, steps)`` under a progress bar.
 
     Steps are numbered ``step + first`` in the logs and the history (``first=1`` numbers
     iterations by how many are done). Every ``log_every``-th number and the last step are
     logged: ``history[count]`` gets the number, ``history[name]`` each metric (a float, or a
     list for a ``[Z]`` tensor), and ``logger.log_scalar(f"{prefix}/{name}", ...)`` every scalar
     of :func:`logged_scalars`. ``postfix(metrics)`` sets the bar's postfix when logging;
-    ``after_step(number)`` runs after every step (e.g. a checkpoint). Returns ``history``.
+    ``after_step(number)`` runs after every step (e.g. a checkpoint). After every step the
+    process's thread governor is ticked (:func:`doi_torchrl.threads.tick`: the thread policy's
+    count follows the machine's load; nothing with an explicit ``num_threads``). Returns
+    ``history``.
     """
     history = {} if history is None else history
     history.setdefault(count, [])
     log_every = max(1, int(log_every))
-    bar = tqdm(total=steps, initial=start, desc=desc, disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(
+        total=steps, initial=start, desc=desc, disable=not progress, dynamic_ncols=True
+    )
     try:
         for step in range(start, steps):
             metrics = update(step)
+            threads.tick()
             number = step + first
             if number % log_every == 0 or step == steps - 1:
                 history[count].append(number)
