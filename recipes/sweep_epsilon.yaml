@@ -47,5 +47,5 @@ command:
   - ${interpreter}
   - ${program}
   - logger=wandb            # the recipe's W&B logger (torchrl WandbLogger), offline unless configured
-  - progress=false          # no tqdm bars in the agents' logs
+  - progress=false          # no progress lines in the agents' logs
   - ${args_no_hyphens}

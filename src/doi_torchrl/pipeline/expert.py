@@ -26,6 +26,7 @@ from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
 from doi_torchrl.pipeline.data import TaskData
+from doi_torchrl.threads import current_governor
 from doi_torchrl.trainers import (
     atomic_save,
     precompute_expert_log_weights,
@@ -92,6 +93,13 @@ def _cache_key(data: TaskData, settings: dict[str, Any]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def _thread_changes() -> int:
+    """How often the thread policy changed torch's thread count in this process so far: ratios
+    computed across a change are not what the cache key's thread count would compute."""
+    governor = current_governor()
+    return 0 if governor is None else governor.changes
+
+
 def source_mass(weights: torch.Tensor, source: torch.Tensor, names: list[str]) -> dict[str, Any]:
     """Share of the total weight per data source; ``weights`` ``[N, K]`` → ``{name: [K]}``."""
     total = weights.sum(0).clamp_min(1e-12)
@@ -144,6 +152,7 @@ def train_expert_ratios(
             return ExpertRatios(state["log_weights"], state["reward"], info)
 
     torch.manual_seed(seed)
+    changes = _thread_changes()
     td = data.offline_td
     # --- state discriminator c(s) (Algorithm 1, pre-compute; WGAN-GP penalty) ---
     disc = make_state_discriminator(td["expert_features"].shape[-1], hidden=disc_hidden)
@@ -216,7 +225,9 @@ def train_expert_ratios(
         "eta_mass_by_source": source_mass(eta, source, data.source_names),
         "effective_sample_size": float(eta.sum() ** 2 / (eta.pow(2).sum() * eta.shape[0])),
     }
-    if cache is not None:
+    if cache is not None and _thread_changes() != changes:
+        print("expert ratios not cached: the thread count changed while they were computed")
+    elif cache is not None:
         atomic_save({"log_weights": log_w, "reward": reward, "info": info}, cache)
     return ExpertRatios(log_w, reward, {**info, **expert_behavior_mass(log_w.exp(), data)})
 
