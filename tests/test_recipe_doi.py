@@ -612,6 +612,7 @@ def test_garbage_config_json_is_refused_by_path_and_overwrite_replaces_it(
 def test_corrupt_policy_checkpoint_names_its_path(recipe, data_dir, tiny_run, tmp_path):
     out_dir = tmp_path / "run"
     shutil.copytree(tiny_run[0], out_dir)
+    (out_dir / "metrics.json").unlink()  # a run stopped after its policy was saved
     policy = out_dir / "checkpoints" / "policy.pt"
     policy.write_bytes(policy.read_bytes()[:100])
     with pytest.raises(ReadBackError, match=rf"skill policy '{policy}' cannot be loaded"):
@@ -636,6 +637,7 @@ def test_overwrite_removes_only_what_the_run_wrote(
         "NOTES.txt",
         "analysis",
         "config.json",
+        "datasets.json",  # the new run's record of its data, written before its first stage
     ]
     assert (out_dir / "NOTES.txt").read_text() == "my notes"
     assert (out_dir / "analysis" / "fit.csv").read_text() == "1,2\n"
