@@ -381,8 +381,9 @@ def test_config_of_the_wrong_type_names_the_key(override, key):
 
 
 def test_hydra_multirun(data_dir, tmp_path):
-    """``-m epsilon=0,2``: one job directory per value, each a complete run of its own ε."""
-    sweep_dir = tmp_path / "multirun"
+    """``-m epsilon=0,2``: one job directory per value, each a complete run of its own ε, in a
+    sweep folder named after the overrides; the same command again skips the finished job and
+    resumes the unfinished one (an interrupted sweep), in the same folders."""
     cmd = [
         sys.executable,
         str(RECIPE),
@@ -392,13 +393,19 @@ def test_hydra_multirun(data_dir, tmp_path):
         f"data_dir={data_dir}",
         "logger=none",
         "progress=false",
-        f"hydra.sweep.dir={sweep_dir}",
         *FAST,
     ]
-    proc = subprocess.run(
-        cmd, cwd=tmp_path, env=recipe_env(tmp_path), capture_output=True, text=True, timeout=600
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+    def sweep() -> subprocess.CompletedProcess:
+        proc = subprocess.run(
+            cmd, cwd=tmp_path, env=recipe_env(tmp_path), capture_output=True, text=True, timeout=600
+        )
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        return proc
+
+    sweep()
+    (sweep_dir,) = (tmp_path / "multirun" / "doi_solo12").iterdir()
+    assert sweep_dir.name.startswith("data_dir=") and "-epsilon=0,2-" in sweep_dir.name
     jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir())
     assert [p.name for p in jobs] == ["epsilon=0", "epsilon=2"]  # the swept key's values
     for job, epsilon in zip(jobs, (0, 2), strict=True):
@@ -410,6 +417,18 @@ def test_hydra_multirun(data_dir, tmp_path):
         assert (job / "policies" / "policies.json").is_file()
     # the jobs ran from tmp_path without writing there (hydra.run.dir and job.chdir)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["multirun", "wandb-dir"]
+
+    # interrupted before the second job finished: the same command resumes the sweep
+    kept = [(jobs[0] / f).stat().st_mtime_ns for f in ("metrics.json", "policies/skill_0.pt2")]
+    (jobs[1] / "metrics.json").unlink()
+    again = sweep()
+    assert list((tmp_path / "multirun" / "doi_solo12").iterdir()) == [sweep_dir]
+    assert again.stdout.count("is finished: its metrics.json and exports are kept") == 1
+    assert f"resuming the run in {jobs[1].relative_to(tmp_path)}" in again.stdout
+    assert [
+        (jobs[0] / f).stat().st_mtime_ns for f in ("metrics.json", "policies/skill_0.pt2")
+    ] == kept
+    assert json.loads((jobs[1] / "metrics.json").read_text())["epsilon"] == 2
 
 
 def test_joblib_launcher_runs_the_jobs_side_by_side(tmp_path):

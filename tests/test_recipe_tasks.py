@@ -129,15 +129,6 @@ def test_minari_task_end_to_end(store, tmp_path):
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert "is finished: its metrics.json and exports are kept" in again.stdout
     assert (out_dir / "metrics.json").read_bytes() == written
-    # without metrics.json it resumes: the checkpoints and the cached ratios give the same metrics
-    (out_dir / "metrics.json").unlink()
-    again = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
-    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
-    assert "using cached expert ratios" in again.stdout
-    second = json.loads((out_dir / "metrics.json").read_text())
-    assert {k: v for k, v in second.items() if k not in VOLATILE} == {
-        k: v for k, v in metrics.items() if k not in VOLATILE
-    }
     # another config in the same out_dir is refused, naming the key
     other = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir), "epsilon=2")
     assert other.returncode != 0 and "epsilon" in other.stdout + other.stderr

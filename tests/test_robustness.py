@@ -1,23 +1,27 @@
 """Runs a user can trust after anything: data changed under a finished run, data without an env,
 sweeps interrupted and rerun, and refusals that come before any training, naming the key.
 
-Every run is a real ``recipes/doi.py`` subprocess on a tiny PointMaze D_E / D_O pair, written
-into a Minari store of the test's own (copied per test where a test changes it).
+The runs are ``recipes/doi.py`` on a tiny PointMaze D_E / D_O pair written into a Minari store
+of the module's own (copied per test where a test changes it): called in-process (the config
+composed as ``@hydra.main`` would). A Hydra multirun rerun is a real subprocess in
+``tests/test_recipe_doi.py`` (test_hydra_multirun).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("minari")
 
-from test_recipe_doi import FAST, REPO, recipe_env  # noqa: E402
+from hydra import compose, initialize_config_dir  # noqa: E402
+
+from doi_torchrl.data import DatasetError  # noqa: E402
+from test_recipe_doi import FAST, REPO  # noqa: E402
 
 DOI = REPO / "recipes" / "doi.py"
 TINY = [
@@ -44,10 +48,30 @@ def pair(tmp_path_factory):
     return root, c.expert_id, c.offline_id
 
 
-def doi(cwd: Path, store: Path, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**recipe_env(cwd), "MINARI_DATASETS_PATH": str(store)}
-    cmd = [sys.executable, str(DOI), *args]
-    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+@pytest.fixture(scope="module")
+def recipe():
+    """``recipes/doi.py`` imported as a module."""
+    spec = importlib.util.spec_from_file_location("doi_recipe_robustness", DOI)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def run_in(recipe, tmp_path, monkeypatch):
+    """``run_in(store, *overrides)``: the recipe in this process, on the Minari store ``store``,
+    from ``tmp_path`` (where the expert-ratio cache of Minari data goes)."""
+    monkeypatch.chdir(tmp_path)
+
+    def run(store: Path, *overrides: str) -> dict:
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(store))
+        with initialize_config_dir(
+            config_dir=str(DOI.parent / "config" / "doi"), version_base="1.3"
+        ):
+            cfg = compose(config_name="doi", overrides=list(overrides))
+        return recipe.run(cfg)
+
+    return run
 
 
 def minari_args(expert: str, offline: str, out_dir: Path, *extra: str) -> list[str]:
@@ -61,10 +85,6 @@ def minari_args(expert: str, offline: str, out_dir: Path, *extra: str) -> list[s
         *TINY,
         *extra,
     ]
-
-
-def output(proc: subprocess.CompletedProcess) -> str:
-    return proc.stdout[-4000:] + proc.stderr[-4000:]
 
 
 def rewrite(store: Path, dataset_id: str, *, keep_env: bool, new_id: str | None = None) -> None:
@@ -95,7 +115,7 @@ def rewrite(store: Path, dataset_id: str, *, keep_env: bool, new_id: str | None 
 
 
 # ------------------------------------------------------------------------- changed data
-def test_changed_dataset_is_refused_on_resume_naming_it(pair, tmp_path):
+def test_changed_dataset_is_refused_on_resume_naming_it(pair, tmp_path, run_in):
     """A finished run, then D_O rewritten under the same id: the same command refuses before
     reusing anything trained on the old data, names D_O and what changed, and leaves the run's
     files as they are; ``overwrite=true`` trains afresh on the new data. (A rerun on unchanged
@@ -104,31 +124,29 @@ def test_changed_dataset_is_refused_on_resume_naming_it(pair, tmp_path):
     store = tmp_path / "store"
     shutil.copytree(root, store)
     out_dir = tmp_path / "run"
-    first = doi(tmp_path, store, *minari_args(expert_id, offline_id, out_dir))
-    assert first.returncode == 0, output(first)
+    run_in(store, *minari_args(expert_id, offline_id, out_dir))
     stamps = json.loads((out_dir / "datasets.json").read_text())
     assert set(stamps) == {"D_E", "D_O"} and stamps["D_O"]["ref"] == offline_id
     assert any(name.endswith(".hdf5") for name in stamps["D_O"]["stamp"])
     metrics = (out_dir / "metrics.json").read_bytes()
 
     rewrite(store, offline_id, keep_env=True)
-    proc = doi(tmp_path, store, *minari_args(expert_id, offline_id, out_dir))
-    assert proc.returncode != 0
-    err = proc.stderr
-    assert "D_O changed since the run" in err and offline_id in err, err[-3000:]
-    assert "main_data.hdf5" in err and "bytes" in err and "overwrite=true" in err, err[-3000:]
-    assert "DOI resumed" not in proc.stdout
+    with pytest.raises(DatasetError) as info:
+        run_in(store, *minari_args(expert_id, offline_id, out_dir))
+    err = str(info.value)
+    assert "D_O changed since the run" in err and offline_id in err, err
+    assert "main_data.hdf5" in err and "bytes" in err and "overwrite=true" in err, err
     assert (out_dir / "metrics.json").read_bytes() == metrics
     # overwrite=true trains again on the new data
-    fresh = doi(tmp_path, store, *minari_args(expert_id, offline_id, out_dir, "overwrite=true"))
-    assert fresh.returncode == 0, output(fresh)
+    run_in(store, *minari_args(expert_id, offline_id, out_dir, "overwrite=true"))
     now = json.loads((out_dir / "datasets.json").read_text())
     assert now["D_O"]["stamp"] != stamps["D_O"]["stamp"]
     assert now["D_E"]["stamp"] == stamps["D_E"]["stamp"]
+    assert (out_dir / "metrics.json").read_bytes() != metrics
 
 
 # ------------------------------------------------------------------- data without an env
-def test_offline_data_without_env_is_refused_before_training(pair, tmp_path):
+def test_offline_data_without_env_is_refused_before_training(pair, tmp_path, run_in, capsys):
     """D_O written without an env spec: refused at once naming the dataset and both ways
     forward; ``evaluate=false`` trains and writes the offline metrics; ``task.env=`` evaluates
     in the env given."""
@@ -139,16 +157,15 @@ def test_offline_data_without_env_is_refused_before_training(pair, tmp_path):
     rewrite(store, offline_id, keep_env=False, new_id=bare)
 
     out_dir = tmp_path / "run"
-    proc = doi(tmp_path, store, *minari_args(expert_id, bare, out_dir))
-    assert proc.returncode != 0
-    err = proc.stderr
-    assert "records no environment" in err and bare in err, err[-3000:]
+    with pytest.raises(DatasetError) as info:
+        run_in(store, *minari_args(expert_id, bare, out_dir))
+    err = str(info.value)
+    assert "records no environment" in err and bare in err, err
     assert "task.env=" in err and "evaluate=false" in err
     assert not (out_dir / "checkpoints").exists()  # refused before any training
 
-    offline_only = doi(tmp_path, store, *minari_args(expert_id, bare, out_dir, "evaluate=false"))
-    assert offline_only.returncode == 0, output(offline_only)
-    assert "not evaluated (evaluate=false)" in offline_only.stdout
+    run_in(store, *minari_args(expert_id, bare, out_dir, "evaluate=false"))
+    assert "not evaluated (evaluate=false)" in capsys.readouterr().out
     metrics = json.loads((out_dir / "metrics.json").read_text())
     assert metrics["return_pct_expert"] is None and metrics["eta_l1_distance"] > 0
     assert [s["skill"] for s in metrics["per_skill"]] == [0, 1, 2]
@@ -158,40 +175,13 @@ def test_offline_data_without_env_is_refused_before_training(pair, tmp_path):
     # the same run, evaluated in an env given by id (module:Id registers gymnasium-robotics)
     env_dir = tmp_path / "run-env"
     env = "task.env=gymnasium_robotics:PointMaze_UMaze-v3"
-    evaluated = doi(tmp_path, store, *minari_args(expert_id, bare, env_dir, env))
-    assert evaluated.returncode == 0, output(evaluated)
-    metrics = json.loads((env_dir / "metrics.json").read_text())
+    metrics = run_in(store, *minari_args(expert_id, bare, env_dir, env))
     assert metrics["return_pct_expert"] is not None and "success_rate" in metrics
 
 
 # -------------------------------------------------------------------------------- sweeps
-def test_interrupted_sweep_resumes_with_the_same_command(pair, tmp_path):
-    """The default sweep folder is named after the overrides, not the clock: the same command
-    again finds the finished jobs and skips them, and redoes only the unfinished one."""
-    root, expert_id, offline_id = pair
-    args = [a for a in minari_args(expert_id, offline_id, tmp_path) if not a.startswith("out_dir")]
-    sweep = ["-m", "epsilon=0,1", *args]
-    first = doi(tmp_path, root, *sweep)
-    assert first.returncode == 0, output(first)
-    sweeps = list((tmp_path / "multirun" / "doi_minari").iterdir())
-    assert len(sweeps) == 1 and sweeps[0].name.startswith("epsilon=0,1-"), sweeps
-    jobs = sorted(p for p in sweeps[0].iterdir() if p.is_dir())
-    assert [j.name for j in jobs] == ["epsilon=0", "epsilon=1"]
-    kept = {j: (j / "metrics.json").stat().st_mtime_ns for j in jobs}
-    exported = (jobs[0] / "policies" / "skill_0.pt2").stat().st_mtime_ns
-    # an interrupted sweep: the second job had not finished
-    (jobs[1] / "metrics.json").unlink()
-    again = doi(tmp_path, root, *sweep)
-    assert again.returncode == 0, output(again)
-    assert list((tmp_path / "multirun" / "doi_minari").iterdir()) == sweeps
-    assert again.stdout.count("is finished: its metrics.json and exports are kept") == 1
-    assert "DOI resumed at iteration 2/2" in again.stdout  # the unfinished job, from its checkpoint
-    assert (jobs[0] / "metrics.json").stat().st_mtime_ns == kept[jobs[0]]
-    assert (jobs[0] / "policies" / "skill_0.pt2").stat().st_mtime_ns == exported
-    assert (jobs[1] / "metrics.json").is_file()
-
-
 def test_sweep_names_do_not_depend_on_override_order(monkeypatch):
+    """(A sweep rerun with the same command: ``tests/test_recipe_doi.py``, test_hydra_multirun.)"""
     from doi_torchrl.config import SWEEP_KEYS_ENV, SWEEP_NAME_ENV, job_dirname, sweep_name
 
     monkeypatch.delenv(SWEEP_NAME_ENV, raising=False)
@@ -213,24 +203,19 @@ def test_sweep_names_do_not_depend_on_override_order(monkeypatch):
 
 
 # ------------------------------------------------------------------ refusals up front
-def test_out_of_range_feature_indices_are_refused_naming_the_key(pair, tmp_path):
+def test_out_of_range_feature_indices_are_refused_naming_the_key(pair, tmp_path, run_in):
+    from doi_torchrl.config import ConfigError
+
     root, expert_id, offline_id = pair
     out_dir = tmp_path / "run"
-    proc = doi(
-        tmp_path, root, *minari_args(expert_id, offline_id, out_dir, "task.skill_features=[0,99]")
-    )
-    assert proc.returncode != 0
-    err = proc.stderr
-    assert "skill_features: feature indices [99] of 'observation' are out of range" in err, err[
-        -2000:
-    ]
+    with pytest.raises(DatasetError) as info:
+        run_in(root, *minari_args(expert_id, offline_id, out_dir, "task.skill_features=[0,99]"))
+    err = str(info.value)
+    assert "skill_features: feature indices [99] of 'observation' are out of range" in err, err
     assert "0..7 (8 features)" in err and offline_id in err
     assert not (out_dir / "checkpoints").exists()
-    neg = doi(
-        tmp_path, root, *minari_args(expert_id, offline_id, out_dir, "task.expert_features=[-1]")
-    )
-    assert neg.returncode != 0
-    assert "task.expert_features: feature indices must be >= 0, got [-1]" in neg.stderr
+    with pytest.raises(ConfigError, match=r"task.expert_features: feature indices must be >= 0"):
+        run_in(root, *minari_args(expert_id, offline_id, out_dir, "task.expert_features=[-1]"))
 
 
 def test_config_refusals_before_anything_is_written(tmp_path):
