@@ -113,23 +113,32 @@ def check_finite_batch(
     Only floating-point tensors are checked (flags and indices are skipped); keys absent from
     ``tensordict`` are skipped too (each loss reports a missing key with its own context). Keys
     in ``log_keys`` hold log-weights, where ``-inf`` (weight 0) is allowed and only NaN/+inf are
-    refused. A row is a leading-dimension slice (``[B, ...]``; a 0-d tensor is one row). The
-    counts of all keys are read back together (one device synchronisation).
+    refused. A row is a leading-dimension slice (``[B, ...]``; a 0-d tensor is one row). All
+    keys are read back together (one device synchronisation): first one flag per key (a finite
+    batch costs two small operations per key), then, only for a batch that fails, the counts.
     """
-    checked: list[tuple[NestedKey, int, bool]] = []
-    counts: list[torch.Tensor] = []
     log_keys = {_as_tuple(k) for k in log_keys}
+    tensors = []
     for key in keys:
         x = tensordict.get(key, None)
         if not isinstance(x, torch.Tensor) or not x.is_floating_point() or x.numel() == 0:
             continue
-        is_log = _as_tuple(key) in log_keys
+        tensors.append((key, x, _as_tuple(key) in log_keys))
+    if not tensors:
+        return
+    # x < inf is False for NaN and +inf and True for -inf (a log-weight of weight 0)
+    flags = [
+        (x < math.inf).all() if is_log else torch.isfinite(x).all() for _, x, is_log in tensors
+    ]
+    if bool(torch.stack(flags).all()):
+        return
+    checked: list[tuple[NestedKey, int, bool]] = []
+    counts: list[torch.Tensor] = []
+    for key, x, is_log in tensors:
         bad = (torch.isnan(x) | (x == math.inf)) if is_log else ~torch.isfinite(x)
         rows = bad.reshape(x.shape[0], -1).any(-1) if x.ndim else bad.reshape(1)
         counts.append(rows.sum())
         checked.append((key, rows.shape[0], is_log))
-    if not counts:
-        return
     for (key, total, is_log), n in zip(checked, torch.stack(counts).tolist(), strict=True):
         if n:
             what = "NaN/+inf" if is_log else "NaN/inf"
