@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 
 from doi_torchrl.collect import collect_datasets
+from doi_torchrl.io import DirLock
 from doi_torchrl.progress import setup_console
 
 setup_console()  # in a log file: one line per warning (before @hydra.main, which may warn)
@@ -44,16 +45,19 @@ def main(cfg: DictConfig) -> None:
         )
     }
     start = time.perf_counter()
-    expert, offline = collect_datasets(
-        cfg.out_dir,
-        preset=cfg.preset,
-        seed=int(cfg.seed),
-        overwrite=bool(cfg.overwrite),
-        progress=bool(cfg.progress),
-        config=collection,
-        device=cfg.device,
-        plots=bool(cfg.plots),
-    )
+    # the data-cache lock the DOI recipes take (collect.ensure_datasets): a recipe that finds
+    # this folder being collected waits for it, and this waits for a running collection
+    with DirLock(cfg.out_dir, what="data cache").acquire(wait=True):
+        expert, offline = collect_datasets(
+            cfg.out_dir,
+            preset=cfg.preset,
+            seed=int(cfg.seed),
+            overwrite=bool(cfg.overwrite),
+            progress=bool(cfg.progress),
+            config=collection,
+            device=cfg.device,
+            plots=bool(cfg.plots),
+        )
     print(f"expert:  {expert}\noffline: {offline}\ntotal {time.perf_counter() - start:.1f} s")
 
 

@@ -11,6 +11,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from doi_torchrl.collect import (
 )
 from doi_torchrl.collect import pipeline as pipeline_mod
 from doi_torchrl.data import BEHAVIORS, DatasetError, OfflineDataset
+from doi_torchrl.io import DirLock
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=4_000, num_envs=16)
@@ -272,9 +274,26 @@ def test_recipe_cli(tmp_path):
         "plots=false",
     ]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    run = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
-    assert run.returncode == 0, run.stderr[-2000:]
-    assert "random" in run.stdout and "expert" in run.stdout
+    # the folder's data-cache lock, held as a DOI recipe collecting there holds it: the
+    # collection waits for it instead of writing beside that recipe
+    lock = DirLock(out, what="data cache").acquire()
+    try:
+        proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env
+        )
+        printed = [proc.stdout.readline() for _ in range(1)]
+        while printed[-1] and "waiting for it" not in printed[-1] and len(printed) < 50:
+            printed.append(proc.stdout.readline())  # (lines an import may print first)
+        waiting = printed[-1]
+        assert f"data cache '{out}' is in use by another running process (pid " in waiting
+        assert waiting.rstrip().endswith("waiting for it"), printed
+        time.sleep(1.0)
+        assert proc.poll() is None and sorted(p.name for p in out.iterdir()) == [".lock"]
+    finally:
+        lock.release()
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    assert "random" in stdout and "expert" in stdout
     off = OfflineDataset.load(out / "offline")
     assert len(off) == 4000 and off.card.extra["collection"]["seed"] == 1
     assert list(tmp_path.glob("*.log")) == []

@@ -425,14 +425,17 @@ class DirLock:
         self.folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
-            os.close(fd)
-            raise LockedError(
-                f"{self.what} {os.fspath(self.folder)!r} is in use by another running process "
-                f"(pid {holder}); wait for it to finish or choose another folder"
-            ) from None
+            busy = f"{self.what} {os.fspath(self.folder)!r} is in use by another running process"
+            if not wait:
+                os.close(fd)
+                raise LockedError(
+                    f"{busy} (pid {holder}); wait for it to finish or choose another folder"
+                ) from None
+            print(f"{busy} (pid {holder}): waiting for it", flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._fd = fd
