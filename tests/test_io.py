@@ -1,6 +1,7 @@
 """doi_torchrl.io: atomic writes, staging clean-up, read-back errors and the run-folder lock,
 exercised with real files and real processes."""
 
+import contextlib
 import errno
 import json
 import os
@@ -24,6 +25,7 @@ from doi_torchrl.io import (
     atomic_save_program,
     atomic_save_torch,
     atomic_write,
+    atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     load_torch,
@@ -241,6 +243,25 @@ def test_a_write_onto_a_full_disk_names_the_target_and_the_free_space(tiny_disk)
     assert notes.read_text() == "old notes\n"
     assert torch.equal(torch.export.load(program).module()(torch.ones(3)), torch.ones(3))
     assert shutil.disk_usage(tiny_disk).free > 900 * 1024  # the failed files' space is free again
+
+
+def test_a_writer_that_swallows_a_full_disk_is_refused_too(tiny_disk):
+    """A writer that stops at the full disk without raising (as imageio-ffmpeg does for a video)
+    leaves a truncated file: it is refused like a failed write, the old version kept."""
+    video = tiny_disk / "skill_0.mp4"
+    atomic_write_bytes(b"old video", video)
+
+    def swallowing(tmp):
+        with contextlib.suppress(OSError), open(tmp, "wb") as f:
+            for _ in range(2048):
+                f.write(b"\0" * 1024)
+                f.flush()
+
+    with pytest.raises(DiskFullError, match="no space left on the device") as err:
+        atomic_write(video, swallowing)
+    assert err.value.filename == str(video)
+    assert video.read_bytes() == b"old video"
+    assert sorted(p.name for p in tiny_disk.iterdir()) == ["skill_0.mp4"]
 
 
 def test_wait_released_blocks_while_held_and_writes_nothing(tmp_path):

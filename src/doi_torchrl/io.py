@@ -91,7 +91,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
     The one atomic-write mechanism: every writer below (text, JSON, torch, figures, videos,
     exported programs) goes through it. On any error the temporary file is removed and ``path``
     keeps its previous content. A failure for lack of space or over the file-size limit raises
-    :class:`DiskFullError` (naming ``path``) from the original error.
+    :class:`DiskFullError` (naming ``path``) from the original error; so does a write that
+    returns normally but leaves no free block at all (imageio-ffmpeg, for one, reports a full
+    disk only on ffmpeg's stderr, and the video it leaves is truncated).
     """
     path = Path(path)
     tmp = _tmp_path(path)
@@ -101,6 +103,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any]) -> Path:
         write(tmp)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        st = os.statvfs(tmp.parent)  # (f_blocks 0: a file system that reports no sizes)
+        if st.f_blocks > 0 and st.f_bfree == 0:  # a writer that swallowed its ENOSPC (ffmpeg)
+            raise OSError(errno.ENOSPC, "the file system is full after the write", str(tmp))
         os.replace(tmp, path)
     except Exception as err:
         try:
