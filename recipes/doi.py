@@ -15,14 +15,16 @@ Stages (Algorithm 1 of the paper; docs/algorithm.md, "Execution order"), the sam
   3. DOI: V_z, q(z|s), μ_z alternating (eq. 11-14) -> η_z(s, a) for every transition
   4. skill policies π(a|s, z) by weighted BC on η_z (Lemma 3.2)
   5. evaluation in the task's env: return % of the expert, the task's own metrics
+     (evaluate=false: none, for data without an env; metrics.json holds the offline metrics)
   6. outputs in out_dir: metrics.json, plots, videos, checkpoints, exported policies
 
 ``recipes/doi_solo12.py`` is this recipe with task=solo12 (its own default folders).
 The configuration is typed (src/doi_torchrl/config.py, DOIRecipeConfig and TaskConfig; config in
 recipes/config/doi/, tasks in its task/, presets in its preset/): a value of the wrong type or
 out of range is refused, naming the key, before anything is written. One run works in an
-out_dir at a time (an OS lock); re-running the same config there resumes it, a different one is
-refused unless overwrite=true (doi_torchrl.pipeline.runs.open_run_dir has the rule).
+out_dir at a time (an OS lock); re-running the same config there resumes it (a finished run is
+kept as it is; data that changed since is refused), a different one is refused unless
+overwrite=true (doi_torchrl.pipeline.runs: open_run_dir, check_datasets).
 """
 
 from __future__ import annotations
