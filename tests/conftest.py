@@ -18,3 +18,21 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def minari_pair(tmp_path_factory):
+    """``(store, expert_id, offline_id)``: a local Minari store of the test module's own holding
+    the tiny PointMaze D_E / D_O pair (:func:`doi_torchrl.collect.pointmaze.collect_pointmaze`).
+    Tests that change it copy the store first."""
+    pytest.importorskip("minari")
+    from doi_torchrl.collect.pointmaze import collect_pointmaze
+
+    root = tmp_path_factory.mktemp("minari-store")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MINARI_DATASETS_PATH", str(root))
+        c = collect_pointmaze("tiny", 0)
+    return root, c.expert_id, c.offline_id

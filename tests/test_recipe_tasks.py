@@ -38,18 +38,6 @@ MINARI_FAST = [
 ]
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """A local Minari store holding a tiny PointMaze D_E / D_O pair: ``(root, expert, offline)``."""
-    from doi_torchrl.collect.pointmaze import collect_pointmaze
-
-    root = tmp_path_factory.mktemp("minari-store")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("MINARI_DATASETS_PATH", str(root))
-        c = collect_pointmaze("tiny", 0)
-    return root, c.expert_id, c.offline_id
-
-
 def run_doi(cwd: Path, root: Path, *args: str) -> subprocess.CompletedProcess:
     env = {**recipe_env(cwd), "MINARI_DATASETS_PATH": str(root)}
     cmd = [sys.executable, str(DOI), "preset=tiny", "logger=none", "progress=false", *args]
@@ -69,11 +57,11 @@ def minari_args(expert: str, offline: str, out_dir: Path) -> list[str]:
     ]
 
 
-def test_minari_task_end_to_end(store, tmp_path):
+def test_minari_task_end_to_end(minari_pair, tmp_path):
     from doi_torchrl.data import from_minari
     from doi_torchrl.models import load_policy
 
-    root, expert_id, offline_id = store
+    root, expert_id, offline_id = minari_pair
     out_dir = tmp_path / "run"
     proc = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -134,8 +122,8 @@ def test_minari_task_end_to_end(store, tmp_path):
     assert other.returncode != 0 and "epsilon" in other.stdout + other.stderr
 
 
-def test_minari_task_refusals(store, tmp_path):
-    root, expert_id, offline_id = store
+def test_minari_task_refusals(minari_pair, tmp_path):
+    root, expert_id, offline_id = minari_pair
     out_dir = tmp_path / "run"
     # a task=minari without its datasets: Hydra names the missing key, nothing is written
     proc = run_doi(tmp_path, root, "task=minari", f"out_dir={out_dir}")

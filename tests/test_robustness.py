@@ -37,18 +37,6 @@ TINY = [
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory):
-    """``(store, expert_id, offline_id)``: the tiny PointMaze pair in a store of this module."""
-    from doi_torchrl.collect.pointmaze import collect_pointmaze
-
-    root = tmp_path_factory.mktemp("minari-store")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("MINARI_DATASETS_PATH", str(root))
-        c = collect_pointmaze("tiny", 0)
-    return root, c.expert_id, c.offline_id
-
-
-@pytest.fixture(scope="module")
 def recipe():
     """``recipes/doi.py`` imported as a module."""
     spec = importlib.util.spec_from_file_location("doi_recipe_robustness", DOI)
@@ -115,12 +103,12 @@ def rewrite(store: Path, dataset_id: str, *, keep_env: bool, new_id: str | None 
 
 
 # ------------------------------------------------------------------------- changed data
-def test_changed_dataset_is_refused_on_resume_naming_it(pair, tmp_path, run_in):
+def test_changed_dataset_is_refused_on_resume_naming_it(minari_pair, tmp_path, run_in):
     """A finished run, then D_O rewritten under the same id: the same command refuses before
     reusing anything trained on the old data, names D_O and what changed, and leaves the run's
     files as they are; ``overwrite=true`` trains afresh on the new data. (A rerun on unchanged
     data skips the finished run: the sweep test below.)"""
-    root, expert_id, offline_id = pair
+    root, expert_id, offline_id = minari_pair
     store = tmp_path / "store"
     shutil.copytree(root, store)
     out_dir = tmp_path / "run"
@@ -146,11 +134,11 @@ def test_changed_dataset_is_refused_on_resume_naming_it(pair, tmp_path, run_in):
 
 
 # ------------------------------------------------------------------- data without an env
-def test_offline_data_without_env_is_refused_before_training(pair, tmp_path, run_in, capsys):
+def test_offline_data_without_env_is_refused_before_training(minari_pair, tmp_path, run_in, capsys):
     """D_O written without an env spec: refused at once naming the dataset and both ways
     forward; ``evaluate=false`` trains and writes the offline metrics; ``task.env=`` evaluates
     in the env given."""
-    root, expert_id, offline_id = pair
+    root, expert_id, offline_id = minari_pair
     store = tmp_path / "store"
     shutil.copytree(root, store)
     bare = "test/pointmaze-noenv-offline-v0"
@@ -203,10 +191,10 @@ def test_sweep_names_do_not_depend_on_override_order(monkeypatch):
 
 
 # ------------------------------------------------------------------ refusals up front
-def test_out_of_range_feature_indices_are_refused_naming_the_key(pair, tmp_path, run_in):
+def test_out_of_range_feature_indices_are_refused_naming_the_key(minari_pair, tmp_path, run_in):
     from doi_torchrl.config import ConfigError
 
-    root, expert_id, offline_id = pair
+    root, expert_id, offline_id = minari_pair
     out_dir = tmp_path / "run"
     with pytest.raises(DatasetError) as info:
         run_in(root, *minari_args(expert_id, offline_id, out_dir, "task.skill_features=[0,99]"))
@@ -235,14 +223,14 @@ def test_config_refusals_before_anything_is_written(tmp_path):
     assert (tmp_path / "a_file").read_text() == "mine"
 
 
-def test_width_mismatch_names_both_minari_datasets(pair, tmp_path):
+def test_width_mismatch_names_both_minari_datasets(minari_pair, tmp_path):
     """Two Minari datasets whose flat observations differ: both ids in the refusal."""
     import os
 
     from doi_torchrl.data import DatasetError, from_minari
     from doi_torchrl.pipeline.data import build_task_data
 
-    root, expert_id, offline_id = pair
+    root, expert_id, offline_id = minari_pair
     os.environ["MINARI_DATASETS_PATH"] = str(root)
     try:
         expert = from_minari(expert_id, expert=True)
