@@ -22,7 +22,7 @@ import pytest
 
 from doi_torchrl.collect import CACHE_MARKER, CollectPreset, collect_datasets, ensure_datasets
 from doi_torchrl.data import DatasetError
-from doi_torchrl.pipeline.data import default_data_dir, load_solo12_data
+from doi_torchrl.tasks.solo12 import default_data_dir, load_solo12_data
 
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=2_000, num_envs=8)
 SMALL_ARGS = "CollectPreset(expert_transitions=250, offline_transitions=2_000, num_envs=8)"

@@ -10,15 +10,10 @@ import warnings
 
 import doi_torchrl
 
-#: Modules kept only as deprecated aliases (importing them warns).
-DEPRECATED = {"doi_torchrl.pipeline.sweep"}
-
 
 def _modules():
     yield doi_torchrl
     for info in pkgutil.walk_packages(doi_torchrl.__path__, "doi_torchrl."):
-        if info.name in DEPRECATED:
-            continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             yield importlib.import_module(info.name)
@@ -48,19 +43,3 @@ def test_every_public_name_has_a_docstring():
             if not _own_docstring(obj):
                 missing.append(f"{module.__name__}.{name}")
     assert not missing, "public names without a docstring:\n  " + "\n  ".join(sorted(missing))
-
-
-def test_deprecated_sweep_alias_warns_and_forwards():
-    import sys
-
-    sys.modules.pop("doi_torchrl.pipeline.sweep", None)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        sweep = importlib.import_module("doi_torchrl.pipeline.sweep")
-    assert any(
-        issubclass(w.category, DeprecationWarning) and "doi_torchrl.analysis" in str(w.message)
-        for w in caught
-    )
-    from doi_torchrl import analysis
-
-    assert sweep.load_run is analysis.load_run and sweep.SweepError is analysis.SweepError

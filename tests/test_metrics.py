@@ -218,18 +218,6 @@ def test_run_metrics_of_a_task_without_solo12_quantities_leaves_them_out(tmp_pat
     assert m.extra == {"success_rate": 1.0} and m.to_dict() == raw
 
 
-def test_task_run_metrics_is_a_deprecated_name_of_run_metrics():
-    import doi_torchrl.tasks.base as base
-    from doi_torchrl.metrics import RunMetrics
-
-    with pytest.warns(DeprecationWarning, match="use doi_torchrl.metrics.RunMetrics"):
-        from doi_torchrl.tasks.base import TaskRunMetrics
-    assert TaskRunMetrics is RunMetrics
-    assert "TaskRunMetrics" not in base.__all__
-    with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):
-        base.NoSuchName  # noqa: B018
-
-
 def test_unreadable_metrics_and_history_name_the_file(tmp_path):
     from doi_torchrl.metrics import MetricsFileError, RunHistory, RunMetrics
 

@@ -11,7 +11,7 @@ import pytest
 
 from doi_torchrl.collect import CACHE_MARKER, CollectPreset, ensure_datasets
 from doi_torchrl.pipeline.config import expert_cache_dir
-from doi_torchrl.pipeline.data import load_solo12_data
+from doi_torchrl.tasks.solo12 import load_solo12_data
 from read_only import MODES, read_only, tree_state
 
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=2_000, num_envs=8)

@@ -184,12 +184,12 @@ def test_set_keys_remaps_reward_and_default_key():
     torch.testing.assert_close(loss(td2)["loss_value"], reference)
     with pytest.raises(KeyError, match="smodice_reward"):
         loss(td)
-    # A full path under "next" (the earlier convention) still works, with a DeprecationWarning.
+    # A full path under "next" is refused, naming the leaf name to give instead.
     old_style = SMODICELoss(net, gamma=mdp.gamma)
-    with pytest.warns(DeprecationWarning, match="leaf names"):
+    with pytest.raises(
+        ValueError, match=r"leaf names read under 'next'; use set_keys\(reward='smodice_reward'\)"
+    ):
         old_style.set_keys(reward=("next", "smodice_reward"))
-    assert old_style.tensor_keys.reward == "smodice_reward"
-    torch.testing.assert_close(old_style(td2)["loss_value"], reference)
 
 
 def test_log_weights_need_no_initial_sub_batch():

@@ -15,7 +15,6 @@ reward term (:func:`dataset_log_weights`).
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -171,13 +170,10 @@ class SMODICELoss(CachedKeys, LossModule):
             key = getattr(self.tensor_keys, name)
             if isinstance(key, tuple) and len(key) > 1 and key[0] == "next":
                 leaf = key[1] if len(key) == 2 else key[1:]
-                warnings.warn(
+                raise ValueError(
                     f"{type(self).__name__}.set_keys({name}={key!r}): keys are leaf names read "
-                    f"under 'next'; use set_keys({name}={leaf!r})",
-                    DeprecationWarning,
-                    stacklevel=3,
+                    f"under 'next'; use set_keys({name}={leaf!r})"
                 )
-                setattr(self.tensor_keys, name, leaf)
         self._set_in_keys()
 
     def _ratio_keys(self, with_initial: bool) -> list[NestedKey]:

@@ -2,9 +2,7 @@
 ``recipes/doi.py`` and ``recipes/smodice_solo12.py``: data and projections → expert ratios
 (c(s), SMODICE) → DOI → policy extraction → evaluation → outputs."""
 
-from typing import Any
-
-from doi_torchrl.pipeline.data import SoloData, TaskData, build_task_data
+from doi_torchrl.pipeline.data import TaskData, build_task_data
 from doi_torchrl.pipeline.expert import ExpertRatios, PairedSampler, train_expert_ratios
 from doi_torchrl.pipeline.outputs import (
     atomic_write_json,
@@ -21,11 +19,8 @@ from doi_torchrl.pipeline.skills import (
 )
 
 __all__ = [
-    "EXPERT_FEATURES",
-    "SKILL_FEATURES",
     "ExpertRatios",
     "PairedSampler",
-    "SoloData",
     "TaskData",
     "build_task_data",
     "atomic_write_json",
@@ -33,19 +28,9 @@ __all__ = [
     "doi_loss_from_config",
     "dataset_skill_log_weights",
     "export_policies",
-    "load_solo12_data",
     "plot_source_mass",
     "plot_training",
     "skill_weight_report",
     "train_expert_ratios",
     "write_skill_videos",
 ]
-
-
-def __getattr__(name: str) -> Any:
-    """The SOLO12 task's names (defined in :mod:`doi_torchrl.tasks.solo12`), as before."""
-    if name in ("EXPERT_FEATURES", "SKILL_FEATURES", "load_solo12_data"):
-        from doi_torchrl.tasks import solo12
-
-        return getattr(solo12, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -53,24 +53,11 @@ __all__ = [
     "OFFLINE_KEYS",
     "SKILL_FEATURES_KEY",
     "VALUE_KEYS",
-    "SoloData",
     "TaskData",
     "build_task_data",
     "projection",
     "with_absorbing",
 ]
-
-#: The SOLO12 task's names, importable from here as before (defined in doi_torchrl.tasks.solo12).
-_SOLO12 = ("EXPERT_FEATURES", "SKILL_FEATURES", "default_data_dir", "load_solo12_data")
-
-
-def __getattr__(name: str) -> Any:
-    if name in _SOLO12:
-        from doi_torchrl.tasks import solo12
-
-        return getattr(solo12, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 FeatureSpec = Sequence[tuple[str, Sequence[int] | None]]
 
@@ -161,10 +148,6 @@ class TaskData:
     @property
     def initial_indices(self) -> torch.Tensor:
         return self.offline_td["is_init"].reshape(-1).nonzero().squeeze(-1)
-
-
-#: The working copy's former name (SOLO12 was the only task).
-SoloData = TaskData
 
 
 def _check_indices(name: str, spec: FeatureSpec, td: Any, path: Any) -> None:

@@ -13,14 +13,12 @@ of key ``x``.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from doi_torchrl.data import OfflineDataset
-from doi_torchrl.metrics import RunMetrics
 
 __all__ = ["FeatureSpec", "Task", "TaskEvaluation", "feature_spec"]
 
@@ -120,15 +118,3 @@ class Task:
     stats: Callable[[Any], Any] | None = None
     expert_path: Any = None
     offline_path: Any = None
-
-
-def __getattr__(name: str) -> Any:
-    if name == "TaskRunMetrics":  # deprecated alias: RunMetrics reads and writes every task's file
-        warnings.warn(
-            "doi_torchrl.tasks.base.TaskRunMetrics is deprecated; use "
-            "doi_torchrl.metrics.RunMetrics (SOLO12's body quantities are optional there)",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return RunMetrics
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
