@@ -19,6 +19,7 @@ stage dataclasses (:class:`RunConfig`, :class:`DataConfig`, :class:`ExpertRatioC
 from __future__ import annotations
 
 import hashlib
+import inspect
 import math
 import os
 import re
@@ -488,8 +489,15 @@ def job_dirname(overrides: Any) -> str:
     return _name(sorted(o.input_line for o in parsed))
 
 
-OmegaConf.register_resolver("doi_sweep_name", sweep_name, replace=True)
-OmegaConf.register_resolver("doi_job_dirname", job_dirname, replace=True)
+# OmegaConf 2.4 names it register_resolver (with replace=); 2.1-2.3, which Hydra 1.3 installs,
+# register_new_resolver (their register_resolver is an older API without replace=)
+_register = (
+    OmegaConf.register_resolver
+    if "replace" in inspect.signature(OmegaConf.register_resolver).parameters
+    else OmegaConf.register_new_resolver
+)
+_register("doi_sweep_name", sweep_name, replace=True)
+_register("doi_job_dirname", job_dirname, replace=True)
 
 _store = ConfigStore.instance()
 _store.store(name="doi_schema", node=DOIRecipeConfig)
