@@ -273,20 +273,30 @@ class _FakeMachine:
         return {c: (self.busy[c], self.total[c]) for c in (0, 1)}
 
 
-def test_thread_governor_follows_the_load(monkeypatch, torch_threads):
+def _idle_two_cores(monkeypatch) -> None:
+    """The policy on a fake idle 2-core machine (CPUs 0-1, no OMP_NUM_THREADS cap)."""
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setattr(threads, "available_cores", lambda: 2)
     monkeypatch.setattr(threads, "_affinity", lambda: {0, 1})
-    monkeypatch.setattr(threads, "other_busy_cores", lambda seconds: 0.0)  # idle at the start
-    m = _FakeMachine()
-    gov = threads.ThreadGovernor(
+    monkeypatch.setattr(threads, "other_busy_cores", lambda seconds: 0.0)
+
+
+def _policy_governor(m: _FakeMachine, every: float) -> threads.ThreadGovernor:
+    """A governor of the policy (no explicit count, one job) reading the fake machine ``m``."""
+    return threads.ThreadGovernor(
         None,
         jobs=1,
-        every=10.0,
+        every=every,
         clock=lambda: m.now,
         read_cpu_times=m.cpu_times,
         read_own_ticks=lambda: m.own,
     )
+
+
+def test_thread_governor_follows_the_load(monkeypatch, torch_threads):
+    _idle_two_cores(monkeypatch)  # idle at the start
+    m = _FakeMachine()
+    gov = _policy_governor(m, every=10.0)
     assert gov.threads == 2 and torch.get_num_threads() == 2
     m.run(5, other=2.0, own=0.7)  # two busy processes start
     assert gov.tick() == 2  # not yet time to look
@@ -310,27 +320,12 @@ def test_thread_governor_keeps_an_explicit_count(monkeypatch, torch_threads):
 
 
 # ------------------------------------------------------- the governor in the training loop
-def _idle_two_cores(monkeypatch) -> None:
-    """The policy on a fake idle 2-core machine (CPUs 0-1, no OMP_NUM_THREADS cap)."""
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(threads, "available_cores", lambda: 2)
-    monkeypatch.setattr(threads, "_affinity", lambda: {0, 1})
-    monkeypatch.setattr(threads, "other_busy_cores", lambda seconds: 0.0)
-
-
 def test_train_loop_ticks_the_installed_governor(monkeypatch, torch_threads):
     from doi_torchrl.trainers.loop import train_loop
 
     _idle_two_cores(monkeypatch)
     m = _FakeMachine()
-    gov = threads.ThreadGovernor(
-        None,
-        jobs=1,
-        every=2.0,
-        clock=lambda: m.now,
-        read_cpu_times=m.cpu_times,
-        read_own_ticks=lambda: m.own,
-    )
+    gov = _policy_governor(m, every=2.0)
     threads.install_governor(gov)
     assert torch.get_num_threads() == 2
     seen = []
@@ -356,16 +351,7 @@ def test_an_explicit_count_installs_no_governor(monkeypatch, torch_threads):
     policy = threads.current_governor()
     assert isinstance(policy, threads.ThreadGovernor) and not policy.fixed
     m = _FakeMachine()  # a governor that would drop to one thread at its first tick
-    threads.install_governor(
-        threads.ThreadGovernor(
-            None,
-            jobs=1,
-            every=1.0,
-            clock=lambda: m.now,
-            read_cpu_times=m.cpu_times,
-            read_own_ticks=lambda: m.own,
-        )
-    )
+    threads.install_governor(_policy_governor(m, every=1.0))
     with pytest.raises(ValueError, match="num_threads must be an integer"):
         apply_thread_policy(0)
     assert threads.current_governor() is not None  # a refused count changes nothing
