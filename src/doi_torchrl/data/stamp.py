@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["dataset_root", "dataset_stamp", "stamp_changes"]
+__all__ = ["dataset_files", "dataset_root", "dataset_stamp", "stamp_changes"]
 
 _DIGEST = 16  # hex characters of sha256 kept per file
 _memo: dict[tuple, dict[str, list]] = {}
@@ -32,7 +32,10 @@ def dataset_root(ref: str | os.PathLike) -> Path:
     return minari_dataset_path(str(ref))
 
 
-def _files(root: Path) -> list[Path]:
+def dataset_files(root: str | os.PathLike) -> list[Path]:
+    """The files of the dataset folder ``root``: every file below it, hidden names (a writer's
+    staging files, a lock) and hidden folders left out, symbolic links to folders not
+    followed."""
     out = []
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
@@ -46,15 +49,14 @@ def dataset_stamp(ref: str | os.PathLike) -> dict[str, list]:
     root = dataset_root(ref)
     if not root.is_dir():
         return {}
-    files = _files(root)
-    stats = tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files)
-    key = (str(root.resolve()), stats)
+    files = [(f, f.stat()) for f in dataset_files(root)]
+    key = (str(root.resolve()), tuple((str(f), st.st_size, st.st_mtime_ns) for f, st in files))
     if key not in _memo:
         stamp = {}
-        for f in files:
+        for f, st in files:
             with open(f, "rb") as fh:
                 digest = hashlib.file_digest(fh, "sha256").hexdigest()[:_DIGEST]
-            stamp[f.relative_to(root).as_posix()] = [f.stat().st_size, digest]
+            stamp[f.relative_to(root).as_posix()] = [st.st_size, digest]
         _memo[key] = stamp
     return dict(_memo[key])
 

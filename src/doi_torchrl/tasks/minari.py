@@ -32,6 +32,7 @@ from tensordict import TensorDict
 from doi_torchrl.data import DatasetError, OfflineDataset, from_minari
 from doi_torchrl.data.layout import ACTION, EPISODE, OBSERVATION, REWARD
 from doi_torchrl.data.minari import _flat_names, _leaf, minari_dataset_path
+from doi_torchrl.data.stamp import dataset_files
 from doi_torchrl.metrics import successor_feature_distance, successor_features
 from doi_torchrl.pipeline.data import TaskData, projection
 from doi_torchrl.tasks.base import Task, TaskEvaluation, feature_spec
@@ -56,17 +57,12 @@ def minari_cache_dir(*dataset_ids: str) -> Path:
     for dataset_id in dataset_ids:
         root = minari_dataset_path(dataset_id).resolve()
         stamp.append(str(root))
-        files = (p for p in root.rglob("*") if p.is_file())
-        for f in sorted(f for f in files if not _hidden(f.relative_to(root))):
+        for f in sorted(dataset_files(root)):
             st = f.stat()
             stamp.append(f"{f.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}")
     return MINARI_EXPERT_CACHE / (
         "minari-" + hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
     )
-
-
-def _hidden(relative: Path) -> bool:
-    return any(part.startswith(".") for part in relative.parts)
 
 
 def expert_mean_return(expert: OfflineDataset, dataset_id: str) -> float:
