@@ -199,8 +199,8 @@ def _space_failure(
     except OSError:
         written = 0
     try:
-        free: int | None = shutil.disk_usage(folder).free
         st = os.statvfs(folder)
+        free: int | None = st.f_bavail * st.f_frsize  # what shutil.disk_usage calls free
         no_inodes = st.f_files > 0 and st.f_favail == 0  # f_files 0: no fixed inode table
     except OSError:
         free, no_inodes = None, False
