@@ -32,6 +32,7 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests recipes examples benchmarks
 	$(BIN)/ruff format --check src tests recipes examples benchmarks
+	$(BIN)/lint-imports
 
 clean:
 	rm -rf $(VENV) outputs

@@ -4,6 +4,9 @@ Data: a tabular MDP with three equivalent expert modes (one-hot states); log η_
 SMODICE dual (on real data: ``doi_torchrl.trainers.precompute_expert_log_weights``). ≈10 s CPU.
 """
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
@@ -11,9 +14,11 @@ from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor
 
-from doi_torchrl import tabular as tb
 from doi_torchrl.metrics import eta_l1_distance
 from doi_torchrl.objectives import DOILoss
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # exact references
+from support import tabular as tb  # noqa: E402
 
 torch.manual_seed(0)
 Z = 3

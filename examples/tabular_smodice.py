@@ -3,7 +3,7 @@
 A start state branches into three equivalent loops; the expert mixes them uniformly, the offline
 data over-represents one loop. ``SMODICELoss`` with a tabular value function (a bias-free linear
 layer on one-hot states) is trained with Adam on every transition at once; its occupancy
-``η · d_O`` is compared with the exact solution of the same dual (``doi_torchrl.tabular``).
+``η · d_O`` is compared with the exact solution of the same dual (``tests/support/tabular.py``).
 
     python examples/tabular_smodice.py [--divergence kl|chi2] [--mdp multimodal|grid] [--out PATH]
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,10 @@ from tqdm.auto import trange
 from doi_torchrl.device import resolve_device
 from doi_torchrl.objectives import SMODICELoss
 from doi_torchrl.plotting import pyplot, save_figure
-from doi_torchrl.tabular import (
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # exact references
+
+from support.tabular import (  # noqa: E402
     aggregate_occupancy,
     bellman_flow_violation,
     deterministic_policy,

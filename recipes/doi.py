@@ -54,11 +54,6 @@ from doi_torchrl.pipeline import (
     plot_training,
     skill_weight_report,
 )
-from doi_torchrl.pipeline.config import (
-    actor_from_config,
-    expert_stage,
-    train_policy,
-)
 from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
 from doi_torchrl.pipeline.runs import (
     check_datasets,
@@ -70,8 +65,13 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
+from doi_torchrl.pipeline.stages import (
+    actor_from_config,
+    expert_stage,
+    train_policy,
+)
 from doi_torchrl.progress import setup_console
-from doi_torchrl.tasks import Task, make_task
+from doi_torchrl.tasks import Task, make_task, task_class
 from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import DOITrainer
 
@@ -105,6 +105,7 @@ def default_out_dir(cfg: DOIRecipeConfig | DictConfig) -> Path:
 # ----------------------------------------------------------------------------------- the job
 def run(dict_cfg: DictConfig) -> dict:
     cfg: DOIRecipeConfig = validate_config(dict_cfg)  # ranges checked before anything is written
+    task_class(task_name(cfg))  # a registered task
     device = resolve_device(cfg.device)
     # CPU threads: the given count, else the cores free for this run (÷ a parallel launcher's jobs)
     threads = apply_thread_policy(cfg.num_threads)
@@ -139,7 +140,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
         print_summary(finished, out_dir, task)
         return finished
     logger = make_logger(cfg, out_dir, signature)
-    data, ratios = expert_stage(cfg, device, logger, task=task)
+    data, ratios = expert_stage(cfg, device, task, logger)
     lap("data_and_expert_ratios")
 
     # 3. DOI: alternating phases over V_z, q(z|s), μ_z
@@ -253,7 +254,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     RunHistory.from_dict(history, num_skills=cfg.num_skills).write(out_dir / "history.json")
     videos: dict[str, Path] = {}
     if evaluation is not None:
-        task_plots, videos = task.pictures(cfg, data, actor, cfg.num_skills, out_dir, evaluation)
+        task_plots, videos = task.pictures(data, actor, cfg.num_skills, out_dir, evaluation)
         plots.update(task_plots)
     export_policies(
         actor,
@@ -299,8 +300,7 @@ def _spec_json(spec, configured) -> list:
 
 def print_summary(metrics: dict, out_dir: Path, task: Task) -> None:
     evaluated = metrics.get("return_pct_expert") is not None
-    if task.summary is not None and evaluated:
-        task.summary(metrics, out_dir)
+    if evaluated and task.summary(metrics, out_dir):
         return
     print(
         f"\nDOI on {task.name}: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "

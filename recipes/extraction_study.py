@@ -6,7 +6,7 @@
 For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI checkpoint gives
 η_z(s, a) over D_O; for each ``extraction.dropout`` p given (default 0, 0.1, 0.3 and 0.5) the
 study fits fresh skill policies to those fixed weights (Lemma 3.2) exactly like the recipe
-(:func:`doi_torchrl.pipeline.config.train_policy`, this version's extraction settings otherwise)
+(:func:`doi_torchrl.pipeline.stages.train_policy`, this version's extraction settings otherwise)
 and evaluates them in Solo12Env like the recipe.
 
 Reported per p: mean return % of the expert, span and std of the skills' mean base heights,
@@ -35,8 +35,9 @@ from doi_torchrl.config import DOISolo12Config, ExtractionConfig, validate_confi
 from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, read_json
 from doi_torchrl.metrics.behavior import weighted_rank
 from doi_torchrl.pipeline import dataset_skill_log_weights, doi_loss_from_config
-from doi_torchrl.pipeline.config import evaluate_from_config, expert_stage, train_policy
 from doi_torchrl.pipeline.runs import resolve_device
+from doi_torchrl.pipeline.stages import expert_stage, train_policy
+from doi_torchrl.tasks.solo12 import Solo12Task
 
 #: the dropout rates the study fits by default (0: plain weighted BC; 0.3: the recipe's default)
 DEFAULT_DROPOUT = (0.0, 0.1, 0.3, 0.5)
@@ -53,7 +54,8 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
         if k in {f.name for f in dataclasses.fields(ExtractionConfig)}
     }
     cfg: DOISolo12Config = validate_config({**signature, "progress": False}, DOISolo12Config)
-    data, ratios = expert_stage(cfg, device)
+    task = Solo12Task(cfg, device)
+    data, ratios = expert_stage(cfg, device, task)
     loss = doi_loss_from_config(data, cfg)
     state = load_torch(
         run_dir / "checkpoints" / "checkpoint.pt",
@@ -71,8 +73,8 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
     for rate in rates:
         extraction = dataclasses.replace(cfg.extraction, dropout=float(rate))
         actor = train_policy(cfg, data, log_eta, device, extraction, seed=int(cfg.seed))
-        result, _ = evaluate_from_config(cfg, data, actor, cfg.num_skills, device)
-        heights = torch.tensor([s["base_height"] for s in result.per_skill])
+        result = task.evaluate(data, actor, cfg.num_skills, device).metrics
+        heights = torch.tensor([s["base_height"] for s in result["per_skill"]])
         corr = torch.corrcoef(torch.stack([heights, data_heights.float()]))[0, 1]
         rows.append(
             {
@@ -80,10 +82,10 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
                 "seed": int(cfg.seed),
                 "epsilon": float(cfg.epsilon),
                 "dropout": float(rate),
-                "return_pct_expert": result.return_pct_expert,
+                "return_pct_expert": result["return_pct_expert"],
                 "height_span_cm": 100 * float(heights.max() - heights.min()),
-                "base_height_std_cm": 100 * result.base_height_std,
-                "falls": sum(s["falls"] for s in result.per_skill),
+                "base_height_std_cm": 100 * result["base_height_std"],
+                "falls": sum(s["falls"] for s in result["per_skill"]),
                 "height_corr_with_weights": float(corr),
                 "height_abs_error_cm": 100 * float((heights - data_heights).abs().mean()),
                 "skill_heights": heights.tolist(),

@@ -28,17 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from doi_torchrl.config import SMODICESolo12Config, note_multirun, validate_config
 from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics import SMODICERunMetrics
-from doi_torchrl.pipeline import (
-    export_policies,
-    plot_source_mass,
-    write_skill_videos,
-)
-from doi_torchrl.pipeline.config import (
-    actor_from_config,
-    evaluate_from_config,
-    expert_stage,
-    train_policy,
-)
+from doi_torchrl.pipeline import export_policies, plot_source_mass
 from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
 from doi_torchrl.pipeline.runs import (
     check_datasets,
@@ -49,7 +39,9 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
+from doi_torchrl.pipeline.stages import actor_from_config, expert_stage, train_policy
 from doi_torchrl.progress import setup_console
+from doi_torchrl.tasks.solo12 import Solo12Task, write_skill_videos
 from doi_torchrl.threads import apply_thread_policy
 
 setup_console()  # in a log file: one line per warning (before @hydra.main, which may warn)
@@ -75,8 +67,9 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     t0 = time.perf_counter()
 
     # 1-2. expert classifier and SMODICE ratios (shared cache with the DOI recipe)
-    data, ratios = expert_stage(cfg, device, logger, skill_features=False)
-    datasets = {"D_E": data.task.expert_path, "D_O": data.task.offline_path}
+    task = Solo12Task(cfg, device)
+    data, ratios = expert_stage(cfg, device, task, logger, skill_features=False)
+    datasets = {"D_E": data.expert_path, "D_O": data.offline_path}
     resumed = check_datasets(
         out_dir, datasets, resumed, overwrite=cfg.overwrite, signature=signature
     )
@@ -93,13 +86,13 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
         atomic_save_torch(actor.state_dict(), policy_file)
 
     # 4. evaluation against the scripted expert from the same initial states
-    result, make_env = evaluate_from_config(cfg, data, actor, 1, device)
-    skill = result.per_skill[0]
+    result = task.evaluate(data, actor, 1, device).metrics
+    skill = result["per_skill"][0]
     record = SMODICERunMetrics(
         seed=cfg.seed,
         preset=P.name,
-        return_pct_expert=result.return_pct_expert,
-        expert_return=result.expert_return,
+        return_pct_expert=result["return_pct_expert"],
+        expert_return=result["expert_return"],
         forward_velocity=skill["forward_velocity"],
         world_velocity=skill["world_velocity"],
         base_height=skill["base_height"],
@@ -126,7 +119,12 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     videos = {}
     if P.video_steps > 0:
         paths = write_skill_videos(
-            make_env, actor, 1, out_dir / "videos", steps=P.video_steps, seed=20_000 + cfg.seed
+            task.make_env,
+            actor,
+            1,
+            out_dir / "videos",
+            steps=P.video_steps,
+            seed=task.evaluation.video_seed,
         )
         videos = {"video/policy": paths[0]}
     export_policies(
@@ -140,11 +138,11 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     record.write(out_dir / "metrics.json")
     metrics = record.to_dict()
     if logger is not None:
-        logger.log_scalar("eval/return_pct_expert", result.return_pct_expert, step=0)
+        logger.log_scalar("eval/return_pct_expert", result["return_pct_expert"], step=0)
         log_files(logger, plots, videos)
         close_logger(logger)
     print(
-        f"\nSMODICE on SOLO12 -> {out_dir}\n  return {result.return_pct_expert:.1f}% of expert, "
+        f"\nSMODICE on SOLO12 -> {out_dir}\n  return {result['return_pct_expert']:.1f}% of expert, "
         f"v_x {skill['forward_velocity']:.3f} m/s, world {skill['world_velocity']:.3f} m/s, "
         f"height {skill['base_height']:.3f} m, falls {skill['falls']}, "
         f"time {metrics['total_time_s']:.0f} s"

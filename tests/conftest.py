@@ -3,9 +3,14 @@
 * One torch thread: the tests use tiny tensors, for which a second thread on this 2-core machine
   only adds synchronisation cost (and results stay bit-reproducible).
 * Headless rendering (EGL) and W&B offline: nothing may reach the network.
+* Two tiers: ``tests/unit`` (no recipe runs, no subprocesses beyond a linter) and
+  ``tests/integration`` (recipes, subprocesses, locks), marked ``unit`` / ``integration`` by
+  folder (``pytest -m unit`` or ``pytest tests/unit`` runs the fast tier alone); what they
+  share besides fixtures is in ``tests/support``.
 """
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
@@ -36,3 +41,11 @@ def minari_pair(tmp_path_factory):
         mp.setenv("MINARI_DATASETS_PATH", str(root))
         c = collect_pointmaze("tiny", 0)
     return root, c.expert_id, c.offline_id
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test with its tier, from the folder it lives in."""
+    for item in items:
+        tier = Path(item.path).parent.name
+        if tier in ("unit", "integration"):
+            item.add_marker(getattr(pytest.mark, tier))

@@ -46,6 +46,7 @@ __all__ = [
     "TaskConfig",
     "job_dirname",
     "note_multirun",
+    "ray_runtime_env",
     "sweep_name",
     "validate_config",
 ]
@@ -374,12 +375,8 @@ class TaskConfig:
     # data written without an env spec record none)
     env: str | None = None
 
-    def errors(self) -> list[str]:
-        from doi_torchrl.tasks import TASKS
-
-        if self.name not in TASKS:
-            return [f"task.name must be one of {' | '.join(sorted(TASKS))}, got {self.name!r}"]
-        errors = []
+    def errors(self) -> list[str]:  # (the name is checked against the registered tasks by the
+        errors = []  # recipe, doi_torchrl.tasks.task_class: the config sits below the tasks)
         if self.name == "minari":
             for key in ("offline", "expert"):
                 if not getattr(self, key):
@@ -465,7 +462,8 @@ def note_multirun(argv: list[str]) -> None:
     """Before Hydra starts (a recipe's ``__main__``): for a multirun (``-m``), set
     :data:`SWEEP_NAME_ENV` and :data:`SWEEP_KEYS_ENV` from the command line's overrides, so the
     sweep's folder and every job's folder are named from the sweep's overrides even when
-    ``hydra.sweep.dir`` is given, in launcher workers too (they inherit the environment)."""
+    ``hydra.sweep.dir`` is given, in launcher workers too (they inherit the environment; a Ray
+    cluster's workers get the variables from :func:`ray_runtime_env`)."""
     if not any(a in ("-m", "--multirun") for a in argv):
         return
     overrides = [
@@ -474,6 +472,22 @@ def note_multirun(argv: list[str]) -> None:
     parsed = _parsed(overrides)
     os.environ[SWEEP_NAME_ENV] = _name(sorted(o.input_line for o in parsed))
     os.environ[SWEEP_KEYS_ENV] = ",".join(o.key_or_group for o in parsed if o.is_sweep_override())
+    # Ray's workers are started by its raylets, not from this process: ray.init calls this hook
+    os.environ.setdefault("RAY_RUNTIME_ENV_HOOK", f"{__name__}.ray_runtime_env")
+
+
+def ray_runtime_env(runtime_env: dict | None) -> dict:
+    """The Ray runtime environment ``runtime_env`` (of ``ray.init``, e.g. by Hydra's Ray
+    launcher) with :data:`SWEEP_NAME_ENV` and :data:`SWEEP_KEYS_ENV` added to its ``env_vars``:
+    the hook :func:`note_multirun` names in ``RAY_RUNTIME_ENV_HOOK``, so a sweep's jobs on a
+    Ray cluster name their folders as in this process. Variables already set are kept."""
+    runtime_env = dict(runtime_env or {})
+    env_vars = dict(runtime_env.get("env_vars") or {})
+    for key in (SWEEP_NAME_ENV, SWEEP_KEYS_ENV):
+        if key in os.environ:
+            env_vars.setdefault(key, os.environ[key])
+    runtime_env["env_vars"] = env_vars
+    return runtime_env
 
 
 def job_dirname(overrides: Any) -> str:

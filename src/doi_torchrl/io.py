@@ -24,13 +24,17 @@ import fcntl
 import json
 import os
 import re
+import resource
 import shutil
 import sys
 import traceback
 import uuid
 from collections.abc import Callable, Iterator
+from io import BytesIO
 from pathlib import Path
 from typing import Any
+
+import torch
 
 __all__ = [
     "DirLock",
@@ -174,8 +178,6 @@ def _exception_chain(
 
 def _file_size_limit() -> int | None:
     """This process's file-size limit (``ulimit -f``) in bytes, ``None`` when unlimited."""
-    import resource
-
     soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
     return None if soft == resource.RLIM_INFINITY else int(soft)
 
@@ -267,8 +269,6 @@ def atomic_write_json(obj: Any, path: str | os.PathLike) -> Path:
 
 def atomic_save_torch(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save(obj)`` to ``path`` atomically."""
-    import torch
-
     return atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
@@ -279,10 +279,6 @@ def atomic_save_program(program: Any, path: str | os.PathLike) -> Path:
     (C++ ``terminate``, SIGABRT) when a write to its file fails, e.g. on a full disk, where the
     write from memory raises :class:`DiskFullError`.
     """
-    from io import BytesIO
-
-    import torch
-
     buffer = BytesIO()
     torch.export.save(program, buffer)
     return atomic_write_bytes(buffer.getbuffer(), path)
@@ -302,8 +298,6 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
 
 def load_torch(path: str | os.PathLike, what: str = "file", **kwargs: Any) -> Any:
     """``torch.load(path)``; a corrupt or truncated file fails with its path and the remedy."""
-    import torch
-
     path = Path(path)
     try:
         return torch.load(path, **kwargs)

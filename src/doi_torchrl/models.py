@@ -12,6 +12,7 @@ Observation projection Π (paper §4): the discriminators read only some feature
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import torch
@@ -20,6 +21,8 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
+
+from doi_torchrl.io import ReadBackError
 
 __all__ = [
     "AbsorbingInput",
@@ -448,10 +451,6 @@ class ExportedPolicy(nn.Module):
 def load_policy(path) -> ExportedPolicy:
     """Load ``skill_<z>.pt2`` written by :func:`doi_torchrl.pipeline.export_policies`: the
     program (also loadable with ``torch.export.load(path).module()``) with its input checked."""
-    import os
-
-    from doi_torchrl.io import ReadBackError
-
     try:
         program = torch.export.load(os.fspath(path))
     except FileNotFoundError:

@@ -68,6 +68,8 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import torch
+
 __all__ = [
     "ThreadGovernor",
     "apply_thread_policy",
@@ -310,8 +312,6 @@ def _check_num_threads(num_threads: Any) -> None:
 
 def _set_thread_count(num_threads: int | None, jobs: int) -> int:
     """Set torch's thread count to ``num_threads``, or the policy's count when ``None``."""
-    import torch
-
     if num_threads is None:
         threads = default_num_threads(jobs)
         log.info(
@@ -407,8 +407,6 @@ class ThreadGovernor:
         busy = _busy_between(_affinity(), last[0], last[1], now[0], now[1])
         threads = default_num_threads(self.jobs, busy=busy)
         if threads != self.threads:
-            import torch
-
             log.info(
                 "thread policy: %d -> %d torch thread(s) (%.1f core(s) busy with other processes)",
                 self.threads,

@@ -13,6 +13,7 @@ from doi_torchrl.analysis.figures import FIGURES
 from doi_torchrl.analysis.runs import METRIC_COLUMNS, discover_runs
 from doi_torchrl.analysis.tables import markdown_table, summary
 from doi_torchrl.io import atomic_write_json, atomic_write_text
+from doi_torchrl.pipeline.runs import wandb_configured
 
 __all__ = ["log_to_wandb", "write_sweep_report"]
 
@@ -43,8 +44,6 @@ def write_sweep_report(
 def _wandb_mode() -> str:
     """The recipes' rule (:func:`doi_torchrl.pipeline.runs.wandb_configured`): online only when
     the user set W&B up, offline otherwise."""
-    from doi_torchrl.pipeline.runs import wandb_configured
-
     return "online" if wandb_configured() else "offline"
 
 

@@ -44,7 +44,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from doi_torchrl.data import DatasetError, OfflineDataset
 from doi_torchrl.data.layout import BEHAVIORS
+from doi_torchrl.envs import Solo12Env, TrotGait
 from doi_torchrl.io import (
     DirLock,
     atomic_write_text,
@@ -182,8 +184,6 @@ def _run(
     progress: bool,
     desc: str,
 ) -> tuple[CollectResult, Any, list[dict[str, Any]]]:
-    from doi_torchrl.envs import Solo12Env, TrotGait
-
     env = Solo12Env(
         num_envs=num_envs,
         device=device,
@@ -251,8 +251,6 @@ def _save(
     expert: bool,
     cfg: dict[str, Any],
 ) -> None:
-    from doi_torchrl.data import OfflineDataset
-
     extra = {
         "collection": {
             "preset": cfg["preset"],
@@ -468,8 +466,6 @@ def _mismatch(data_dir: Path, cfg: dict[str, Any], *, labels_optional: bool = Fa
     ``"behaviors"`` entry in its record) counts as the same collection.
     A dataset that does not load raises its :class:`~doi_torchrl.data.DatasetError`.
     """
-    from doi_torchrl.data import OfflineDataset
-
     want = _config_hash(cfg)
     unlabelled = _config_hash({k: v for k, v in cfg.items() if k != _LABELS})
     for name, expert in (("expert", True), ("offline", False)):
@@ -492,8 +488,6 @@ def _mismatch(data_dir: Path, cfg: dict[str, Any], *, labels_optional: bool = Fa
 
 
 def _refusal(data_dir: Path, reason: str, cache: bool) -> Exception:
-    from doi_torchrl.data import DatasetError
-
     if cache:
         advice = (
             f"it holds no {CACHE_MARKER} file, so it was not created as a cache by doi_torchrl "
@@ -510,8 +504,6 @@ def _refusal(data_dir: Path, reason: str, cache: bool) -> Exception:
 def _check_existing(data_dir: Path, cfg: dict[str, Any], cache: bool) -> str | None:
     """``None`` if ``data_dir`` holds the collection ``cfg``; otherwise why it does not, for a
     cache folder of the project's; any other folder raises the refusal."""
-    from doi_torchrl.data import DatasetError
-
     ours = cache and (data_dir / CACHE_MARKER).is_file()
     try:
         reason = _mismatch(data_dir, cfg, labels_optional=not ours)

@@ -49,6 +49,7 @@ inf anywhere.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import warnings
@@ -224,8 +225,6 @@ def _same_shape(
 def _card_entry(metadata: Mapping[str, Any]) -> dict[str, Any]:
     entry = metadata.get(CARD_METADATA_KEY)
     if isinstance(entry, str):  # minari keeps non-scalar metadata as JSON text in some formats
-        import json
-
         entry = json.loads(entry)
     return dict(entry) if isinstance(entry, Mapping) else {}
 

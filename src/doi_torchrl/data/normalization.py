@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Compose, ObservationNorm
 
 from .chunking import DEFAULT_CHUNK_SIZE, chunks
 
@@ -184,8 +185,6 @@ class ObservationNormalizer(TensorDictModuleBase):
         Use it to standardise an environment's observations at evaluation time. Only in-place
         normalisation (``out_keys == in_keys``) has an ``ObservationNorm`` equivalent here.
         """
-        from torchrl.envs.transforms import Compose, ObservationNorm
-
         if self.out_keys != self.in_keys:
             raise ValueError("to_transform() supports in-place normalisation only")
         transforms = [

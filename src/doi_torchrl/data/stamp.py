@@ -15,6 +15,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from doi_torchrl.data.minari import minari_dataset_path
+
 __all__ = ["dataset_files", "dataset_root", "dataset_stamp", "stamp_changes"]
 
 _DIGEST = 16  # hex characters of sha256 kept per file
@@ -27,8 +29,6 @@ def dataset_root(ref: str | os.PathLike) -> Path:
     path = Path(ref)
     if path.is_dir():
         return path
-    from doi_torchrl.data.minari import minari_dataset_path
-
     return minari_dataset_path(str(ref))
 
 

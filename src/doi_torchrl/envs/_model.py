@@ -15,6 +15,7 @@ world). On top of the imported bodies the builder adds (docs/algorithm.md, "SOLO
 
 from __future__ import annotations
 
+import copy
 import functools
 import importlib.metadata
 import pathlib
@@ -217,8 +218,6 @@ def _compiled(config: Solo12Config) -> mujoco.MjModel:
 
 def build_model(config: Solo12Config | None = None) -> mujoco.MjModel:
     """A fresh compiled :class:`mujoco.MjModel` (a copy of a cached compile per config)."""
-    import copy
-
     return copy.copy(_compiled(config or Solo12Config()))
 
 

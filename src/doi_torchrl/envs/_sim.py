@@ -14,6 +14,7 @@ import numpy as np
 from . import _features as F
 from ._config import Solo12Config
 from ._model import build_model, stance_joint_angles
+from .render import OffscreenRenderer
 
 __all__ = ["BatchedSolo12", "sample_initial_states"]
 
@@ -205,8 +206,6 @@ class BatchedSolo12:
         self, index: int = 0, camera: str | int = "track", width: int = 320, height: int = 240
     ) -> np.ndarray:
         """RGB frame ``[height, width, 3]`` uint8 of simulation ``index`` seen by ``camera``."""
-        from .render import OffscreenRenderer
-
         if not 0 <= index < self.num_envs:
             raise IndexError(f"render index {index} out of range for {self.num_envs} envs")
         r = self._renderer

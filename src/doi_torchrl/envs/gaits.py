@@ -26,6 +26,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from ._config import REFERENCE_GAIT_FREQUENCY, Solo12Config
 from ._model import FOOT_RADIUS, SHANK_LENGTH, THIGH_LENGTH, stance_joint_angles
+from .solo12_env import Solo12Env
 
 __all__ = ["GAIT_FAMILY", "TrotGait"]
 
@@ -207,8 +208,6 @@ def gait_table(
     """Roll each gait out in ``num_envs`` envs (one batched env per gait, seeds differ by env)
     and return per gait: its parameters, mean body-frame v_x, mean base height, mean world-frame
     x progress per second and the number of envs that fell."""
-    from .solo12_env import Solo12Env
-
     rows = []
     for params in gaits:
         env = Solo12Env(num_envs=num_envs, device="cpu", seed=seed, **env_options)

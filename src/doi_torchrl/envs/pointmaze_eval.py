@@ -33,7 +33,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from doi_torchrl.device import resolve_device
 from doi_torchrl.envs.pointmaze import (
     DEFAULT_EPISODE_STEPS,
     RouteMaze,
@@ -41,6 +44,8 @@ from doi_torchrl.envs.pointmaze import (
     make_pointmaze_env,
     route_maze,
 )
+from doi_torchrl.envs.render import ensure_gl, write_video
+from doi_torchrl.plotting import pyplot, save_figure
 
 __all__ = [
     "NO_ROUTE",
@@ -184,9 +189,6 @@ def _actor_policy(
     device: torch.device,
     exploration: str = "deterministic",
 ) -> BatchPolicy:
-    from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     mode = ExplorationType.from_str(exploration)
 
     def policy(obs: dict[str, np.ndarray], jobs: list[tuple[int, int]]) -> np.ndarray:
@@ -264,8 +266,6 @@ def evaluate_pointmaze_skills(
         "expert": [xy], "expert_routes": [route followed]}``: numpy arrays, dropped by
         :func:`json_metrics`).
     """
-    from doi_torchrl.device import resolve_device
-
     if num_skills < 1 or episodes < 1:
         raise ValueError(
             f"evaluate_pointmaze_skills needs num_skills >= 1 and episodes >= 1, got "
@@ -348,8 +348,6 @@ def plot_trajectories(
 ) -> Path:
     """Draw every skill's trajectories (one colour per skill) and the expert's (grey, left
     panel) over the maze walls; save to ``path`` (e.g. ``plots/trajectories.png``)."""
-    from doi_torchrl.plotting import pyplot, save_figure
-
     maze = maze if maze is not None else route_maze()
     traj = result["trajectories"]
     plt = pyplot()
@@ -392,9 +390,6 @@ def write_pointmaze_videos(
     """One episode per skill from the start (env reset with ``seed``), rendered offscreen by
     MuJoCo every ``every`` steps, written as ``out_dir/skill_<z>.mp4`` (GIF where ffmpeg is
     missing, :func:`~doi_torchrl.envs.render.write_video`); returns the paths written."""
-    from doi_torchrl.device import resolve_device
-    from doi_torchrl.envs.render import ensure_gl, write_video
-
     ensure_gl()
     maze = maze if maze is not None else route_maze()
     device = resolve_device(device) if isinstance(device, str) else device

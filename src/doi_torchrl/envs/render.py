@@ -7,12 +7,16 @@ MuJoCo's rendering module is first imported (``doi_torchrl.envs`` calls it on im
 
 from __future__ import annotations
 
+import copy
 import os
 import pathlib
+import platform
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
+from torchrl.envs.utils import step_mdp
 
 from doi_torchrl.io import atomic_write
 
@@ -27,8 +31,6 @@ def ensure_gl() -> None:
 def _gl_context_class():
     """The OpenGL context class: MuJoCo's choice, or EGL when that choice (GLFW) cannot work
     headless (MuJoCo picks its backend at import, possibly before :func:`ensure_gl` ran)."""
-    import platform
-
     backend = os.environ.get("MUJOCO_GL", "").lower().strip()
     headless = platform.system() == "Linux" and not os.environ.get("DISPLAY")
     if headless and backend in ("", "egl", "glfw", "enable", "enabled", "on", "true", "1"):
@@ -50,8 +52,6 @@ class OffscreenRenderer:
     """
 
     def __init__(self, model: Any, width: int, height: int, *, samples: int = 0) -> None:
-        import copy
-
         import mujoco
 
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
@@ -150,9 +150,6 @@ def render_rollout(
     The episode of env ``index`` runs from a reset until it ends or ``max_steps`` (default: the
     episode length) steps have run.
     """
-    import torch
-    from torchrl.envs.utils import step_mdp
-
     cfg = env.config
     max_steps = cfg.episode_length if max_steps is None else max_steps
     frames = []

@@ -31,10 +31,10 @@ optimiser step (simultaneous updates) and stepping phase by phase are therefore 
 **Symmetric collapse.** With the paper's α = 1 the diversity reward is at most log|Z|/|Z| per
 unit of occupancy, small against the KL(d_z‖d_O) regulariser: on tabular MDPs whose expert has
 several equivalent modes the alternating scheme stays at the symmetric point (all η_z equal) for
-every ε (``tests/test_doi_tabular.py`` checks this). α ≈ 10 separates the skills: there, with
+every ε (``tests/unit/test_doi_tabular.py`` checks this). α ≈ 10 separates the skills: there, with
 ε ≥ log|Z| each skill takes its own mode (φ_z ≈ log|Z| ≤ ε, λ → 0); with ε ≤ 0.5 they stay
 together (λ ≈ 0.75-0.85); in between φ_z overshoots ε and λ climbs slowly
-(``python tests/test_doi_tabular.py`` prints the table).
+(``python tests/unit/test_doi_tabular.py`` prints the table).
 """
 
 from __future__ import annotations

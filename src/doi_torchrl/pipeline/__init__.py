@@ -1,15 +1,14 @@
-"""The DOI pipeline's stages, the same for every task (:mod:`doi_torchrl.tasks`) and shared by
-``recipes/doi.py`` and ``recipes/smodice_solo12.py``: data and projections → expert ratios
-(c(s), SMODICE) → DOI → policy extraction → evaluation → outputs."""
+"""The DOI pipeline's stages, the same for every task and shared by ``recipes/doi.py`` and
+``recipes/smodice_solo12.py``: expert ratios (c(s), SMODICE) → DOI → policy extraction →
+outputs, on the working copy a task builds (:class:`~doi_torchrl.data.task_data.TaskData`).
+The stages never import a task: the recipes compose the two."""
 
-from doi_torchrl.pipeline.data import TaskData, build_task_data
 from doi_torchrl.pipeline.expert import ExpertRatios, PairedSampler, train_expert_ratios
 from doi_torchrl.pipeline.outputs import (
     atomic_write_json,
     export_policies,
     plot_source_mass,
     plot_training,
-    write_skill_videos,
 )
 from doi_torchrl.pipeline.skills import (
     build_doi_loss,
@@ -21,8 +20,6 @@ from doi_torchrl.pipeline.skills import (
 __all__ = [
     "ExpertRatios",
     "PairedSampler",
-    "TaskData",
-    "build_task_data",
     "atomic_write_json",
     "build_doi_loss",
     "doi_loss_from_config",
@@ -32,5 +29,4 @@ __all__ = [
     "plot_training",
     "skill_weight_report",
     "train_expert_ratios",
-    "write_skill_videos",
 ]

@@ -20,12 +20,12 @@ from tensordict import TensorDict
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.data.stamp import dataset_stamp
+from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.device import numerics_signature
 from doi_torchrl.io import load_torch
 from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
-from doi_torchrl.pipeline.data import TaskData
 from doi_torchrl.threads import current_governor
 from doi_torchrl.trainers import (
     atomic_save,

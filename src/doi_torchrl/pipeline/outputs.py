@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from doi_torchrl.io import atomic_save_program, atomic_write_json
+from doi_torchrl.models import DeployablePolicy
 from doi_torchrl.plotting import pyplot, save_figure
 
 __all__ = [
@@ -23,7 +24,6 @@ __all__ = [
     "export_policies",
     "plot_source_mass",
     "plot_training",
-    "write_skill_videos",
 ]
 
 
@@ -86,35 +86,6 @@ def plot_training(
     return save_figure(fig, path)
 
 
-#: control steps per video frame of :func:`write_skill_videos`
-VIDEO_FRAME_EVERY = 2
-
-
-def write_skill_videos(
-    make_env, actor, num_skills: int, out_dir: str | os.PathLike, *, steps: int, seed: int = 0
-) -> list[Path]:
-    """One MP4 per skill (env 0 of a 1-env ``Solo12Env``, tracking camera), a frame every
-    :data:`VIDEO_FRAME_EVERY` control steps (25 fps at SOLO12's 50 Hz control: off-screen
-    rendering costs most of the time, about 30 ms a frame on a CPU)."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from doi_torchrl.envs import render_rollout
-    from doi_torchrl.models import SkillConditionedPolicy
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for z in range(num_skills):  # videos only: not a training hot path
-        env = make_env(1, seed + z)
-        policy = SkillConditionedPolicy(actor, torch.tensor([z], device=env.device), num_skills)
-        path = out_dir / f"skill_{z}.mp4"
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            render_rollout(env, policy, path, max_steps=steps, every=VIDEO_FRAME_EVERY)
-        env.close()
-        paths.append(path if path.exists() else path.with_suffix(".gif"))
-    return paths
-
-
 def export_policies(
     actor, num_skills: int, obs_dim: int, out_dir: str | os.PathLike, info: Mapping[str, Any]
 ) -> list[Path]:
@@ -125,8 +96,6 @@ def export_policies(
 
     The program casts the observation to float32 and raises ``RuntimeError`` on a NaN or inf
     entry (no silent NaN actions); ``policies.json``'s ``"input"`` says so."""
-    from doi_torchrl.models import DeployablePolicy
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []

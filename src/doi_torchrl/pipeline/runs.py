@@ -24,12 +24,18 @@ invalid config never writes anything.
 
 from __future__ import annotations
 
+import netrc
 import os
 import shutil
 from pathlib import Path
 from typing import Any
 
+from omegaconf import OmegaConf
+from torchrl.record.loggers import CSVLogger, WandbLogger
+
 from doi_torchrl.config import NON_RESULT_KEYS
+from doi_torchrl.data import DatasetError
+from doi_torchrl.data.stamp import dataset_root, dataset_stamp, stamp_changes
 from doi_torchrl.device import resolve_device  # noqa: F401  (re-exported for the recipes)
 from doi_torchrl.io import (
     DirLock,
@@ -38,6 +44,7 @@ from doi_torchrl.io import (
     read_json,
     remove_stale_staging_tree,
 )
+from doi_torchrl.metrics import RunMetrics
 
 __all__ = [
     "DATASETS_FILE",
@@ -80,8 +87,6 @@ _PROGRESS = ("metrics.json", "checkpoints")
 
 def run_signature(cfg: Any) -> dict:
     """The resolved config minus :data:`NON_RESULT_KEYS`: what ``config.json`` records."""
-    from omegaconf import OmegaConf
-
     resolved = cfg if isinstance(cfg, dict) else OmegaConf.to_container(cfg, resolve=True)
     return {k: v for k, v in resolved.items() if k not in NON_RESULT_KEYS}
 
@@ -194,9 +199,6 @@ def check_datasets(
     anything trained on the old data is reused; with ``overwrite`` the run's files are replaced
     instead (``config.json`` rewritten from ``signature``) and the run starts afresh.
     """
-    from doi_torchrl.data import DatasetError
-    from doi_torchrl.data.stamp import dataset_root, dataset_stamp, stamp_changes
-
     out_dir = Path(out_dir)
     file = out_dir / DATASETS_FILE
     now = {
@@ -239,8 +241,6 @@ def finished_metrics(out_dir: Path, evaluate: bool = True) -> dict | None:
     file = Path(out_dir) / "metrics.json"
     if not file.exists():
         return None
-    from doi_torchrl.metrics import RunMetrics
-
     metrics = RunMetrics.read(file).to_dict()
     if evaluate and metrics.get("return_pct_expert") is None:
         return None
@@ -264,8 +264,6 @@ def wandb_mode() -> str:
         return {"run": "online", "dryrun": "offline"}.get(mode, mode)
     if os.environ.get("WANDB_API_KEY"):
         return "online"
-    import netrc
-
     try:
         found = netrc.netrc().authenticators("api.wandb.ai") is not None
     except (FileNotFoundError, netrc.NetrcParseError, OSError):
@@ -282,8 +280,6 @@ def make_logger(cfg: Any, out_dir: Path, signature: dict):
     """TorchRL's CSV or W&B logger writing into ``out_dir`` (``None`` for ``logger=none``)."""
     if cfg.logger in (None, "none"):
         return None
-    from torchrl.record.loggers import CSVLogger, WandbLogger
-
     name = out_dir.name
     if cfg.logger == "csv":
         return CSVLogger(exp_name=name, log_dir=str(out_dir / "logs"))
@@ -298,16 +294,12 @@ def make_logger(cfg: Any, out_dir: Path, signature: dict):
 
 def close_logger(logger: Any) -> None:
     """Finish a W&B run (so every job of a Hydra multirun or sweep gets its own, complete run)."""
-    from torchrl.record.loggers import WandbLogger
-
     if isinstance(logger, WandbLogger):
         logger.experiment.finish()
 
 
 def log_files(logger, images: dict[str, Path], videos: dict[str, Path]) -> None:
     """Plots and videos to W&B (the CSV logger keeps them as files in out_dir)."""
-    from torchrl.record.loggers import WandbLogger
-
     if isinstance(logger, WandbLogger):
         import wandb
 

@@ -15,12 +15,12 @@ import torch
 from tensordict import TensorDictBase
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
+from doi_torchrl.data.task_data import DOI_KEYS, TaskData, with_absorbing
 from doi_torchrl.metrics import eta_l1_distance, kl_estimate, weight_diagnostics
 from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_skill_discriminator, make_value_network
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.functional import EXPERT_LOG_WEIGHT_FLOOR, normalize_log_weights
-from doi_torchrl.pipeline.data import DOI_KEYS, TaskData, with_absorbing
 from doi_torchrl.pipeline.expert import absorbing_mass, source_mass
 
 __all__ = [

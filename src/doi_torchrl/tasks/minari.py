@@ -5,7 +5,7 @@
   reference return, its rewards) are used;
 * Π of c(s) and q(z|s): ``task.expert_features`` / ``task.skill_features``, indices into the
   flat observation, names of a dict observation's entries, or ``[key, indices | null]`` pairs
-  (:func:`~doi_torchrl.tasks.feature_spec`; default: the whole flat observation);
+  (:func:`~doi_torchrl.data.task_data.feature_spec`; default: the whole flat observation);
 * evaluation: in the env Minari recovers from the offline dataset
   (``minari.load_dataset(id).recover_environment()``), or in ``task.env`` (a Gymnasium id) for data
   that records none (``gymnasium.make(task.env)``; ``module:Id`` imports the module that registers
@@ -28,29 +28,25 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from doi_torchrl.data import DatasetError, OfflineDataset, from_minari
 from doi_torchrl.data.layout import ACTION, EPISODE, OBSERVATION, REWARD
 from doi_torchrl.data.minari import _flat_names, _leaf, minari_dataset_path
 from doi_torchrl.data.stamp import dataset_files
+from doi_torchrl.data.task_data import TaskData, feature_spec
+from doi_torchrl.io import atomic_write
 from doi_torchrl.metrics import successor_feature_distance, successor_features
-from doi_torchrl.pipeline.data import TaskData, projection
-from doi_torchrl.tasks.base import Task, TaskEvaluation, feature_spec
+from doi_torchrl.models import FeatureProjection, SkillConditionedPolicy
+from doi_torchrl.plotting import pyplot, save_figure
+from doi_torchrl.tasks.base import EXPERT_CACHE, Evaluation, Task, TaskEvaluation, register
 
-__all__ = [
-    "GymBatch",
-    "expert_mean_return",
-    "minari_cache_dir",
-    "minari_task",
-    "task_from_minari",
-]
-
-#: Where the expert ratios of Minari datasets are cached (the Minari store is only ever read).
-MINARI_EXPERT_CACHE = Path("outputs") / "cache" / "expert_ratios"
+__all__ = ["GymBatch", "MinariTask", "expert_mean_return", "minari_cache_dir"]
 
 
 def minari_cache_dir(*dataset_ids: str) -> Path:
-    """A folder under :data:`MINARI_EXPERT_CACHE` named after the datasets' resolved paths and
+    """A folder under :data:`~doi_torchrl.tasks.base.EXPERT_CACHE` (the Minari store is only
+    ever read) named after the datasets' resolved paths and
     their files' sizes and modification times (a dataset written again gets a new folder).
     Hidden names (a writer's staging files, a lock) are not part of a dataset."""
     stamp = []
@@ -60,9 +56,7 @@ def minari_cache_dir(*dataset_ids: str) -> Path:
         for f in sorted(dataset_files(root)):
             st = f.stat()
             stamp.append(f"{f.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}")
-    return MINARI_EXPERT_CACHE / (
-        "minari-" + hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
-    )
+    return EXPERT_CACHE / ("minari-" + hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16])
 
 
 def expert_mean_return(expert: OfflineDataset, dataset_id: str) -> float:
@@ -156,33 +150,29 @@ class GymBatch:
 
 
 def _features(td: TensorDict, spec, stats) -> torch.Tensor:
-    raw = projection(spec, "_").project(td)
+    raw = FeatureProjection(spec, "_").project(td)
     return raw if stats is None else (raw - stats[0]) / stats[1]
 
 
 @torch.no_grad()
-def _rollouts(cfg, data: TaskData, actor, num_skills: int, make_env, success_key: str):
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from doi_torchrl.models import SkillConditionedPolicy
-
-    episodes = cfg.preset.eval_rollouts
+def _rollouts(e: Evaluation, data: TaskData, actor, num_skills: int, make_env, success_key: str):
+    episodes = e.rollouts
     n = num_skills * episodes
     skills = torch.arange(num_skills).repeat_interleave(episodes)
-    env = make_env(n, 10_000 + cfg.seed)
+    env = make_env(n, e.env_seed)
     policy = SkillConditionedPolicy(actor, skills, num_skills).cpu()
-    td = env.reset(10_000 + cfg.seed)
+    td = env.reset(e.env_seed)
     returns = torch.zeros(n)
     lengths = torch.zeros(n)
     succeeded = torch.zeros(n, dtype=torch.bool)
     reported = False
     feats, valid = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(cfg.preset.eval_steps):
+        for _ in range(e.steps):
             if not env.alive.any():
                 break
             alive = env.alive.clone()
-            feats.append(_features(td, data.task.skill_features, data.skill_feature_stats))
+            feats.append(_features(td, data.skill_projection, data.skill_feature_stats))
             valid.append(alive)
             action = policy(td.clone())[ACTION]
             td, reward, success, has_success = env.step(action, success_key)
@@ -203,12 +193,18 @@ def _rollouts(cfg, data: TaskData, actor, num_skills: int, make_env, success_key
 
 
 def _evaluate(
-    cfg, data: TaskData, actor, num_skills: int, make_env, expert_return: float, success_key: str
-):
+    ev: Evaluation,
+    data: TaskData,
+    actor,
+    num_skills: int,
+    make_env,
+    expert_return: float,
+    success_key: str,
+) -> TaskEvaluation:
     skills, returns, lengths, succeeded, reported, feats, valid = _rollouts(
-        cfg, data, actor, num_skills, make_env, success_key
+        ev, data, actor, num_skills, make_env, success_key
     )
-    e = cfg.preset.eval_rollouts
+    e = ev.rollouts
     per_skill, scalars = [], {}
     for z in range(num_skills):
         rows = skills == z
@@ -229,9 +225,9 @@ def _evaluate(
         "expert_return": expert_return,
         "per_skill": per_skill,
     }
-    if data.task.skill_features:
+    if data.skill_projection:
         f = feats.reshape(num_skills, e, *feats.shape[1:])
-        psi = successor_features(f, cfg.gamma, valid.reshape(num_skills, e, -1))
+        psi = successor_features(f, ev.gamma, valid.reshape(num_skills, e, -1))
         metrics["sf_l2_distance"] = float(successor_feature_distance(psi))
     if reported:
         metrics["success_rate"] = float(np.mean([s["success_rate"] for s in per_skill]))
@@ -242,18 +238,16 @@ def _evaluate(
         **{k: scalars[k] for k in scalars if "/" not in k},
         **{k: v for k, v in scalars.items() if "/" in k},
     }
-    evaluation = TaskEvaluation(metrics=metrics, scalars=scalars, make_env=make_env)
-    evaluation.rollout_features = (skills, feats, valid)
-    return evaluation
+    return TaskEvaluation(
+        metrics=metrics, scalars=scalars, extra={"rollout_features": (skills, feats, valid)}
+    )
 
 
-def _pictures(cfg, data: TaskData, actor, num_skills: int, out_dir: Path, evaluation):
+def _pictures(e: Evaluation, actor, num_skills: int, out_dir: Path, evaluation, make_env):
     """``plots/skill_features.png`` (each skill's visited states in the first two skill
     features) and one video per skill where the env renders ``rgb_array`` frames."""
-    from doi_torchrl.plotting import pyplot, save_figure
-
     plots: dict[str, Path] = {}
-    skills, feats, valid = evaluation.rollout_features
+    skills, feats, valid = evaluation.extra["rollout_features"]
     if feats.shape[-1] >= 1:
         plt = pyplot()
         fig, ax = plt.subplots(figsize=(5, 5))
@@ -265,22 +259,17 @@ def _pictures(cfg, data: TaskData, actor, num_skills: int, out_dir: Path, evalua
         ax.set_xlabel("skill feature 0 (standardised)")
         ax.set_ylabel("skill feature 1 (standardised)")
         ax.legend(markerscale=4)
-        ax.set_title(f"visited states per skill (ε = {cfg.epsilon})")
+        ax.set_title(f"visited states per skill (ε = {e.epsilon})")
         path = out_dir / "plots" / "skill_features.png"
         save_figure(fig, path)
         plots["skill_features"] = path
     videos: dict[str, Path] = {}
-    if cfg.preset.video_steps > 0:
-        videos = _videos(cfg, actor, num_skills, out_dir / "videos", evaluation.make_env)
+    if e.video_steps > 0:
+        videos = _videos(e, actor, num_skills, out_dir / "videos", make_env)
     return plots, videos
 
 
-def _videos(cfg, actor, num_skills: int, out_dir: Path, make_env) -> dict[str, Path]:
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from doi_torchrl.io import atomic_write
-    from doi_torchrl.models import SkillConditionedPolicy
-
+def _videos(e: Evaluation, actor, num_skills: int, out_dir: Path, make_env) -> dict[str, Path]:
     try:
         import imageio.v2 as imageio
     except ImportError:  # videos are optional
@@ -288,12 +277,12 @@ def _videos(cfg, actor, num_skills: int, out_dir: Path, make_env) -> dict[str, P
     out_dir.mkdir(parents=True, exist_ok=True)
     videos = {}
     for z in range(num_skills):
-        env = make_env(1, 20_000 + cfg.seed, render=True)
+        env = make_env(1, e.video_seed, render=True)
         policy = SkillConditionedPolicy(actor, torch.tensor([z]), num_skills).cpu()
-        td = env.reset(20_000 + cfg.seed + z)
+        td = env.reset(e.video_seed + z)
         frames = []
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            for _ in range(cfg.preset.video_steps):
+            for _ in range(e.video_steps):
                 frame = env.envs[0].render()
                 if frame is None:
                     break
@@ -346,73 +335,83 @@ def _env_factory(offline_id: str, env_id: str | None, evaluate: bool):
     return make_one
 
 
-def minari_task(cfg: Any, device: Any) -> Task:
-    """The task of ``cfg.task`` (``offline``, ``expert``, ``expert_features``,
-    ``skill_features``, ``policy_observation``, ``success_key``)."""
-    return task_from_minari(cfg, cfg.task)
+@register
+class MinariTask(Task):
+    """DOI on ``cfg.task``'s Minari datasets (``offline``, ``expert``, ``expert_features``,
+    ``skill_features``, ``policy_observation``, ``success_key``, ``env``), evaluated with the
+    preset's sizes. A task built on Minari data (e.g. a maze with its own metrics) subclasses
+    it, passing its own ``spec`` (an object with those attributes) and overriding
+    :meth:`evaluate` / :meth:`pictures`."""
 
+    name = "minari"
 
-def task_from_minari(cfg: Any, t: Any, name: str = "minari") -> Task:
-    """A :class:`Task` on the Minari datasets ``t.offline`` / ``t.expert`` with ``t``'s
-    projections, evaluated with ``cfg``'s sizes (``preset.eval_rollouts``, ``eval_steps``,
-    ``video_steps``, ``gamma``, ``seed``). A task built on Minari data (e.g. a maze with its own
-    metrics) takes this one and replaces ``evaluate`` / ``pictures``
-    (``dataclasses.replace``)."""
-    offline = from_minari(t.offline, expert=False)
-    expert = from_minari(t.expert, expert=True)
-    action = offline.td[ACTION]
-    if action.abs().max() > 1.0 + 1e-6:
-        raise DatasetError(
-            "actions outside [-1, 1]: the skill policies are tanh-squashed to [-1, 1] "
-            "(rescale the dataset's actions to [-1, 1])",
-            key=ACTION,
-            found=f"range [{float(action.min()):.3g}, {float(action.max()):.3g}]",
-            path=t.offline,
+    def __init__(self, cfg: Any, device: Any, spec: Any = None) -> None:
+        t = cfg.task if spec is None else spec
+        offline = from_minari(t.offline, expert=False)
+        expert = from_minari(t.expert, expert=True)
+        action = offline.td[ACTION]
+        if action.abs().max() > 1.0 + 1e-6:
+            raise DatasetError(
+                "actions outside [-1, 1]: the skill policies are tanh-squashed to [-1, 1] "
+                "(rescale the dataset's actions to [-1, 1])",
+                key=ACTION,
+                found=f"range [{float(action.min()):.3g}, {float(action.max()):.3g}]",
+                path=t.offline,
+            )
+        keys = list(offline.card.observation_keys)  # a dict observation's entries, in order
+        whole = [(OBSERVATION, None)]
+        expert_features = (
+            feature_spec(t.expert_features, "task.expert_features", [OBSERVATION, *keys])
+            if t.expert_features
+            else whole
         )
-    keys = list(offline.card.observation_keys)  # a dict observation's entries, in order
-    whole = [(OBSERVATION, None)]
-    expert_features = (
-        feature_spec(t.expert_features, "task.expert_features", [OBSERVATION, *keys])
-        if t.expert_features
-        else whole
-    )
-    skill_features = (
-        feature_spec(t.skill_features, "task.skill_features", [OBSERVATION, *keys])
-        if t.skill_features
-        else whole
-    )
-    obs_dim = offline.td[OBSERVATION].shape[-1]
-    if t.policy_observation is not None and any(i >= obs_dim for i in t.policy_observation):
-        raise ValueError(
-            f"task.policy_observation {list(t.policy_observation)} indexes beyond the flat "
-            f"observation of {t.offline} ({obs_dim} features)"
+        skill_features = (
+            feature_spec(t.skill_features, "task.skill_features", [OBSERVATION, *keys])
+            if t.skill_features
+            else whole
         )
-    evaluate = getattr(cfg, "evaluate", True)
-    expert_return = expert_mean_return(expert, t.expert) if evaluate else None
-    make_one = _env_factory(t.offline, getattr(t, "env", None), evaluate)
+        obs_dim = offline.td[OBSERVATION].shape[-1]
+        if t.policy_observation is not None and any(i >= obs_dim for i in t.policy_observation):
+            raise ValueError(
+                f"task.policy_observation {list(t.policy_observation)} indexes beyond the flat "
+                f"observation of {t.offline} ({obs_dim} features)"
+            )
+        evaluate = getattr(cfg, "evaluate", True)
+        self.expert_return = expert_mean_return(expert, t.expert) if evaluate else None
+        self._make_one = _env_factory(t.offline, getattr(t, "env", None), evaluate)
+        self._observation_keys = keys
+        self.success_key = t.success_key
+        super().__init__(
+            expert,
+            offline,
+            expert_features,
+            skill_features,
+            Evaluation.from_config(cfg),
+            policy_observation=t.policy_observation,
+            cache_dir=minari_cache_dir(t.offline, t.expert),
+            env_options={"minari": {"offline": t.offline, "expert": t.expert}},
+            export_info={
+                "action": "the env's action, clipped to its action space; policy output in [-1, 1]",
+            },
+            expert_path=t.expert,
+            offline_path=t.offline,
+        )
 
-    def make_env(n: int, seed: int, device: Any = "cpu", render: bool = False) -> GymBatch:
+    def make_env(self, num_envs: int, seed: int, device: Any = "cpu", render: bool = False):
+        """``num_envs`` of the dataset's env in lockstep (:class:`GymBatch`)."""
         kwargs = {"render_mode": "rgb_array"} if render else {}
-        return GymBatch(lambda: make_one(**kwargs), n, keys)
+        return GymBatch(lambda: self._make_one(**kwargs), num_envs, self._observation_keys)
 
-    def evaluate(data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
-        return _evaluate(cfg, data, actor, num_skills, make_env, expert_return, t.success_key)
+    def evaluate(self, data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
+        return _evaluate(
+            self.evaluation,
+            data,
+            actor,
+            num_skills,
+            self.make_env,
+            self.expert_return,
+            self.success_key,
+        )
 
-    return Task(
-        name=name,
-        expert=expert,
-        offline=offline,
-        expert_features=expert_features,
-        skill_features=skill_features,
-        evaluate=evaluate,
-        make_env=make_env,
-        pictures=_pictures,
-        policy_observation=t.policy_observation,
-        cache_dir=minari_cache_dir(t.offline, t.expert),
-        env_options={"minari": {"offline": t.offline, "expert": t.expert}},
-        export_info={
-            "action": "the env's action, clipped to its action space; policy output in [-1, 1]",
-        },
-        expert_path=t.expert,
-        offline_path=t.offline,
-    )
+    def pictures(self, data, actor, num_skills: int, out_dir: Path, evaluation):
+        return _pictures(self.evaluation, actor, num_skills, out_dir, evaluation, self.make_env)

@@ -20,16 +20,31 @@
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
-from doi_torchrl.data.layout import OBSERVATION
-from doi_torchrl.pipeline.data import TaskData
-from doi_torchrl.tasks.base import Task, TaskEvaluation
+from doi_torchrl.collect.pointmaze import (
+    POLICY_OBSERVATION_KEY,
+    PROJECTION_KEY,
+    collect_pointmaze,
+    dataset_ids,
+)
+from doi_torchrl.data.minari import _is_local, minari_dataset_path
+from doi_torchrl.data.task_data import TaskData
+from doi_torchrl.envs.pointmaze import route_maze
+from doi_torchrl.envs.pointmaze_eval import (
+    evaluate_pointmaze_skills,
+    json_metrics,
+    plot_trajectories,
+    write_pointmaze_videos,
+)
+from doi_torchrl.io import DirLock, remove_stale_staging_tree
+from doi_torchrl.tasks.base import TaskEvaluation, register
+from doi_torchrl.tasks.minari import MinariTask
 
-__all__ = ["POINTMAZE_STORE", "ensure_pointmaze_datasets", "pointmaze_store", "pointmaze_task"]
+__all__ = ["POINTMAZE_STORE", "PointMazeTask", "ensure_pointmaze_datasets", "pointmaze_store"]
 
 #: The Minari store the PointMaze datasets go to when ``MINARI_DATASETS_PATH`` is unset.
 POINTMAZE_STORE = Path("outputs") / "minari"
@@ -57,10 +72,6 @@ def ensure_pointmaze_datasets(preset: str, seed: int) -> tuple[str, str]:
     read-only store works. Otherwise the namespace folder's lock is taken (a second job waits for
     the first one's collection), the check repeated under it, staging a killed collection left in
     the namespace folder removed, and the datasets collected."""
-    from doi_torchrl.collect.pointmaze import collect_pointmaze, dataset_ids
-    from doi_torchrl.data.minari import _is_local, minari_dataset_path
-    from doi_torchrl.io import DirLock, remove_stale_staging_tree
-
     root = pointmaze_store()
     expert_id, offline_id = dataset_ids(preset, seed)
     if _is_local(expert_id) and _is_local(offline_id):
@@ -78,10 +89,8 @@ def ensure_pointmaze_datasets(preset: str, seed: int) -> tuple[str, str]:
     return expert_id, offline_id
 
 
-def _policy_indices(task: Task) -> list[int]:
+def _policy_indices(task: MinariTask) -> list[int]:
     """Indices of ``obs_observation`` ``(x, y, vx, vy)`` in the flat observation."""
-    from doi_torchrl.collect.pointmaze import POLICY_OBSERVATION_KEY
-
     td = task.offline.td
     start = 0
     for key in task.offline.card.observation_keys:
@@ -95,97 +104,88 @@ def _policy_indices(task: Task) -> list[int]:
     )
 
 
-def pointmaze_task(cfg: Any, device: Any) -> Task:
+@register
+class PointMazeTask(MinariTask):
     """The PointMaze task of a recipe config (``preset.data_preset``, ``data_seed``; evaluation
     sizes ``preset.eval_rollouts``, ``preset.video_steps``, ``seed``)."""
-    from doi_torchrl.collect.pointmaze import PROJECTION_KEY
-    from doi_torchrl.envs.pointmaze import route_maze
-    from doi_torchrl.tasks.minari import task_from_minari
 
-    expert_id, offline_id = ensure_pointmaze_datasets(cfg.preset.data_preset, cfg.data_seed)
-    spec = dataclasses.make_dataclass(
-        "PointMazeSpec",
-        ["offline", "expert", "expert_features", "skill_features", "policy_observation"],
-    )(offline_id, expert_id, [PROJECTION_KEY], [PROJECTION_KEY], None)
-    task = task_from_minari(cfg, spec, name="pointmaze")
-    maze = route_maze()
-    steps = int(task.offline.card.episode_length)
-    obs_dim = task.offline.td[OBSERVATION].shape[-1]
+    name = "pointmaze"
 
-    def evaluate(data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
-        return _evaluate(cfg, actor, num_skills, device, maze, steps, obs_dim)
-
-    def pictures(cfg, data, actor, num_skills: int, out_dir: Path, evaluation):
-        return _pictures(cfg, actor, num_skills, out_dir, evaluation, maze, steps)
-
-    return dataclasses.replace(
-        task,
-        evaluate=evaluate,
-        pictures=pictures,
-        policy_observation=_policy_indices(task),
-        summary=print_pointmaze_summary,
-        env_options={"pointmaze": {"offline": offline_id, "expert": expert_id}},
-        export_info={
+    def __init__(self, cfg: Any, device: Any) -> None:
+        expert_id, offline_id = ensure_pointmaze_datasets(cfg.preset.data_preset, cfg.data_seed)
+        spec = SimpleNamespace(
+            offline=offline_id,
+            expert=expert_id,
+            expert_features=[PROJECTION_KEY],
+            skill_features=[PROJECTION_KEY],
+            policy_observation=None,
+            success_key="success",
+            env=None,
+        )
+        super().__init__(cfg, device, spec)
+        self.maze = route_maze()
+        self.steps = int(self.offline.card.episode_length)
+        self.policy_observation = _policy_indices(self)
+        self.env_options = {"pointmaze": {"offline": offline_id, "expert": expert_id}}
+        self.export_info = {
             "action": "the point's force in [-1, 1]^2",
             "observation": "achieved_goal (x, y), desired_goal, observation (x, y, vx, vy)",
-        },
-    )
+        }
 
-
-def _evaluate(cfg, actor, num_skills, device, maze, steps, obs_dim) -> TaskEvaluation:
-    from doi_torchrl.envs.pointmaze_eval import evaluate_pointmaze_skills, json_metrics
-
-    result = evaluate_pointmaze_skills(
-        actor,
-        num_skills,
-        episodes=cfg.preset.eval_rollouts,
-        seed=10_000 + cfg.seed,
-        maze=maze,
-        max_episode_steps=steps,
-        observation_keys=ENV_OBSERVATION_KEYS,
-        device=device,
-    )
-    metrics = json_metrics(result)
-    metrics["eval_seed"] = metrics.pop("seed")  # "seed" is the run's seed in metrics.json
-    metrics["per_skill"] = [{"skill": z, **s} for z, s in enumerate(metrics["per_skill"])]
-    scalars = {
-        k: float(metrics[k]) for k in ("success_rate", "return_pct_expert", "expert_success_rate")
-    }
-    for s in metrics["per_skill"]:
-        z = s["skill"]
-        scalars[f"success_rate/{z}"] = s["success_rate"]
-        scalars[f"return_pct_expert/{z}"] = s["return_pct_expert"]
-        for route, share in s["route_share"].items():
-            scalars[f"route_share/{z}/{route}"] = share
-    evaluation = TaskEvaluation(metrics=metrics, scalars=scalars)
-    evaluation.result = result  # with the trajectories, for the pictures
-    return evaluation
-
-
-def _pictures(cfg, actor, num_skills, out_dir: Path, evaluation, maze, steps):
-    from doi_torchrl.envs.pointmaze_eval import plot_trajectories, write_pointmaze_videos
-
-    path = plot_trajectories(
-        evaluation.result,
-        out_dir / "plots" / "trajectories.png",
-        maze,
-        title=f"PointMaze skills (ε = {cfg.epsilon}, |Z| = {num_skills}, seed {cfg.seed})",
-    )
-    videos: dict[str, Path] = {}
-    if cfg.preset.video_steps > 0:
-        device = next(actor.parameters()).device
-        paths = write_pointmaze_videos(
+    def evaluate(self, data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
+        result = evaluate_pointmaze_skills(
             actor,
             num_skills,
-            out_dir / "videos",
-            seed=20_000 + cfg.seed,
-            maze=maze,
-            max_episode_steps=min(int(cfg.preset.video_steps), steps),
+            episodes=self.evaluation.rollouts,
+            seed=self.evaluation.env_seed,
+            maze=self.maze,
+            max_episode_steps=self.steps,
             observation_keys=ENV_OBSERVATION_KEYS,
             device=device,
         )
-        videos = {f"video/skill_{z}": p for z, p in enumerate(paths)}
-    return {"trajectories": path}, videos
+        metrics = json_metrics(result)
+        metrics["eval_seed"] = metrics.pop("seed")  # "seed" is the run's seed in metrics.json
+        metrics["per_skill"] = [{"skill": z, **s} for z, s in enumerate(metrics["per_skill"])]
+        scalars = {
+            k: float(metrics[k])
+            for k in ("success_rate", "return_pct_expert", "expert_success_rate")
+        }
+        for s in metrics["per_skill"]:
+            z = s["skill"]
+            scalars[f"success_rate/{z}"] = s["success_rate"]
+            scalars[f"return_pct_expert/{z}"] = s["return_pct_expert"]
+            for route, share in s["route_share"].items():
+                scalars[f"route_share/{z}/{route}"] = share
+        # with the trajectories, for the pictures
+        return TaskEvaluation(metrics=metrics, scalars=scalars, extra={"result": result})
+
+    def pictures(self, data, actor, num_skills: int, out_dir: Path, evaluation):
+        e = self.evaluation
+        path = plot_trajectories(
+            evaluation.extra["result"],
+            out_dir / "plots" / "trajectories.png",
+            self.maze,
+            title=f"PointMaze skills (ε = {e.epsilon}, |Z| = {num_skills}, seed {e.seed})",
+        )
+        videos: dict[str, Path] = {}
+        if e.video_steps > 0:
+            device = next(actor.parameters()).device
+            paths = write_pointmaze_videos(
+                actor,
+                num_skills,
+                out_dir / "videos",
+                seed=e.video_seed,
+                maze=self.maze,
+                max_episode_steps=min(int(e.video_steps), self.steps),
+                observation_keys=ENV_OBSERVATION_KEYS,
+                device=device,
+            )
+            videos = {f"video/skill_{z}": p for z, p in enumerate(paths)}
+        return {"trajectories": path}, videos
+
+    def summary(self, metrics: dict, out_dir: Path) -> bool:
+        print_pointmaze_summary(metrics, out_dir)
+        return True
 
 
 def print_pointmaze_summary(metrics: dict, out_dir: Path) -> None:

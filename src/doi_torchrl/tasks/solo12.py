@@ -1,31 +1,36 @@
-"""The SOLO12 quadruped task: its datasets (collected by :mod:`doi_torchrl.collect`), the
-projections the paper uses, the env spec check, and the evaluation in the batched
-:class:`~doi_torchrl.envs.Solo12Env` against the scripted trot gait."""
+"""The SOLO12 quadruped task (``recipes/doi.py task=solo12``): its datasets (collected by
+:mod:`doi_torchrl.collect` into a data folder), the projections the paper uses, the env spec
+check, the evaluation in the batched :class:`~doi_torchrl.envs.Solo12Env` against the scripted
+trot gait, and one video per skill."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from doi_torchrl.collect import CACHE_MARKER, ensure_datasets
 from doi_torchrl.data import DatasetError, OfflineDataset
 from doi_torchrl.data.layout import ACTION, OBSERVATION
 from doi_torchrl.data.normalization import mean_std
-from doi_torchrl.evaluation import SF_KEYS, sf_feature_values
-from doi_torchrl.pipeline.data import FeatureSpec, TaskData, build_task_data
-from doi_torchrl.tasks.base import Task, TaskEvaluation
+from doi_torchrl.data.task_data import FeatureSpec, TaskData, build_task_data
+from doi_torchrl.envs import Solo12Env, TrotGait, render_rollout
+from doi_torchrl.evaluation import SF_KEYS, evaluate_skills, sf_feature_values
+from doi_torchrl.models import SkillConditionedPolicy
+from doi_torchrl.tasks.base import EXPERT_CACHE, Evaluation, Task, TaskEvaluation, register
 
 __all__ = [
     "EXPERT_FEATURES",
     "SKILL_FEATURES",
+    "Solo12Task",
     "default_data_dir",
+    "expert_cache_dir",
     "load_solo12_data",
-    "evaluate_solo12",
-    "print_solo12_summary",
-    "solo12_make_env",
-    "solo12_task",
+    "write_skill_videos",
 ]
 
 #: c(s) reads body-frame (v_x, v_y, ω_z): the paper's expert projection.
@@ -49,8 +54,6 @@ def _check_against_env(
     ds: OfflineDataset, env_options: dict[str, Any], *, actions: bool, path: Any
 ) -> None:
     """Refuse data whose observation (and action) dtype or width differs from the env's."""
-    from doi_torchrl.envs import Solo12Env
-
     env = Solo12Env(1, **env_options)
     try:
         specs = {OBSERVATION: env.observation_spec[OBSERVATION]}
@@ -73,8 +76,6 @@ def _check_against_env(
 
 
 def _solo12_datasets(data_dir, preset, seed, progress, cache):
-    from doi_torchrl.collect import ensure_datasets
-
     default = default_data_dir(preset, seed)
     data_dir = default if data_dir is None else Path(data_dir)
     if cache is None:
@@ -133,132 +134,156 @@ def _working_copy(expert, offline, env_options, expert_features, skill_features,
     return data
 
 
-# --------------------------------------------------------------------------- the task
-def solo12_task(cfg: Any, device: torch.device, *, skill_features: bool = True) -> Task:
-    """The SOLO12 task of a recipe config (``data_dir``, ``data_seed``, ``preset.data_preset``,
-    ``expert_features``, ``skill_features``; evaluation sizes from ``preset``)."""
-    from doi_torchrl.pipeline.config import data_dir_from_config, expert_cache_dir
-
-    data_dir = data_dir_from_config(cfg)
-    expert, offline, env_options, expert_path, offline_path = _solo12_datasets(
-        data_dir, cfg.preset.data_preset, cfg.data_seed, cfg.progress, None
-    )
-
-    make_env = solo12_make_env(env_options, device)
-
-    def evaluate(data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
-        return _evaluate_solo12(cfg, data, actor, num_skills, make_env)
-
-    return Task(
-        name="solo12",
-        expert=expert,
-        offline=offline,
-        expert_features=[tuple(x) for x in cfg.expert_features],
-        skill_features=[tuple(x) for x in cfg.skill_features] if skill_features else [],
-        evaluate=evaluate,
-        make_env=make_env,
-        pictures=_solo12_videos,
-        keep_keys=SF_KEYS,
-        cache_dir=expert_cache_dir(data_dir),
-        env_options=env_options,
-        export_info={
-            "action": "joint targets = stance + action_scale * action, action in [-1, 1]",
-        },
-        summary=print_solo12_summary,
-        stats=_sf_stats,
-        expert_path=expert_path,
-        offline_path=offline_path,
-    )
-
-
-def _solo12_videos(cfg, data, actor, num_skills: int, out_dir: Path, evaluation):
-    """One video per skill (env 0 of a 1-env Solo12Env, tracking camera)."""
-    from doi_torchrl.pipeline.outputs import write_skill_videos
-
-    if cfg.preset.video_steps <= 0:
-        return {}, {}
-    paths = write_skill_videos(
-        evaluation.make_env,
-        actor,
-        num_skills,
-        out_dir / "videos",
-        steps=cfg.preset.video_steps,
-        seed=20_000 + cfg.seed,
-    )
-    return {}, {f"video/skill_{z}": p for z, p in enumerate(paths)}
-
-
 def _sf_stats(data: TaskData) -> None:
     """The evaluation's successor features are standardised with D_O's statistics."""
-    data.sf_stats = mean_std(sf_feature_values(data.transitions_td))
+    data.task_stats["sf"] = mean_std(sf_feature_values(data.transitions_td))
 
 
-def solo12_make_env(env_options: dict[str, Any], device: Any):
-    """``make_env(num_envs, seed, device=device)``: the batched Solo12Env the data came from."""
-
-    def make_env(n: int, seed: int, device: Any = device):
-        from doi_torchrl.envs import Solo12Env
-
-        return Solo12Env(n, device=device, seed=seed, **env_options)
-
-    return make_env
-
-
-def evaluate_solo12(cfg, data: TaskData, actor, num_skills: int, make_env):
-    """:func:`~doi_torchrl.evaluation.evaluate_skills` in the env the data was collected in,
-    against the scripted reference gait from the same initial states."""
-    from doi_torchrl.envs import TrotGait
-    from doi_torchrl.evaluation import evaluate_skills
-
-    return evaluate_skills(
-        lambda n, seed: make_env(n, seed),
-        actor,
-        num_skills,
-        TrotGait(),
-        rollouts=cfg.preset.eval_rollouts,
-        steps=cfg.preset.eval_steps,
-        sf_stats=data.sf_stats,
-        gamma=cfg.gamma,
-        seed=10_000 + cfg.seed,
-    )
+def expert_cache_dir(data_dir: Path) -> Path:
+    """``<data_dir>/cache`` for a data cache the project made (it holds
+    :data:`~doi_torchrl.collect.CACHE_MARKER`) and may write to; for a folder of the user's or a
+    read-only cache, a folder under :data:`~doi_torchrl.tasks.base.EXPERT_CACHE` named after the
+    folder's resolved path and its cards' sizes and modification times, so a user's data folder
+    is never written to."""
+    data_dir = Path(data_dir)
+    if (data_dir / CACHE_MARKER).exists() and os.access(data_dir, os.W_OK):
+        return data_dir / "cache"  # (a read-only cache is treated as the user's folder)
+    stamp = [str(data_dir.resolve())]
+    # hidden folders are staging or replaced copies of a dataset, not datasets
+    for card in sorted(c for c in data_dir.glob("*/metadata.json") if c.parent.name[0] != "."):
+        st = card.stat()
+        stamp.append(f"{card.parent.name}:{st.st_size}:{st.st_mtime_ns}")
+    return EXPERT_CACHE / hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
 
 
-def _evaluate_solo12(cfg, data: TaskData, actor, num_skills: int, make_env) -> TaskEvaluation:
-    result = evaluate_solo12(cfg, data, actor, num_skills, make_env)
-    metrics = {
-        "sf_l2_distance": result.sf_l2_distance,
-        "return_pct_expert": result.return_pct_expert,
-        "base_height_std": result.base_height_std,
-        "expert_return": result.expert_return,
-        "per_skill": result.per_skill,
-    }
-    scalars = {
-        k: float(metrics[k]) for k in ("sf_l2_distance", "return_pct_expert", "base_height_std")
-    }
-    for s in result.per_skill:
-        for key in ("return_pct_expert", "base_height", "forward_velocity", "world_velocity"):
-            scalars[f"{key}/{s['skill']}"] = float(s[key])
-    return TaskEvaluation(metrics=metrics, scalars=scalars, make_env=make_env)
+#: control steps per video frame of :func:`write_skill_videos`
+VIDEO_FRAME_EVERY = 2
 
 
-def print_solo12_summary(metrics: dict, out_dir: Path) -> None:
-    """The run's result on SOLO12: diversity, return, per-skill body statistics, φ_z, σ(μ_z)."""
-    print(
-        f"\nDOI on SOLO12: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
-        f"α = {metrics['diversity_scale']}  ->  {out_dir}"
-    )
-    print(
-        f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   SF ℓ2 {metrics['sf_l2_distance']:.3f}"
-        f"   return {metrics['return_pct_expert']:.1f}% of expert   std_z(height) "
-        f"{100 * metrics['base_height_std']:.2f} cm"
-    )
-    print("  skill  return%  height(m)  v_x(m/s)  world v(m/s)  falls   φ_z    σ(μ_z)")
-    for s, phi, lam in zip(
-        metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
-    ):
-        print(
-            f"  {s['skill']:>5}  {s['return_pct_expert']:7.1f}  {s['base_height']:9.3f}  "
-            f"{s['forward_velocity']:8.3f}  {s['world_velocity']:12.3f}  {s['falls']:5d}  "
-            f"{phi:5.2f}  {lam:6.3f}"
+def write_skill_videos(
+    make_env, actor, num_skills: int, out_dir: str | os.PathLike, *, steps: int, seed: int = 0
+) -> list[Path]:
+    """One MP4 per skill (env 0 of a 1-env ``Solo12Env``, tracking camera), a frame every
+    :data:`VIDEO_FRAME_EVERY` control steps (25 fps at SOLO12's 50 Hz control: off-screen
+    rendering costs most of the time, about 12 ms a frame on a CPU)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for z in range(num_skills):  # videos only: not a training hot path
+        env = make_env(1, seed + z)
+        policy = SkillConditionedPolicy(actor, torch.tensor([z], device=env.device), num_skills)
+        path = out_dir / f"skill_{z}.mp4"
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            render_rollout(env, policy, path, max_steps=steps, every=VIDEO_FRAME_EVERY)
+        env.close()
+        paths.append(path if path.exists() else path.with_suffix(".gif"))
+    return paths
+
+
+# --------------------------------------------------------------------------- the task
+@register
+class Solo12Task(Task):
+    """The SOLO12 task of a recipe config: the datasets in ``data_dir`` (default: the project's
+    cache ``outputs/data/solo12-<preset.data_preset>-s<data_seed>``, collected on first use), Π
+    from the top-level ``expert_features`` / ``skill_features``, evaluation sizes from the
+    preset."""
+
+    name = "solo12"
+    keep_keys = SF_KEYS
+
+    def __init__(self, cfg: Any, device: Any) -> None:
+        data_dir = Path(cfg.data_dir or default_data_dir(cfg.preset.data_preset, cfg.data_seed))
+        expert, offline, env_options, expert_path, offline_path = _solo12_datasets(
+            data_dir, cfg.preset.data_preset, cfg.data_seed, cfg.progress, None
         )
-    print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
+        super().__init__(
+            expert,
+            offline,
+            [tuple(x) for x in cfg.expert_features],
+            [tuple(x) for x in getattr(cfg, "skill_features", ())],
+            Evaluation.from_config(cfg),
+            cache_dir=expert_cache_dir(data_dir),
+            env_options=env_options,
+            export_info={
+                "action": "joint targets = stance + action_scale * action, action in [-1, 1]",
+            },
+            expert_path=expert_path,
+            offline_path=offline_path,
+        )
+        self.device = device
+
+    def stats(self, data: TaskData) -> None:
+        _sf_stats(data)
+
+    def make_env(self, num_envs: int, seed: int, device: Any = None, render: bool = False):
+        """The batched :class:`~doi_torchrl.envs.Solo12Env` the data came from."""
+        device = self.device if device is None else device
+        return Solo12Env(num_envs, device=device, seed=seed, **self.env_options)
+
+    def evaluate(self, data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
+        """:func:`~doi_torchrl.evaluation.evaluate_skills` in the env the data was collected
+        in, against the scripted reference gait from the same initial states."""
+        e = self.evaluation
+        result = evaluate_skills(
+            lambda n, seed: self.make_env(n, seed),
+            actor,
+            num_skills,
+            TrotGait(),
+            rollouts=e.rollouts,
+            steps=e.steps,
+            sf_stats=data.task_stats["sf"],
+            gamma=e.gamma,
+            seed=e.env_seed,
+        )
+        metrics = {
+            "sf_l2_distance": result.sf_l2_distance,
+            "return_pct_expert": result.return_pct_expert,
+            "base_height_std": result.base_height_std,
+            "expert_return": result.expert_return,
+            "per_skill": result.per_skill,
+        }
+        scalars = {
+            k: float(metrics[k]) for k in ("sf_l2_distance", "return_pct_expert", "base_height_std")
+        }
+        for s in result.per_skill:
+            for key in ("return_pct_expert", "base_height", "forward_velocity", "world_velocity"):
+                scalars[f"{key}/{s['skill']}"] = float(s[key])
+        return TaskEvaluation(metrics=metrics, scalars=scalars)
+
+    def pictures(self, data, actor, num_skills: int, out_dir: Path, evaluation):
+        """One video per skill (env 0 of a 1-env Solo12Env, tracking camera)."""
+        if self.evaluation.video_steps <= 0:
+            return {}, {}
+        paths = write_skill_videos(
+            self.make_env,
+            actor,
+            num_skills,
+            out_dir / "videos",
+            steps=self.evaluation.video_steps,
+            seed=self.evaluation.video_seed,
+        )
+        return {}, {f"video/skill_{z}": p for z, p in enumerate(paths)}
+
+    def summary(self, metrics: dict, out_dir: Path) -> bool:
+        """Diversity, return, per-skill body statistics, φ_z, σ(μ_z)."""
+        print(
+            f"\nDOI on SOLO12: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
+            f"α = {metrics['diversity_scale']}  ->  {out_dir}"
+        )
+        print(
+            f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   "
+            f"SF ℓ2 {metrics['sf_l2_distance']:.3f}   return "
+            f"{metrics['return_pct_expert']:.1f}% of expert   std_z(height) "
+            f"{100 * metrics['base_height_std']:.2f} cm"
+        )
+        print("  skill  return%  height(m)  v_x(m/s)  world v(m/s)  falls   φ_z    σ(μ_z)")
+        for s, phi, lam in zip(
+            metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
+        ):
+            print(
+                f"  {s['skill']:>5}  {s['return_pct_expert']:7.1f}  {s['base_height']:9.3f}  "
+                f"{s['forward_velocity']:8.3f}  {s['world_velocity']:12.3f}  {s['falls']:5d}  "
+                f"{phi:5.2f}  {lam:6.3f}"
+            )
+        print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
+        return True

@@ -13,6 +13,7 @@ from tensordict import TensorDictBase
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.device import resolve_device
+from doi_torchrl.objectives.smodice import dataset_log_weights
 from doi_torchrl.trainers.loop import optimize, train_loop
 
 __all__ = [
@@ -123,8 +124,6 @@ def precompute_expert_log_weights(
     writes to its storage; an ``OfflineDataset`` should use its own ``set`` instead).
     Raises if any value is not finite (DOI's reward needs finite log η_Ẽ: use the KL SMODICE).
     """
-    from doi_torchrl.objectives.smodice import dataset_log_weights
-
     log_w = dataset_log_weights(
         smodice_loss, dataset_td, chunk_size=chunk_size, device=device, transform=transform
     )

@@ -140,9 +140,9 @@ def test_default_data_dir_is_the_cache(tmp_path, monkeypatch):
         calls.append((Path(data_dir), kwargs["cache"]))
         raise RuntimeError("stop")
 
-    import doi_torchrl.collect as collect
+    import doi_torchrl.tasks.solo12 as solo12
 
-    monkeypatch.setattr(collect, "ensure_datasets", record)
+    monkeypatch.setattr(solo12, "ensure_datasets", record)
     for data_dir in (None, "outputs/data/solo12-tiny-s3", tmp_path / "mine"):
         with pytest.raises(RuntimeError, match="stop"):
             load_solo12_data(data_dir, preset="tiny", seed=3)

@@ -16,12 +16,10 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 from torchrl.record.loggers.csv import CSVLogger
 
-from doi_torchrl import tabular as tb
 from doi_torchrl.io import ReadBackError
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.smodice import SMODICELoss
 from doi_torchrl.objectives.state_discriminator import StateDiscriminatorLoss
-from doi_torchrl.tabular import multimodal_doi_problem, tabular_doi_loss
 from doi_torchrl.trainers import (
     DOITrainer,
     SkillWeightedSampler,
@@ -32,6 +30,8 @@ from doi_torchrl.trainers import (
     train_smodice,
     train_state_discriminator,
 )
+from support import tabular as tb
+from support.tabular import multimodal_doi_problem, tabular_doi_loss
 
 
 @pytest.fixture(scope="module")

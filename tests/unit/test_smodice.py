@@ -7,7 +7,7 @@ from tensordict.nn import TensorDictModule
 
 from doi_torchrl.objectives import SMODICELoss, dataset_log_weights
 from doi_torchrl.objectives.functional import normalize_log_weights
-from doi_torchrl.tabular import (
+from support.tabular import (
     aggregate_occupancy,
     bellman_flow_violation,
     deterministic_policy,

@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import math
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -29,90 +27,26 @@ from hydra import compose, initialize_config_dir
 
 import doi_torchrl.config  # noqa: F401  (registers the recipes' structured configs with Hydra)
 from doi_torchrl.io import ReadBackError
-
-REPO = Path(__file__).resolve().parents[1]
-RECIPE = REPO / "recipes" / "doi_solo12.py"
-CONFIG_DIR = REPO / "recipes" / "config" / "doi"
-#: the code recipes/doi_solo12.py runs (task=solo12), patched in-process by some tests
-DOI_RECIPE = REPO / "recipes" / "doi.py"
-NUM_SKILLS = 3  # the config's default |Z|
-TINY_ITERATIONS = 8  # recipes/config/doi/preset/tiny.yaml: doi_iterations
-TINY_CHECKPOINT_EVERY = 4  # ... checkpoint_every
-# overrides that shorten a tiny run without touching the cached expert ratios (their cache key
-# holds batch_size, the c(s)/SMODICE steps, the widths, lr and gamma, not these)
-FAST = ["preset.doi_iterations=2", "preset.bc_steps=20", "preset.video_steps=0"]
-VOLATILE = ("timings_s", "total_time_s")  # metrics.json keys that are wall-clock times
-
-
-# ------------------------------------------------------------------------------- helpers
-def tiny_data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The session's tiny datasets (seed 0), collected on first use into the session basetemp.
-
-    A fixed path under the basetemp, so every test module that calls this shares one collection
-    and one expert-ratio cache (``ensure_datasets`` returns cached datasets when they validate).
-    """
-    from doi_torchrl.collect import ensure_datasets
-
-    data_dir = tmp_path_factory.getbasetemp() / "solo12-tiny-s0"
-    ensure_datasets(data_dir, "tiny", 0, progress=False, cache=True)
-    return data_dir
-
-
-def recipe_env(tmp: Path) -> dict[str, str]:
-    """Environment of a recipe subprocess: headless rendering, W&B offline and silent."""
-    wandb_dir = tmp / "wandb-dir"
-    wandb_dir.mkdir(parents=True, exist_ok=True)
-    return {
-        **os.environ,
-        "MUJOCO_GL": "egl",
-        "WANDB_MODE": "offline",
-        "WANDB_SILENT": "true",
-        "WANDB_DIR": str(wandb_dir),
-        "PYTHONUNBUFFERED": "1",
-        # one torch thread, as in-process (tests/conftest.py): on 2 shared cores a second
-        # thread makes these tiny runs several times slower
-        "OMP_NUM_THREADS": "1",
-    }
-
-
-def compose_cfg(overrides: list[str]):
-    """The recipe's config with ``overrides``, composed as ``@hydra.main`` would."""
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(config_name="doi_solo12", overrides=overrides)
-
-
-def tiny_overrides(data_dir: Path, out_dir: Path, *extra: str) -> list[str]:
-    return [
-        "preset=tiny",
-        f"data_dir={data_dir}",
-        f"out_dir={out_dir}",
-        "progress=false",
-        *extra,
-    ]
-
-
-def without_times(metrics: dict) -> dict:
-    return {k: v for k, v in metrics.items() if k not in VOLATILE}
-
-
-def assert_finite(obj, where: str = "metrics") -> None:
-    """Every number in a nested JSON-like object is finite."""
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            assert_finite(v, f"{where}.{k}")
-    elif isinstance(obj, list | tuple):
-        for i, v in enumerate(obj):
-            assert_finite(v, f"{where}[{i}]")
-    elif isinstance(obj, int | float) and not isinstance(obj, bool):
-        assert math.isfinite(obj), f"{where} = {obj}"
+from support.recipes import (
+    CONFIG_DIR,
+    DOI_RECIPE,
+    FAST,
+    NUM_SKILLS,
+    RECIPE,
+    REPO,
+    TINY_CHECKPOINT_EVERY,
+    TINY_ITERATIONS,
+    assert_finite,
+    check_seed_sweep,
+    compose_cfg,
+    recipe_env,
+    run_seed_sweep,
+    tiny_overrides,
+    without_times,
+)
 
 
 # ------------------------------------------------------------------------------ fixtures
-@pytest.fixture(scope="session")
-def data_dir(tmp_path_factory) -> Path:
-    return tiny_data_dir(tmp_path_factory)
-
-
 @pytest.fixture(scope="module", autouse=True)
 def _offline_env(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
@@ -121,16 +55,6 @@ def _offline_env(tmp_path_factory):
         mp.setenv("WANDB_SILENT", "true")
         mp.setenv("WANDB_DIR", str(tmp_path_factory.mktemp("wandb-dir")))
         yield
-
-
-@pytest.fixture(scope="module")
-def recipe():
-    """``recipes/doi.py``, the code ``recipes/doi_solo12.py`` runs, imported as a module (it is a
-    script, not a package); runs compose ``doi_solo12``'s config."""
-    spec = importlib.util.spec_from_file_location("doi_recipe", DOI_RECIPE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -434,63 +358,16 @@ def test_hydra_multirun(data_dir, tmp_path):
 def test_joblib_launcher_runs_the_jobs_side_by_side(tmp_path):
     """``hydra/launcher=joblib hydra.launcher.n_jobs=2``: the two jobs of ``seed=0,1`` run at the
     same time in two worker processes, each with at most its share of the cores (cores ÷ 2), and
-    on an empty data cache only one of them collects while the other waits for its lock."""
-    from doi_torchrl.metrics import RunMetrics
+    on an empty data cache only one of them collects while the other waits for its lock
+    (:func:`conftest.check_seed_sweep`)."""
     from doi_torchrl.threads import available_cores
 
-    sweep_dir, data_dir = tmp_path / "multirun", tmp_path / "data"
-    cmd = [
-        sys.executable,
-        str(DOI_RECIPE),
-        "-m",
-        "hydra/launcher=joblib",
-        "hydra.launcher.n_jobs=2",
-        "seed=0,1",
-        "preset=tiny",
-        f"data_dir={data_dir}",
-        "logger=none",
-        "progress=false",
-        f"hydra.sweep.dir={sweep_dir}",
-        *FAST,
-    ]
-    env = recipe_env(tmp_path)
-    del env["OMP_NUM_THREADS"]  # the thread policy decides, not a cap set by the test
-    proc = subprocess.Popen(
-        cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    try:
-        output, _ = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, output[-4000:]
+    launcher = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
+    pid, returncode, output = run_seed_sweep(tmp_path, DOI_RECIPE, launcher)
+    assert returncode == 0, output[-4000:]
     assert "Joblib.Parallel(n_jobs=2,backend=loky" in output, output[-4000:]
-    jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir())
-    assert [p.name for p in jobs] == ["seed=0", "seed=1"]
-    records = [RunMetrics.read(job / "metrics.json") for job in jobs]
-    assert [r.seed for r in records] == [0, 1]
-    # two worker processes, neither of them the launcher: the pid each run's folder lock holds
-    pids = {int((job / ".lock").read_text()) for job in jobs}
-    assert len(pids) == 2 and proc.pid not in pids, pids
-    # side by side: each run opened its folder (config.json) before the other one finished
-    # (metrics.json, written last)
-    opened = [(job / "config.json").stat().st_mtime_ns for job in jobs]
-    finished = [(job / "metrics.json").stat().st_mtime_ns for job in jobs]
-    assert opened[0] < finished[1] and opened[1] < finished[0], (opened, finished)
     # the thread policy saw the launcher's two jobs in each worker
-    policy = re.findall(
-        r"thread policy: (\d+) torch thread\(s\) \((\d+) core\(s\), (\d+) parallel job\(s\)\)",
-        output,
-    )
-    assert len(policy) == 2, output[-4000:]
-    cores = available_cores()
-    for threads, job_cores, n_jobs in policy:
-        assert int(n_jobs) == 2 and int(job_cores) == cores
-        assert 1 <= int(threads) <= max(1, cores // 2)
-    # one collection into the empty cache; the other job waited for it and read it
-    assert output.count("collecting the datasets in") == 1, output[-4000:]
-    assert output.count("using cached datasets in") == 1, output[-4000:]
+    check_seed_sweep(tmp_path, output, pid, jobs=2, max_threads=max(1, available_cores() // 2))
 
 
 # ------------------------------------------------------------------------- run folders

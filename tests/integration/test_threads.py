@@ -25,7 +25,7 @@ from doi_torchrl.threads import (
     resolve_jobs,
 )
 
-SRC = str(Path(__file__).resolve().parents[1] / "src")
+SRC = str(Path(__file__).resolve().parents[2] / "src")
 SPIN = """
 import sys, time
 end = time.monotonic() + float(sys.argv[1])

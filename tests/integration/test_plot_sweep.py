@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from doi_torchrl.analysis import SweepError, aligned_history, discover_runs, group_runs, load_run
+from support.runs import Z, run_history, run_metrics, write_run
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PNGS = ("fig2b_eta_l1", "fig3_online", "fig4_training", "skills_height_vs_return")
-Z = 3
 
 
 def _recipe():
@@ -23,70 +23,6 @@ def _recipe():
     return module
 
 
-def _metrics(eps: float, seed: int) -> dict:
-    """Deterministic, plausible numbers of one run (diversity grows with ε)."""
-    rng = np.random.default_rng(int(100 * eps) + seed)
-    heights = 0.24 + 0.02 * eps * rng.uniform(-1, 1, Z)
-    returns = 90.0 - 10 * eps + rng.uniform(-5, 5, Z)
-    per_skill = [
-        {
-            "skill": z,
-            "return_pct_expert": float(returns[z]),
-            "forward_velocity": 0.5,
-            "world_velocity": 0.45,
-            "base_height": float(heights[z]),
-            "falls": 0,
-            "episode_length": 200.0,
-        }
-        for z in range(Z)
-    ]
-    return {
-        "epsilon": eps,
-        "num_skills": Z,
-        "diversity_scale": 10.0,
-        "seed": seed,
-        "preset": "tiny",
-        "eta_l1_distance": float(0.3 * eps + rng.uniform(0, 0.1)),
-        "sf_l2_distance": float(0.5 * eps + rng.uniform(0, 0.2)),
-        "return_pct_expert": float(returns.mean()),
-        "base_height_std": float(heights.std()),
-        "kl_estimate": [float(eps + 0.1 * rng.normal()) for _ in range(Z)],
-        "kl_estimate_batch": [float(eps) for _ in range(Z)],
-        "multiplier": [float(rng.uniform(0.2, 0.8)) for _ in range(Z)],
-        "expert_return": 150.0,
-        "per_skill": per_skill,
-        "eta_mass_by_source": {"expert": [0.6] * Z, "random": [0.4] * Z},
-        "expert_eta_mass_by_source": {"expert": [0.7], "random": [0.3]},
-        "timings_s": {"doi": 1.0},
-        "total_time_s": 2.0,
-    }
-
-
-def _history(eps: float, seed: int, iterations: int = 6) -> dict:
-    it = list(range(1, iterations + 1))
-    lam = [[1.0 / (1 + t + z + seed) for z in range(Z)] for t in it]
-    phi = [[eps + 1.0 / (t + z + 1) for z in range(Z)] for t in it]
-    return {
-        "iteration": it,
-        "multiplier": lam,
-        "kl_estimate": phi,
-        "eta_l1": [0.1 * t for t in it],
-        "loss_value": [1.0 / t for t in it],
-    }
-
-
-def _write_run(folder: Path, eps: float, seed: int, history: bool = True) -> dict:
-    folder.mkdir(parents=True)
-    m = _metrics(eps, seed)
-    (folder / "metrics.json").write_text(json.dumps(m))
-    (folder / "config.json").write_text(
-        json.dumps({"epsilon": eps, "seed": seed, "preset": {"name": "tiny"}})
-    )
-    if history:
-        (folder / "history.json").write_text(json.dumps(_history(eps, seed)))
-    return m
-
-
 @pytest.fixture
 def sweep(tmp_path: Path) -> tuple[Path, dict]:
     root = tmp_path / "multirun" / "doi_solo12" / "2025-01-01_00-00-00"
@@ -94,7 +30,7 @@ def sweep(tmp_path: Path) -> tuple[Path, dict]:
     job = 0
     for eps in (0.5, 2.0):
         for seed in (0, 1):
-            runs[(eps, seed)] = _write_run(root / f"{job}-eps{eps}-z{Z}-s{seed}", eps, seed)
+            runs[(eps, seed)] = write_run(root / f"{job}-eps{eps}-z{Z}-s{seed}", eps, seed)
             job += 1
     return root, runs
 
@@ -149,17 +85,17 @@ def test_cli_writes_figures_and_seed_means(sweep, capsys):
 
 def test_discovers_multirun_default_tree_and_wandb_runs(tmp_path):
     multirun = tmp_path / "multirun" / "doi_solo12" / "2025-02-03_04-05-06"
-    _write_run(multirun / f"0-eps1.0-z{Z}-s0", 1.0, 0)
+    write_run(multirun / f"0-eps1.0-z{Z}-s0", 1.0, 0)
     tree = tmp_path / "outputs" / "doi_solo12" / "tiny"
     run_b = tree / f"eps2.0-z{Z}-a10.0-s1"
-    _write_run(run_b, 2.0, 1, history=False)
+    write_run(run_b, 2.0, 1, history=False)
     # the recipe's W&B logger writes inside its out_dir: must not count twice
     nested = run_b / "wandb" / "run-20250101_000000-abc" / "files"
     nested.mkdir(parents=True)
     (nested / "wandb-summary.json").write_text("{}")
     (nested / "config.yaml").write_text("epsilon:\n  value: 2.0\nnum_skills:\n  value: 3\n")
     # a bare synced W&B run (no metrics.json): read from its summary and config
-    m = _metrics(4.0, 2)
+    m = run_metrics(4.0, 2)
     bare = tmp_path / "outputs" / "wandb" / "offline-run-20250101_000000-xyz" / "files"
     bare.mkdir(parents=True)
     summary = {f"eval/{k}": m[k] for k in ("eta_l1_distance", "sf_l2_distance")}
@@ -202,7 +138,7 @@ def test_runs_without_solo12_quantities_are_tabled_and_plotted(tmp_path, capsys)
     root = tmp_path / "multirun" / "doi_pointmaze" / "2025-01-01_00-00-00"
     for job, (eps, seed) in enumerate(((0.5, 0), (0.5, 1), (2.0, 0))):
         folder = root / f"{job}-eps{eps}-z{Z}-s{seed}"
-        m = _write_run(folder, eps, seed)
+        m = write_run(folder, eps, seed)
         for key in ("sf_l2_distance", "base_height_std"):
             del m[key]
         for s in m["per_skill"]:
@@ -210,7 +146,7 @@ def test_runs_without_solo12_quantities_are_tabled_and_plotted(tmp_path, capsys)
                 del s[key]
             s["success_rate"] = 1.0
         (folder / "metrics.json").write_text(json.dumps(m))
-    m = _metrics(4.0, 2)
+    m = run_metrics(4.0, 2)
     bare = tmp_path / "wandb" / "offline-run-20250101_000000-xyz" / "files"
     bare.mkdir(parents=True)
     summary = {f"eval/{k}": m[k] for k in ("eta_l1_distance", "return_pct_expert")}
@@ -258,15 +194,15 @@ def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
         main([str(root)])
 
     other = tmp_path / "other" / "run"
-    _write_run(other, 1.0, 0)
-    m = _metrics(1.0, 0)
+    write_run(other, 1.0, 0)
+    m = run_metrics(1.0, 0)
     m["per_skill"][1]["base_height"] = "tall"
     (other / "metrics.json").write_text(json.dumps(m))
     with pytest.raises(SweepError, match=r"run/metrics\.json.*per_skill\[1\]\.base_height"):
         load_run(other)
-    m = _metrics(1.0, 0)
+    m = run_metrics(1.0, 0)
     (other / "metrics.json").write_text(json.dumps(m))
-    h = _history(1.0, 0)
+    h = run_history(1.0, 0)
     h["multiplier"] = [row[:2] for row in h["multiplier"]]
     (other / "history.json").write_text(json.dumps(h))
     with pytest.raises(SweepError, match=r"history\.json.*'multiplier'.*\[6, 2\]"):
@@ -275,16 +211,16 @@ def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
 
 def test_training_curves_align_runs_on_other_grids(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    _write_run(a, 1.0, 0)
-    _write_run(b, 1.0, 1)
-    hb = _history(1.0, 1, iterations=12)
+    write_run(a, 1.0, 0)
+    write_run(b, 1.0, 1)
+    hb = run_history(1.0, 1, iterations=12)
     hb["iteration"] = [0.5 * t for t in hb["iteration"]]  # logged twice as often
     (b / "history.json").write_text(json.dumps(hb))
     runs = [load_run(a), load_run(b)]
     grid, values = aligned_history(runs, "kl_estimate", offset=1.0)
     np.testing.assert_array_equal(grid, [1, 2, 3, 4, 5, 6])
     assert values.shape == (6, 2 * Z)  # [T, runs × skills]
-    expected_a = np.array(_history(1.0, 0)["kl_estimate"]) - 1.0
+    expected_a = np.array(run_history(1.0, 0)["kl_estimate"]) - 1.0
     np.testing.assert_allclose(values[:, :Z], expected_a)
     hb_phi = np.array(hb["kl_estimate"])
     np.testing.assert_allclose(values[:, Z:], hb_phi[1::2] - 1.0)  # t = 1..6 are samples 2, 4..

@@ -22,9 +22,9 @@ pytest.importorskip("minari")
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 from doi_torchrl.config import ConfigError, validate_config  # noqa: E402
+from doi_torchrl.data.task_data import feature_spec  # noqa: E402
 from doi_torchrl.metrics import RunMetrics  # noqa: E402
-from doi_torchrl.tasks import feature_spec  # noqa: E402
-from test_recipe_doi import FAST, REPO, VOLATILE, recipe_env, tiny_data_dir  # noqa: E402
+from support.recipes import FAST, REPO, VOLATILE, recipe_env, tiny_data_dir  # noqa: E402
 
 DOI = REPO / "recipes" / "doi.py"
 CONFIG_DIR = REPO / "recipes" / "config" / "doi"
@@ -162,11 +162,23 @@ def test_feature_spec_forms():
         feature_spec(["velocity"], "task.skill_features", keys)
 
 
-def test_task_name_is_checked():
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose(config_name="doi", overrides=["preset=tiny", "task.name=maze9"])
-    with pytest.raises(ConfigError, match="task.name must be one of"):
-        validate_config(cfg)
+def test_task_name_is_checked(tmp_path):
+    """An unknown task is refused before anything is written, naming the registered ones."""
+    from doi_torchrl.tasks import TASKS, task_class
+
+    assert task_class("pointmaze") is TASKS["pointmaze"]
+    with pytest.raises(ConfigError, match="task.name must be one of minari | pointmaze | solo12"):
+        task_class("maze9")
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, str(DOI), "task.name=maze9", "preset=tiny", f"out_dir={out}"],
+        capture_output=True,
+        text=True,
+        env=recipe_env(tmp_path),
+        timeout=300,
+    )
+    assert proc.returncode != 0 and "task.name must be one of" in proc.stderr
+    assert not out.exists()
 
 
 def _load(path: Path, name: str):

@@ -4,7 +4,7 @@ expert's (docs/algorithm.md, "Pitfalls", "Why the weights keep random actions").
 ``tb.random_action_anchor``: an expert loop in which D_O takes a random action with probability
 p = 0.36, either an aliased one (the next state has the expert's projection and continuation)
 or, with probability ``fall``, a slip that falls ``slide`` transitions later. The state
-discriminator reads only the projection. Run ``python tests/test_random_action_anchor.py`` to
+discriminator reads only the projection. Run ``python tests/unit/test_random_action_anchor.py`` to
 print the numbers quoted in docs/algorithm.md.
 """
 
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from doi_torchrl import tabular as tb
 from doi_torchrl.objectives import SMODICELoss
+from support import tabular as tb
 
 SLIDES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48)
 

@@ -102,6 +102,6 @@ def bc_task(td: TensorDict, *, bc_steps: int = 40, batch_size: int = 48) -> tupl
         obs_dim=td["observation"].shape[-1],
         action_dim=td["action"].shape[-1],
         observation_stats=None,
-        task=None,
+        policy_observation=None,
     )
     return cfg, data

@@ -4,7 +4,7 @@ sweeps interrupted and rerun, and refusals that come before any training, naming
 The runs are ``recipes/doi.py`` on a tiny PointMaze D_E / D_O pair written into a Minari store
 of the module's own (copied per test where a test changes it): called in-process (the config
 composed as ``@hydra.main`` would). A Hydra multirun rerun is a real subprocess in
-``tests/test_recipe_doi.py`` (test_hydra_multirun).
+``tests/integration/test_recipe_doi.py`` (test_hydra_multirun).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ pytest.importorskip("minari")
 from hydra import compose, initialize_config_dir  # noqa: E402
 
 from doi_torchrl.data import DatasetError  # noqa: E402
-from test_recipe_doi import FAST, REPO  # noqa: E402
+from support.recipes import FAST, REPO  # noqa: E402
 
 DOI = REPO / "recipes" / "doi.py"
 TINY = [
@@ -169,7 +169,8 @@ def test_offline_data_without_env_is_refused_before_training(minari_pair, tmp_pa
 
 # -------------------------------------------------------------------------------- sweeps
 def test_sweep_names_do_not_depend_on_override_order(monkeypatch):
-    """(A sweep rerun with the same command: ``tests/test_recipe_doi.py``, test_hydra_multirun.)"""
+    """(A sweep rerun with the same command: ``tests/integration/test_recipe_doi.py``,
+    test_hydra_multirun.)"""
     from doi_torchrl.config import SWEEP_KEYS_ENV, SWEEP_NAME_ENV, job_dirname, sweep_name
 
     monkeypatch.delenv(SWEEP_NAME_ENV, raising=False)
@@ -208,7 +209,7 @@ def test_out_of_range_feature_indices_are_refused_naming_the_key(minari_pair, tm
 
 def test_config_refusals_before_anything_is_written(tmp_path):
     from doi_torchrl.config import ConfigError, validate_config
-    from test_recipe_doi import compose_cfg
+    from support.recipes import compose_cfg
 
     (tmp_path / "a_file").write_text("mine")
     cases = {
@@ -228,7 +229,7 @@ def test_width_mismatch_names_both_minari_datasets(minari_pair, tmp_path):
     import os
 
     from doi_torchrl.data import DatasetError, from_minari
-    from doi_torchrl.pipeline.data import build_task_data
+    from doi_torchrl.data.task_data import build_task_data
 
     root, expert_id, offline_id = minari_pair
     os.environ["MINARI_DATASETS_PATH"] = str(root)

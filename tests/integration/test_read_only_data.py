@@ -1,7 +1,7 @@
 """A SOLO12 data folder that already holds its datasets is read without a lock or a write, so a
 read-only one works: the project's cache folder (marker and lock file in it) and a user's folder,
 made read-only by permission bits and, where root can, by a read-only bind mount.
-(PointMaze's Minari store: ``tests/test_pointmaze.py``.)"""
+(PointMaze's Minari store: ``tests/integration/test_pointmaze.py``.)"""
 
 from __future__ import annotations
 
@@ -10,9 +10,8 @@ import os
 import pytest
 
 from doi_torchrl.collect import CACHE_MARKER, CollectPreset, ensure_datasets
-from doi_torchrl.pipeline.config import expert_cache_dir
-from doi_torchrl.tasks.solo12 import load_solo12_data
-from read_only import MODES, read_only, tree_state
+from doi_torchrl.tasks.solo12 import expert_cache_dir, load_solo12_data
+from support.read_only import MODES, read_only, tree_state
 
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=2_000, num_envs=8)
 

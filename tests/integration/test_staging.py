@@ -121,9 +121,9 @@ def test_the_next_run_in_the_folder_removes_the_killed_runs_staging(tmp_path):
 def test_readers_of_datasets_and_runs_skip_hidden_names(tmp_path, monkeypatch):
     """A staging file or a set-aside copy (hidden names) changes no cache key and is no run."""
     from doi_torchrl.analysis import discover_runs
-    from doi_torchrl.pipeline.config import expert_cache_dir
     from doi_torchrl.tasks.minari import minari_cache_dir
-    from test_plot_sweep import _write_run
+    from doi_torchrl.tasks.solo12 import expert_cache_dir
+    from support.runs import write_run
 
     data_dir = tmp_path / "my-data"  # a user's data folder: its cards name the cache
     for name in ("expert", "offline"):
@@ -134,14 +134,14 @@ def test_readers_of_datasets_and_runs_skip_hidden_names(tmp_path, monkeypatch):
     (store / "ns" / "d-v0" / "data").mkdir(parents=True)
     (store / "ns" / "d-v0" / "data" / "metadata.json").write_text("{}")
     runs = tmp_path / "outputs"
-    _write_run(runs / "eps1.0-s0", 1.0, 0)
+    write_run(runs / "eps1.0-s0", 1.0, 0)
     keys = expert_cache_dir(data_dir), minari_cache_dir("ns/d-v0")
 
     (data_dir / ".expert.old-deadbeef").mkdir()
     (data_dir / ".expert.old-deadbeef" / "metadata.json").write_text("{}")
     tmp = f".main_data.hdf5.tmp-{_dead_pid()}-abcdef.hdf5"
     (store / "ns" / "d-v0" / "data" / tmp).write_bytes(b"half")
-    _write_run(runs / ".trash" / "eps2.0-s1", 2.0, 1)
+    write_run(runs / ".trash" / "eps2.0-s1", 2.0, 1)
 
     assert (expert_cache_dir(data_dir), minari_cache_dir("ns/d-v0")) == keys
     assert [(r.epsilon, r.seed) for r in discover_runs([runs], verbose=False)] == [(1.0, 0)]

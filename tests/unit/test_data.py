@@ -15,7 +15,6 @@ from tensordict import MemoryMappedTensor, TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 import doi_torchrl.data.dataset as dataset_module
-from data_fixtures import FEATURES, make_dataset, make_transitions
 from doi_torchrl.data import (
     EXPERT_LOG_WEIGHT,
     DatasetCard,
@@ -26,6 +25,7 @@ from doi_torchrl.data import (
     compute_normalization,
     validate_pair,
 )
+from support.data import FEATURES, make_dataset, make_transitions
 
 # ---------------------------------------------------------------------------- helpers
 

@@ -8,9 +8,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from doi_torchrl import tabular as tb
 from doi_torchrl.data import AddAbsorbingStates, add_absorbing_states
 from doi_torchrl.objectives import SMODICELoss
+from support import tabular as tb
 
 
 def _episodes(lengths=(3, 2, 4), terminated=(True, False, True)):
@@ -216,7 +216,7 @@ def test_doi_value_phase_on_augmented_data_reaches_the_exact_dual():
 
 # ------------------------------------------------------------------ the pipeline's working copy
 def _pair(expert_terminates: bool = True):
-    from data_fixtures import make_dataset
+    from support.data import make_dataset
 
     expert = make_dataset(4, 8, expert=True, seed=1)
     if not expert_terminates:
@@ -225,7 +225,7 @@ def _pair(expert_terminates: bool = True):
 
 
 def _task_data(absorbing: bool, expert_terminates: bool = True):
-    from doi_torchrl.pipeline.data import build_task_data
+    from doi_torchrl.data.task_data import build_task_data
 
     expert, offline = _pair(expert_terminates)
     return build_task_data(
@@ -315,15 +315,15 @@ def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path):
 def test_policy_extraction_never_reads_absorbing_rows(monkeypatch):
     from types import SimpleNamespace
 
-    import doi_torchrl.trainers.extraction as extraction
+    import doi_torchrl.pipeline.stages as stages
     from doi_torchrl.config import ExtractionConfig
-    from doi_torchrl.pipeline.config import train_policy
+    from doi_torchrl.pipeline.stages import train_policy
 
     data = _task_data(True)
     n, total = data.num_transitions, data.offline_td.shape[0]
     seen = []
     monkeypatch.setattr(
-        extraction, "extract_policy", lambda actor, sampler, *a, **k: seen.append(sampler)
+        stages, "extract_policy", lambda actor, sampler, *a, **k: seen.append(sampler)
     )
     cfg = SimpleNamespace(
         preset=SimpleNamespace(hidden=[8], batch_size=8, bc_steps=1, lr=1e-3), progress=False

@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy import optimize
 
-from doi_torchrl.tabular import (
+from support.tabular import (
     TabularMDP,
     aggregate_occupancy,
     bellman_flow_violation,

@@ -27,7 +27,7 @@ from doi_torchrl.metrics.behavior import (
     weighted_mean,
     weighted_rank,
 )
-from test_recipe_doi import FAST, compose_cfg, recipe, tiny_data_dir, tiny_overrides  # noqa: F401
+from support.recipes import FAST, compose_cfg, tiny_data_dir, tiny_overrides  # noqa: F401
 
 
 # ------------------------------------------------------------------------ pure functions

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from read_only import MODES, read_only, tree_state
+from support.read_only import MODES, read_only, tree_state
 
 pytest.importorskip("gymnasium_robotics")
 pytest.importorskip("minari")
@@ -146,7 +146,7 @@ def test_a_read_only_store_that_holds_the_datasets_is_read_without_a_lock(
 
     from doi_torchrl.config import validate_config
     from doi_torchrl.tasks import make_task
-    from test_recipe_doi import CONFIG_DIR
+    from support.recipes import CONFIG_DIR
 
     collection = collect_pointmaze("tiny", 0)
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):

@@ -34,7 +34,7 @@ from doi_torchrl.collect import pipeline as pipeline_mod
 from doi_torchrl.data import BEHAVIORS, DatasetError, OfflineDataset
 from doi_torchrl.io import DirLock
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=4_000, num_envs=16)
 
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from data_fixtures import bc_task
 from doi_torchrl.config import ExtractionConfig
-from doi_torchrl.pipeline.config import train_policy
+from doi_torchrl.pipeline.stages import train_policy
 from doi_torchrl.trainers import SkillWeightedSampler
+from support.data import bc_task
 
 
 def _data(n: int) -> TensorDict:

@@ -1,6 +1,6 @@
 """DOI on tabular MDPs whose expert has several equivalent modes (exact references).
 
-Run ``python tests/test_doi_tabular.py`` to print the ε × α results table (3 seeds).
+Run ``python tests/unit/test_doi_tabular.py`` to print the ε × α results table (3 seeds).
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from doi_torchrl import tabular as tb
-from doi_torchrl.tabular import (
+from support import tabular as tb
+from support.tabular import (
     multimodal_doi_problem,
     run_tabular_doi,
     tabular_doi_loss,

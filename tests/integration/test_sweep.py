@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from test_recipe_doi import FAST, RECIPE, REPO, compose_cfg, recipe_env, tiny_data_dir
+from support.recipes import FAST, RECIPE, REPO, compose_cfg, recipe_env, tiny_data_dir
 
 SWEEP_FILE = REPO / "recipes" / "sweep_epsilon.yaml"
 MACROS = ("${env}", "${interpreter}", "${program}", "${args_no_hyphens}")

@@ -382,7 +382,7 @@ def _scipy():
         from scipy.special import logsumexp
     except ImportError as err:
         raise ImportError(
-            "doi_torchrl.tabular.exact_dual needs scipy, which is not installed: "
+            "support.tabular.exact_dual needs scipy, which is not installed: "
             "pip install doi-torchrl[tabular]  (or pip install 'scipy>=1.11')"
         ) from err
     return optimize, logsumexp

@@ -13,7 +13,7 @@ from tqdm.std import tqdm as std_tqdm
 
 from doi_torchrl.progress import LineProgress, one_line_warning, progress_bar, setup_console
 
-SRC = str(Path(__file__).resolve().parents[1] / "src")
+SRC = str(Path(__file__).resolve().parents[2] / "src")
 
 
 class _Clock:
@@ -105,11 +105,14 @@ def test_progress_bar_is_tqdm_on_a_terminal_and_lines_elsewhere(monkeypatch):
 
 
 def test_one_line_warnings_off_a_terminal(monkeypatch):
-    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)
+    def before(*args, **kwargs):  # whatever formatter the process had (a recipe loaded in
+        return "before"  # this process may already have set the one-line one)
+
+    monkeypatch.setattr(warnings, "formatwarning", before)
     line = one_line_warning(UserWarning("two\n  lines"), UserWarning, "/a/b.py", 7, "src()")
     assert line == "/a/b.py:7: UserWarning: two lines\n"
     assert setup_console(_Terminal()) is False
-    assert warnings.formatwarning is not one_line_warning
+    assert warnings.formatwarning is before
     assert setup_console(io.StringIO()) is True
     assert warnings.formatwarning is one_line_warning
 

@@ -1,4 +1,5 @@
-"""Stage 0 of the DOI pipeline: the working copy of a task's datasets, with the projections Π.
+"""The working copy of a task's datasets with the projections Π: what the tasks and the stages
+share (a task builds it, every stage reads it).
 
 :func:`build_task_data` takes a task's D_E and D_O (:class:`~doi_torchrl.tasks.Task`) and builds
 the in-memory working copy the training stages sample from: the keys V, π and the
@@ -20,8 +21,11 @@ too (the PointMaze expert stops at the goal) D_E gets its own s_abs rows the sam
 c(s) compares like with like: one s_abs row per terminated episode in both datasets. All
 statistics are those of the real rows, and every per-transition output reads rows ``[:N]``
 (:attr:`TaskData.transitions_td`).
-The SOLO12 task's loader (:func:`doi_torchrl.tasks.solo12.load_solo12_data`, also importable
-from here) is one user of it.
+
+A projection is a list of ``(observation key, indices | None)`` pairs (:data:`FeatureSpec`, read
+by :class:`~doi_torchrl.models.FeatureProjection`): ``("base_linvel", (0, 1))`` reads two
+entries of a key, ``("observation", (0, 1))`` two entries of the flat observation, ``("x", None)``
+all of key ``x``; :func:`feature_spec` reads a config's spelling of one.
 """
 
 from __future__ import annotations
@@ -54,8 +58,9 @@ __all__ = [
     "SKILL_FEATURES_KEY",
     "VALUE_KEYS",
     "TaskData",
+    "FeatureSpec",
     "build_task_data",
-    "projection",
+    "feature_spec",
     "with_absorbing",
 ]
 
@@ -79,17 +84,48 @@ def with_absorbing(keys: Sequence, td: TensorDict) -> list:
     return [*keys, *ABSORBING_KEYS] if ABSORBING in td.keys() else list(keys)
 
 
-def projection(spec: FeatureSpec, out_key: str, stats=None) -> FeatureProjection:
-    """A :class:`~doi_torchrl.models.FeatureProjection` from a config-style spec."""
-    return FeatureProjection([(k, None if i is None else list(i)) for k, i in spec], out_key, stats)
+def feature_spec(spec: Any, key: str, observation_keys: Sequence[str] = ()) -> list:
+    """A config's projection as ``[(key, indices | None)]`` pairs.
+
+    ``spec`` lists ``[key, indices | null]`` pairs, or indices into the flat ``"observation"``
+    (``[0, 1]``), or key names (``["achieved_goal"]``); a mix of the last two is refused.
+    ``key`` names the config key in the error."""
+    spec = list(spec)
+    if spec and all(isinstance(i, int) and not isinstance(i, bool) for i in spec):
+        return [("observation", [int(i) for i in spec])]
+    if spec and all(isinstance(s, str) for s in spec):
+        unknown = [s for s in spec if observation_keys and s not in observation_keys]
+        if unknown:
+            raise ValueError(
+                f"{key}: {unknown} are not observation keys of the data "
+                f"(it has {list(observation_keys)})"
+            )
+        return [(s, None) for s in spec]
+    pairs = []
+    for pair in spec:
+        if not (
+            isinstance(pair, list | tuple)
+            and len(pair) == 2
+            and isinstance(pair[0], str)
+            and (pair[1] is None or all(isinstance(i, int) for i in pair[1]))
+        ):
+            raise ValueError(
+                f"{key} must list indices into the flat observation, observation key names, or "
+                f"[key, indices | null] pairs; got {spec!r}"
+            )
+        pairs.append((pair[0], None if pair[1] is None else [int(i) for i in pair[1]]))
+    if not pairs:
+        raise ValueError(f"{key} must not be empty")
+    return pairs
 
 
 @dataclass
 class TaskData:
     """The working copy of D_E and D_O for one pipeline run.
 
-    ``sf_stats``: SOLO12's successor-feature standardisation (``None`` for other tasks);
-    ``task``: the :class:`~doi_torchrl.tasks.Task` it was built from."""
+    ``policy_observation``: the flat-observation indices the policy reads (``None``: all);
+    ``skill_projection``: the Π q(z|s) reads (empty for a single policy); ``task_stats``: a
+    task's own statistics of the copy (SOLO12's successor-feature standardisation)."""
 
     expert: OfflineDataset
     offline: OfflineDataset
@@ -99,9 +135,12 @@ class TaskData:
     observation_stats: tuple[torch.Tensor, torch.Tensor]
     expert_feature_stats: tuple[torch.Tensor, torch.Tensor]
     skill_feature_stats: tuple[torch.Tensor, torch.Tensor] | None
-    sf_stats: tuple[torch.Tensor, torch.Tensor] | None = None
     source_names: list[str] = field(default_factory=list)
-    task: Any = None
+    policy_observation: Sequence[int] | None = None
+    skill_projection: FeatureSpec = ()
+    task_stats: dict[str, Any] = field(default_factory=dict)
+    expert_path: Any = None
+    offline_path: Any = None
     #: N, the transitions of D_O: the working copy's first N rows (then the s_abs rows)
     num_transitions: int | None = None
 
@@ -182,6 +221,7 @@ def build_task_data(
     """The working copy of ``expert`` (D_E) and ``offline`` (D_O) with the projected features.
 
     ``keep_keys``: further keys of both datasets to keep (a task's evaluation statistics).
+    ``expert_path`` / ``offline_path``: where the datasets were read (named in errors).
     ``absorbing_states``: where D_O has terminated transitions, augment it (and a terminating
     D_E) with absorbing states (module docstring); without terminations nothing changes.
     Refuses (naming the key and the files) feature keys missing from or shaped differently in
@@ -221,7 +261,7 @@ def build_task_data(
     n_expert = expert.td.shape[0]
 
     # c(s) reads Π_E(s) standardised with the expert's statistics, for both datasets
-    expert_proj = projection(expert_features, "_")
+    expert_proj = FeatureProjection(expert_features, "_")
     exp_raw = expert_proj.project(expert_td)
     exp_mean, exp_std = exp_stats = mean_std(exp_raw[:n_expert] if absorbing else exp_raw)
     expert_td.set(EXPERT_FEATURES_KEY, _flagged((exp_raw - exp_mean) / exp_std, expert_td))
@@ -231,7 +271,7 @@ def build_task_data(
     )
     skill_stats = None
     if skill_features:  # the single-policy SMODICE baseline has no skill discriminator
-        q_raw = projection(skill_features, "_").project(offline_td)
+        q_raw = FeatureProjection(skill_features, "_").project(offline_td)
         q_mean, q_std = skill_stats = mean_std(q_raw[:n] if absorbing else q_raw)
         offline_td.set(SKILL_FEATURES_KEY, _flagged((q_raw - q_mean) / q_std, offline_td))
 
@@ -248,6 +288,9 @@ def build_task_data(
         expert_feature_stats=exp_stats,
         skill_feature_stats=skill_stats,
         source_names=source_names,
+        skill_projection=list(skill_features),
+        expert_path=expert_path,
+        offline_path=offline_path,
         num_transitions=n,
     )
 
