@@ -27,9 +27,9 @@ import torch
 from tensordict import TensorDict
 from timing import median_ms, parse_benchmark_args
 
+from doi_torchrl.data.sampling import SkillWeightedSampler
 from doi_torchrl.models import make_actor
 from doi_torchrl.objectives.weighted_bc import WeightedBCLoss
-from doi_torchrl.trainers.extraction import SkillWeightedSampler
 
 OBS, ACT, ROWS, BATCH, CELLS = 48, 12, 20_000, 512, (256, 256)
 

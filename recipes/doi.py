@@ -42,19 +42,21 @@ from omegaconf import DictConfig
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from doi_torchrl.config import DOIRecipeConfig, note_multirun, validate_config
+from doi_torchrl.data.layout import EXPERT_LOG_WEIGHT
 from doi_torchrl.data.sampling import TransitionSampler
 from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics import RunHistory, RunMetrics
 from doi_torchrl.metrics.behavior import HEIGHT_KEY, column_diagnostics, weighted_rank
 from doi_torchrl.pipeline import (
+    build_doi_loss,
     dataset_skill_log_weights,
-    doi_loss_from_config,
     export_policies,
     plot_source_mass,
     plot_training,
+    print_run_summary,
     skill_weight_report,
 )
-from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
+from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS, train_expert_ratios
 from doi_torchrl.pipeline.runs import (
     check_datasets,
     close_logger,
@@ -65,13 +67,10 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
-from doi_torchrl.pipeline.stages import (
-    actor_from_config,
-    expert_stage,
-    train_policy,
-)
+from doi_torchrl.pipeline.stages import make_skill_actor, train_policy
 from doi_torchrl.progress import setup_console
-from doi_torchrl.tasks import Task, make_task, task_class
+from doi_torchrl.tasks import Task, task_class
+from doi_torchrl.tasks.base import Evaluation
 from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import DOITrainer
 
@@ -102,6 +101,23 @@ def default_out_dir(cfg: DOIRecipeConfig | DictConfig) -> Path:
     return root / cfg.preset.name / name
 
 
+def make_task(cfg: DOIRecipeConfig, device) -> Task:
+    """The task ``cfg.task.name`` from the pieces of the config it reads: the task's keys, the
+    data keys (``data_dir``, ``data_seed``, ``expert_features``), the preset, q(z|s)'s Π and the
+    evaluation's sizes and seeds."""
+    evaluation = Evaluation.of(cfg.preset, gamma=cfg.gamma, seed=cfg.seed, epsilon=cfg.epsilon)
+    return task_class(task_name(cfg))(
+        cfg.task,
+        cfg,  # its DataConfig
+        cfg.preset,
+        evaluation,
+        skill_features=cfg.skill_features,
+        device=device,
+        progress=cfg.progress,
+        evaluate=cfg.evaluate,
+    )
+
+
 # ----------------------------------------------------------------------------------- the job
 def run(dict_cfg: DictConfig) -> dict:
     cfg: DOIRecipeConfig = validate_config(dict_cfg)  # ranges checked before anything is written
@@ -129,7 +145,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
         timings[name] = round(time.perf_counter() - t0 - sum(timings.values()), 2)
 
     # 0-2. datasets and projections Π; expert classifier c(s) and SMODICE log η_Ẽ (cached)
-    task: Task = make_task(cfg, device)
+    task = make_task(cfg, device)
     datasets = {"D_E": task.expert_path, "D_O": task.offline_path}
     resumed = check_datasets(
         out_dir, datasets, resumed, overwrite=cfg.overwrite, signature=signature
@@ -140,11 +156,22 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
         print_summary(finished, out_dir, task)
         return finished
     logger = make_logger(cfg, out_dir, signature)
-    data, ratios = expert_stage(cfg, device, task, logger)
+    data = task.data(absorbing_states=cfg.absorbing_states)  # the working copy with Π
+    ratios = train_expert_ratios(  # c(s) -> R_E -> SMODICE's V_E -> log η_Ẽ (cached)
+        data,
+        P,
+        gamma=cfg.gamma,
+        seed=cfg.data_seed,
+        device=device,
+        cache_dir=task.cache_dir,
+        logger=logger,
+        progress=cfg.progress,
+    )
+    data.offline_td.set(EXPERT_LOG_WEIGHT, ratios.log_weights)
     lap("data_and_expert_ratios")
 
     # 3. DOI: alternating phases over V_z, q(z|s), μ_z
-    loss = doi_loss_from_config(data, cfg)
+    loss = build_doi_loss(data, cfg, P, gamma=cfg.gamma, seed=cfg.seed)
     sampler = TransitionSampler(
         data.offline_td,
         P.batch_size,
@@ -176,11 +203,18 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
     # 4. skill policies by weighted BC on the fixed η_z
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
-        actor = actor_from_config(cfg, data, cfg.num_skills, cfg.extraction).to(device)
+        actor = make_skill_actor(data, cfg.num_skills, P.hidden, cfg.extraction).to(device)
         actor.load_state_dict(load_torch(policy_file, "skill policy", map_location=device))
     else:
         actor = train_policy(
-            cfg, data, log_eta, device, cfg.extraction, seed=cfg.seed, logger=logger
+            data,
+            log_eta,
+            P,
+            cfg.extraction,
+            device=device,
+            seed=cfg.seed,
+            logger=logger,
+            progress=cfg.progress,
         )
         atomic_save_torch(actor.state_dict(), policy_file)
     lap("policy_extraction")
@@ -299,23 +333,11 @@ def _spec_json(spec, configured) -> list:
 
 
 def print_summary(metrics: dict, out_dir: Path, task: Task) -> None:
-    evaluated = metrics.get("return_pct_expert") is not None
-    if evaluated and task.summary(metrics, out_dir):
-        return
-    print(
-        f"\nDOI on {task.name}: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
-        f"α = {metrics['diversity_scale']}  ->  {out_dir}"
+    header = (
+        f"DOI on {task.title or task.name}: ε = {metrics['epsilon']}, "
+        f"|Z| = {metrics['num_skills']}, α = {metrics['diversity_scale']}"
     )
-    result = (
-        f"return {metrics['return_pct_expert']:.1f}% of expert"
-        if evaluated
-        else "not evaluated (evaluate=false)"
-    )
-    print(f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   {result}")
-    for s, phi in zip(metrics["per_skill"], metrics["kl_estimate"], strict=True):
-        ret = f"return {s['return_pct_expert']:.1f}%  " if evaluated else ""
-        print(f"  skill {s['skill']}: {ret}φ_z {phi:.2f}")
-    print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
+    print_run_summary(header, out_dir, task.summary_lines(metrics), metrics)
 
 
 @hydra.main(config_path="config/doi", config_name="doi", version_base="1.3")

@@ -31,12 +31,15 @@ import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.config import DOISolo12Config, ExtractionConfig, validate_config
+from doi_torchrl.config import DOISolo12Config, ExtractionConfig, TaskConfig, validate_config
+from doi_torchrl.data.layout import EXPERT_LOG_WEIGHT
 from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, read_json
 from doi_torchrl.metrics.behavior import weighted_rank
-from doi_torchrl.pipeline import dataset_skill_log_weights, doi_loss_from_config
+from doi_torchrl.pipeline import build_doi_loss, dataset_skill_log_weights
+from doi_torchrl.pipeline.expert import train_expert_ratios
 from doi_torchrl.pipeline.runs import resolve_device
-from doi_torchrl.pipeline.stages import expert_stage, train_policy
+from doi_torchrl.pipeline.stages import train_policy
+from doi_torchrl.tasks.base import Evaluation
 from doi_torchrl.tasks.solo12 import Solo12Task
 
 #: the dropout rates the study fits by default (0: plain weighted BC; 0.3: the recipe's default)
@@ -54,9 +57,28 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
         if k in {f.name for f in dataclasses.fields(ExtractionConfig)}
     }
     cfg: DOISolo12Config = validate_config({**signature, "progress": False}, DOISolo12Config)
-    task = Solo12Task(cfg, device)
-    data, ratios = expert_stage(cfg, device, task)
-    loss = doi_loss_from_config(data, cfg)
+    evaluation = Evaluation.of(cfg.preset, gamma=cfg.gamma, seed=cfg.seed, epsilon=cfg.epsilon)
+    task = Solo12Task(
+        TaskConfig(),
+        cfg,
+        cfg.preset,
+        evaluation,
+        skill_features=cfg.skill_features,
+        device=device,
+        progress=cfg.progress,
+    )
+    data = task.data(absorbing_states=cfg.absorbing_states)
+    ratios = train_expert_ratios(
+        data,
+        cfg.preset,
+        gamma=cfg.gamma,
+        seed=cfg.data_seed,
+        device=device,
+        cache_dir=task.cache_dir,
+        progress=cfg.progress,
+    )
+    data.offline_td.set(EXPERT_LOG_WEIGHT, ratios.log_weights)
+    loss = build_doi_loss(data, cfg, cfg.preset, gamma=cfg.gamma, seed=cfg.seed)
     state = load_torch(
         run_dir / "checkpoints" / "checkpoint.pt",
         "DOI checkpoint",
@@ -72,7 +94,9 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
     rows = []
     for rate in rates:
         extraction = dataclasses.replace(cfg.extraction, dropout=float(rate))
-        actor = train_policy(cfg, data, log_eta, device, extraction, seed=int(cfg.seed))
+        actor = train_policy(
+            data, log_eta, cfg.preset, extraction, device=device, seed=int(cfg.seed), progress=False
+        )
         result = task.evaluate(data, actor, cfg.num_skills, device).metrics
         heights = torch.tensor([s["base_height"] for s in result["per_skill"]])
         corr = torch.corrcoef(torch.stack([heights, data_heights.float()]))[0, 1]

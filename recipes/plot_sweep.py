@@ -20,7 +20,8 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from doi_torchrl.analysis import SweepError, log_to_wandb, write_sweep_report
+from doi_torchrl.analysis import log_to_wandb, write_sweep_report
+from doi_torchrl.io import ReadBackError
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -36,7 +37,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the CLI on ``argv`` (default ``sys.argv[1:]``); returns the summary dict.
 
-    Raises :class:`~doi_torchrl.analysis.SweepError` when no run is found or a run's file
+    Raises :class:`~doi_torchrl.io.ReadBackError` when no run is found or a run's file
     lacks a required key.
     """
     args = parse_args(argv)
@@ -53,5 +54,5 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 if __name__ == "__main__":
     try:
         main()
-    except SweepError as err:
+    except ReadBackError as err:
         sys.exit(f"plot_sweep: {err}")

@@ -25,11 +25,11 @@ from omegaconf import DictConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.config import SMODICESolo12Config, note_multirun, validate_config
+from doi_torchrl.config import SMODICESolo12Config, TaskConfig, note_multirun, validate_config
 from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics import SMODICERunMetrics
-from doi_torchrl.pipeline import export_policies, plot_source_mass
-from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS
+from doi_torchrl.pipeline import export_policies, plot_source_mass, print_run_summary
+from doi_torchrl.pipeline.expert import EXPERT_BEHAVIOR_KEYS, train_expert_ratios
 from doi_torchrl.pipeline.runs import (
     check_datasets,
     close_logger,
@@ -39,8 +39,9 @@ from doi_torchrl.pipeline.runs import (
     resolve_device,
     run_signature,
 )
-from doi_torchrl.pipeline.stages import actor_from_config, expert_stage, train_policy
+from doi_torchrl.pipeline.stages import make_skill_actor, train_policy
 from doi_torchrl.progress import setup_console
+from doi_torchrl.tasks.base import Evaluation
 from doi_torchrl.tasks.solo12 import Solo12Task, write_skill_videos
 from doi_torchrl.threads import apply_thread_policy
 
@@ -67,8 +68,19 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     t0 = time.perf_counter()
 
     # 1-2. expert classifier and SMODICE ratios (shared cache with the DOI recipe)
-    task = Solo12Task(cfg, device)
-    data, ratios = expert_stage(cfg, device, task, logger, skill_features=False)
+    evaluation = Evaluation.of(P, gamma=cfg.gamma, seed=cfg.seed)
+    task = Solo12Task(TaskConfig(), cfg, P, evaluation, device=device, progress=cfg.progress)
+    data = task.data(absorbing_states=cfg.absorbing_states, skill_features=False)
+    ratios = train_expert_ratios(
+        data,
+        P,
+        gamma=cfg.gamma,
+        seed=cfg.data_seed,
+        device=device,
+        cache_dir=task.cache_dir,
+        logger=logger,
+        progress=cfg.progress,
+    )
     datasets = {"D_E": data.expert_path, "D_O": data.offline_path}
     resumed = check_datasets(
         out_dir, datasets, resumed, overwrite=cfg.overwrite, signature=signature
@@ -77,11 +89,18 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
     # 3. weighted BC on η_Ẽ (one "skill")
     policy_file = out_dir / "checkpoints" / "policy.pt"
     if resumed and policy_file.exists():
-        actor = actor_from_config(cfg, data, 1, cfg.extraction).to(device)
+        actor = make_skill_actor(data, 1, P.hidden, cfg.extraction).to(device)
         actor.load_state_dict(load_torch(policy_file, "policy", map_location=device))
     else:
         actor = train_policy(
-            cfg, data, ratios.log_weights, device, cfg.extraction, seed=cfg.seed, logger=logger
+            data,
+            ratios.log_weights,
+            P,
+            cfg.extraction,
+            device=device,
+            seed=cfg.seed,
+            logger=logger,
+            progress=cfg.progress,
         )
         atomic_save_torch(actor.state_dict(), policy_file)
 
@@ -141,11 +160,15 @@ def _run(cfg: SMODICESolo12Config, out_dir: Path, resumed: bool, signature: dict
         logger.log_scalar("eval/return_pct_expert", result["return_pct_expert"], step=0)
         log_files(logger, plots, videos)
         close_logger(logger)
-    print(
-        f"\nSMODICE on SOLO12 -> {out_dir}\n  return {result['return_pct_expert']:.1f}% of expert, "
-        f"v_x {skill['forward_velocity']:.3f} m/s, world {skill['world_velocity']:.3f} m/s, "
-        f"height {skill['base_height']:.3f} m, falls {skill['falls']}, "
-        f"time {metrics['total_time_s']:.0f} s"
+    print_run_summary(
+        "SMODICE on SOLO12",
+        out_dir,
+        [
+            f"return {result['return_pct_expert']:.1f}% of expert, "
+            f"v_x {skill['forward_velocity']:.3f} m/s, world {skill['world_velocity']:.3f} m/s, "
+            f"height {skill['base_height']:.3f} m, falls {skill['falls']}"
+        ],
+        metrics,
     )
     return metrics
 

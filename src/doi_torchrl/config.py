@@ -1,19 +1,9 @@
 """Typed configuration of the recipes: Hydra structured configs, one dataclass per stage.
 
-The dataclasses are the schema: every key, its type, its default and its meaning live here. The
-YAML files in ``recipes/config/doi/`` only pick the task and the preset and override values;
-Hydra checks every value's type while composing (``gamma=abc`` or ``num_skills=true`` is refused
-there, with the key), and :func:`validate_config` builds the dataclasses, whose
-``__post_init__`` checks the ranges, before the recipe writes anything.
-
-The command line keeps the flat layout users' scripts and sweep files rely on (``epsilon=``,
-``seed=``, ``preset.batch_size=``, ``extraction.temperature=``): a recipe's config inherits the flat
-stage dataclasses (:class:`RunConfig`, :class:`DataConfig`, :class:`ExpertRatioConfig`,
-:class:`DOIConfig`) and nests :class:`PresetConfig` (the sizes of every stage) and
-:class:`ExtractionConfig`.
-
-    python recipes/doi_solo12.py preset=tiny epsilon=2 extraction.temperature=0.5 seed=1
-    python recipes/doi.py task=minari task.offline=<id> task.expert=<id> preset=tiny
+The dataclasses are the schema (every key, type, default and meaning); Hydra checks the types
+while composing, :func:`validate_config` the ranges (``__post_init__``) before a recipe writes
+anything. A recipe's config inherits the flat stages (``epsilon=``, ``seed=``) and nests
+:class:`PresetConfig` (``preset.batch_size=``) and :class:`ExtractionConfig`.
 """
 
 from __future__ import annotations
@@ -30,24 +20,16 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 __all__ = [
-    "NON_RESULT_KEYS",
-    "SWEEP_NAME_ENV",
     "ConfigError",
-    "DOIConfig",
     "DOIRecipeConfig",
     "DOISolo12Config",
     "DataConfig",
-    "ExpertRatioConfig",
     "ExtractionConfig",
-    "PhaseSteps",
     "PresetConfig",
-    "RunConfig",
     "SMODICESolo12Config",
     "TaskConfig",
-    "job_dirname",
     "note_multirun",
     "ray_runtime_env",
-    "sweep_name",
     "validate_config",
 ]
 
@@ -80,11 +62,19 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _positive_ints(obj: Any, prefix: str, names: tuple[str, ...], low: int) -> list[str]:
+def _positive_ints(obj: Any, names: tuple[str, ...], low: int, prefix: str = "") -> list[str]:
     return [
         f"{prefix}{n} must be an integer >= {low}, got {getattr(obj, n)!r}"
         for n in names
         if getattr(obj, n) < low
+    ]
+
+
+def _non_negative_numbers(obj: Any, names: tuple[str, ...]) -> list[str]:
+    return [
+        f"{n} must be a finite number >= 0, got {getattr(obj, n)!r}"
+        for n in names
+        if not (_is_number(getattr(obj, n)) and getattr(obj, n) >= 0)
     ]
 
 
@@ -110,8 +100,7 @@ class RunConfig:
             errors.append(f"logger must be wandb | csv | none, got {self.logger!r}")
         if self.num_threads is not None and self.num_threads < 1:
             errors.append(f"num_threads must be null or an integer >= 1, got {self.num_threads!r}")
-        if self.seed < 0:
-            errors.append(f"seed must be an integer >= 0, got {self.seed!r}")
+        errors += _positive_ints(self, ("seed",), 0)
         errors += _folder_errors("out_dir", self.out_dir)
         return errors
 
@@ -141,9 +130,7 @@ class DataConfig:
     absorbing_states: bool = True
 
     def errors(self) -> list[str]:
-        errors = []
-        if self.data_seed < 0:
-            errors.append(f"data_seed must be an integer >= 0, got {self.data_seed!r}")
+        errors = _positive_ints(self, ("data_seed",), 0)
         errors += _folder_errors("data_dir", self.data_dir)
         errors += _feature_errors("expert_features", self.expert_features)
         return errors
@@ -213,21 +200,8 @@ class DOIConfig:
     )
 
     def errors(self) -> list[str]:
-        errors = []
-        if not (_is_number(self.epsilon) and self.epsilon >= 0):
-            errors.append(f"epsilon must be a finite number >= 0, got {self.epsilon!r}")
-        if self.num_skills < 1:
-            errors.append(f"num_skills must be an integer >= 1, got {self.num_skills!r}")
-        if not (_is_number(self.diversity_scale) and self.diversity_scale >= 0):
-            errors.append(
-                f"diversity_scale must be a finite number >= 0, got {self.diversity_scale!r}"
-            )
-        if not (math.isfinite(self.info_gain_coef) and self.info_gain_coef >= 0):
-            errors.append(
-                f"info_gain_coef must be a finite number >= 0, got {self.info_gain_coef!r}"
-            )
-        if self.ensemble_size < 1:
-            errors.append(f"ensemble_size must be an integer >= 1, got {self.ensemble_size!r}")
+        errors = _non_negative_numbers(self, ("epsilon", "diversity_scale", "info_gain_coef"))
+        errors += _positive_ints(self, ("num_skills", "ensemble_size"), 1)
         fm = self.fixed_multiplier
         if fm is not None and not 0.0 <= fm <= 1.0:  # NaN fails too
             errors.append(f"fixed_multiplier must be null or in [0, 1], got {fm!r}")
@@ -237,8 +211,8 @@ class DOIConfig:
 
 @dataclass
 class ExtractionConfig:
-    """Stage 4: skill policies π(a|s, z) by weighted BC on the fixed η_z (``extraction.*``): one
-    network per skill, rows drawn ∝ η_z^τ over all of D_O, a cosine learning rate."""
+    """Stage 4: skill policies π(a|s, z), one network per skill, by weighted BC on the fixed η_z
+    (rows drawn ∝ η_z^τ over D_O)."""
 
     # dropout on the policy's hidden units while BC fits it, none when it acts: without it skills
     # with the same weights walk up to 10 cm apart (docs/RESULTS.md, "Policy extraction")
@@ -266,8 +240,8 @@ class PhaseSteps:
 
 @dataclass
 class PresetConfig:
-    """Sizes of every stage, set by ``preset=tiny | quick | paper`` (``preset/<name>.yaml``
-    gives every value) and overridable as ``preset.<key>=``."""
+    """Sizes of every stage: ``preset=tiny | quick | paper`` (``preset/<name>.yaml``), overridable
+    as ``preset.<key>=``."""
 
     name: str = MISSING  # the preset's name (in metrics.json and the default out_dir)
     # data
@@ -296,21 +270,12 @@ class PresetConfig:
     def __post_init__(self) -> None:
         if self.name == MISSING:  # the schema's placeholder, before a preset is merged in
             return
-        errors = _positive_ints(
-            self,
-            "preset.",
-            ("batch_size", "doi_iterations", "eval_rollouts", "eval_steps", "checkpoint_every"),
-            1,
-        )
-        errors += _positive_ints(
-            self, "preset.", ("state_disc_steps", "smodice_steps", "bc_steps", "video_steps"), 0
-        )
-        errors += _positive_ints(
-            self.steps_per_phase,
-            "preset.steps_per_phase.",
-            ("value", "discriminator", "multiplier", "actor"),
-            0,
-        )
+        ones = ("batch_size", "doi_iterations", "eval_rollouts", "eval_steps", "checkpoint_every")
+        errors = _positive_ints(self, ones, 1, "preset.")
+        zeros = ("state_disc_steps", "smodice_steps", "bc_steps", "video_steps")
+        errors += _positive_ints(self, zeros, 0, "preset.")
+        phases = ("value", "discriminator", "multiplier", "actor")
+        errors += _positive_ints(self.steps_per_phase, phases, 0, "preset.steps_per_phase.")
         for key in ("lr", "skill_disc_lr", "multiplier_lr"):
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
@@ -354,11 +319,10 @@ class DOISolo12Config(SMODICESolo12Config, DOIConfig):
 
 @dataclass
 class TaskConfig:
-    """The task ``recipes/doi.py`` runs (``task=solo12 | minari | pointmaze``, ``task.<key>=``).
-
+    """The task ``recipes/doi.py`` runs (``task=solo12 | minari | pointmaze``, ``task.<key>=``):
     ``solo12`` reads the top-level ``data_dir``, ``data_seed``, ``expert_features`` and
-    ``skill_features``; ``minari`` reads the keys below; ``pointmaze`` reads ``data_seed`` and
-    ``preset.data_preset`` (its projections are fixed: the point's (x, y))."""
+    ``skill_features``, ``minari`` the keys below, ``pointmaze`` ``data_seed`` and
+    ``preset.data_preset``."""
 
     name: str = "solo12"  # which task (doi_torchrl.tasks.TASKS)
     offline: str | None = None  # minari: id of D_O in the local Minari store (transitions)
@@ -375,8 +339,8 @@ class TaskConfig:
     # data written without an env spec record none)
     env: str | None = None
 
-    def errors(self) -> list[str]:  # (the name is checked against the registered tasks by the
-        errors = []  # recipe, doi_torchrl.tasks.task_class: the config sits below the tasks)
+    def errors(self) -> list[str]:  # (the name: doi_torchrl.tasks.task_class)
+        errors = []
         if self.name == "minari":
             for key in ("offline", "expert"):
                 if not getattr(self, key):
@@ -401,8 +365,7 @@ class TaskConfig:
 
 @dataclass
 class DOIRecipeConfig(DOISolo12Config):
-    """``recipes/doi.py``: every stage of DOI on the task ``task`` (``recipes/doi_solo12.py``
-    is this with ``task=solo12``)."""
+    """``recipes/doi.py``: every stage of DOI on the task ``task``."""
 
     task: TaskConfig = field(default_factory=TaskConfig)
     # stage 5, the evaluation in the task's env, and its plots and videos (false: train and write
@@ -413,11 +376,10 @@ class DOIRecipeConfig(DOISolo12Config):
         return DOISolo12Config.errors(self) + self.task.errors()
 
 
-#: Carry a multirun's folder name and its swept keys from the sweeper, which computes them
-#: first, to its jobs (run in the same process, or in launcher workers started from it, which
-#: inherit the environment).
+#: Carry a multirun's folder name and its swept keys (comma-separated) from the sweeper, which
+#: computes them first, to its jobs (same process, or launcher workers inheriting the environment).
 SWEEP_NAME_ENV = "DOI_TORCHRL_SWEEP_NAME"
-SWEEP_KEYS_ENV = "DOI_TORCHRL_SWEEP_KEYS"  # the swept keys, comma-separated
+SWEEP_KEYS_ENV = "DOI_TORCHRL_SWEEP_KEYS"
 _NAME_MAX = 96
 
 
@@ -428,59 +390,47 @@ def _parsed(overrides: Any) -> list:
     return [o for o in parsed if o.key_or_group not in NON_RESULT_KEYS]
 
 
-def _name(parts: list[str]) -> str:
-    name = re.sub(r"[/\\\s]+", "_", "-".join(parts)) or "default"
+def _name(parsed: list) -> str:
+    name = re.sub(r"[/\\\s]+", "_", "-".join(sorted(o.input_line for o in parsed))) or "default"
     if len(name) > _NAME_MAX:
         digest = hashlib.sha256(name.encode()).hexdigest()[:12]
         name = f"{name[: _NAME_MAX - 13]}-{digest}"
     return name
 
 
-def sweep_name(overrides: Any) -> str:
-    """A multirun's folder name from its command-line overrides (``hydra.overrides.task``): the
-    overrides of result keys (:data:`NON_RESULT_KEYS` left out) sorted, so that their order does
-    not matter, joined by ``-``, ``/`` replaced (``epsilon=0,1-preset=tiny-seed=0,1``);
-    ``default`` without any; past 96 characters the first ones and a hash. The same command
-    names the same folder, so an interrupted sweep resumes there.
-
-    Hydra resolves the sweep folder for the sweep and again inside each job, where the
-    overrides are the job's own: the first name computed in a process is kept in
-    :data:`SWEEP_NAME_ENV` (and the swept keys in :data:`SWEEP_KEYS_ENV`) and returned from
-    then on.
-    """
-    known = os.environ.get(SWEEP_NAME_ENV)
-    if known:
-        return known
-    parsed = _parsed(overrides)
-    name = _name(sorted(o.input_line for o in parsed))
-    os.environ[SWEEP_NAME_ENV] = name
+def _note_sweep(parsed: list) -> str:
+    name = os.environ[SWEEP_NAME_ENV] = _name(parsed)
     os.environ[SWEEP_KEYS_ENV] = ",".join(o.key_or_group for o in parsed if o.is_sweep_override())
     return name
 
 
+def sweep_name(overrides: Any) -> str:
+    """A multirun's folder name from its overrides (``hydra.overrides.task``): those of result
+    keys (not :data:`NON_RESULT_KEYS`) sorted and joined by ``-``, ``/`` replaced
+    (``epsilon=0,1-preset=tiny-seed=0,1``); ``default`` without any; past 96 characters the first
+    ones and a hash. The first name computed in a process is kept in :data:`SWEEP_NAME_ENV` (the
+    swept keys in :data:`SWEEP_KEYS_ENV`) and returned from then on (Hydra resolves it again in
+    each job, with the job's own overrides)."""
+    return os.environ.get(SWEEP_NAME_ENV) or _note_sweep(_parsed(overrides))
+
+
 def note_multirun(argv: list[str]) -> None:
     """Before Hydra starts (a recipe's ``__main__``): for a multirun (``-m``), set
-    :data:`SWEEP_NAME_ENV` and :data:`SWEEP_KEYS_ENV` from the command line's overrides, so the
-    sweep's folder and every job's folder are named from the sweep's overrides even when
-    ``hydra.sweep.dir`` is given, in launcher workers too (they inherit the environment; a Ray
-    cluster's workers get the variables from :func:`ray_runtime_env`)."""
+    :data:`SWEEP_NAME_ENV` and :data:`SWEEP_KEYS_ENV` from the command line's overrides, so every
+    folder is named from the sweep's overrides even when ``hydra.sweep.dir`` is given, in launcher
+    workers too (Ray's get them from :func:`ray_runtime_env`)."""
     if not any(a in ("-m", "--multirun") for a in argv):
         return
-    overrides = [
-        a for a in argv if "=" in a and not a.startswith(("-", "hydra.", "hydra/", "+hydra"))
-    ]
-    parsed = _parsed(overrides)
-    os.environ[SWEEP_NAME_ENV] = _name(sorted(o.input_line for o in parsed))
-    os.environ[SWEEP_KEYS_ENV] = ",".join(o.key_or_group for o in parsed if o.is_sweep_override())
+    skip = ("-", "hydra.", "hydra/", "+hydra")
+    _note_sweep(_parsed([a for a in argv if "=" in a and not a.startswith(skip)]))
     # Ray's workers are started by its raylets, not from this process: ray.init calls this hook
     os.environ.setdefault("RAY_RUNTIME_ENV_HOOK", f"{__name__}.ray_runtime_env")
 
 
 def ray_runtime_env(runtime_env: dict | None) -> dict:
-    """The Ray runtime environment ``runtime_env`` (of ``ray.init``, e.g. by Hydra's Ray
-    launcher) with :data:`SWEEP_NAME_ENV` and :data:`SWEEP_KEYS_ENV` added to its ``env_vars``:
-    the hook :func:`note_multirun` names in ``RAY_RUNTIME_ENV_HOOK``, so a sweep's jobs on a
-    Ray cluster name their folders as in this process. Variables already set are kept."""
+    """``runtime_env`` (of ``ray.init``) with :data:`SWEEP_NAME_ENV` and :data:`SWEEP_KEYS_ENV`
+    added to its ``env_vars`` (those already set are kept): the ``RAY_RUNTIME_ENV_HOOK`` of
+    :func:`note_multirun`, so jobs on a Ray cluster name their folders as in this process."""
     runtime_env = dict(runtime_env or {})
     env_vars = dict(runtime_env.get("env_vars") or {})
     for key in (SWEEP_NAME_ENV, SWEEP_KEYS_ENV):
@@ -491,16 +441,14 @@ def ray_runtime_env(runtime_env: dict | None) -> dict:
 
 
 def job_dirname(overrides: Any) -> str:
-    """A multirun job's folder name from the job's own overrides (``hydra.overrides.task``
-    inside the job): the swept keys' values (``epsilon=0-seed=1``) where the sweep's keys are
-    known (:data:`SWEEP_KEYS_ENV`), else every result key's override, formed as in
-    :func:`sweep_name`."""
+    """A multirun job's folder name from its own overrides: the swept keys' values
+    (``epsilon=0-seed=1``) where :data:`SWEEP_KEYS_ENV` names them, else every result key's
+    override, formed as in :func:`sweep_name`."""
     swept = os.environ.get(SWEEP_KEYS_ENV)
     parsed = _parsed(overrides)
     if swept:
-        keys = swept.split(",")
-        parsed = [o for o in parsed if o.key_or_group in keys]
-    return _name(sorted(o.input_line for o in parsed))
+        parsed = [o for o in parsed if o.key_or_group in swept.split(",")]
+    return _name(parsed)
 
 
 # OmegaConf 2.4 names it register_resolver (with replace=); 2.1-2.3, which Hydra 1.3 installs,
@@ -520,11 +468,8 @@ _store.store(name="smodice_solo12_schema", node=SMODICESolo12Config)
 
 
 def validate_config(cfg: Any, schema: type | None = None) -> Any:
-    """The typed config of ``cfg`` (a Hydra ``DictConfig`` or a plain dict such as a run's
-    ``config.json``); a value out of range raises :class:`ConfigError` naming the key.
-
-    ``schema`` defaults to the structured config ``cfg`` was composed with.
-    """
+    """The typed config of ``cfg`` (a Hydra ``DictConfig``, or a plain dict such as a run's
+    ``config.json`` with its ``schema``); a value out of range raises :class:`ConfigError`."""
     if isinstance(cfg, DictConfig) and schema is None:
         return OmegaConf.to_object(cfg)
     if schema is None:

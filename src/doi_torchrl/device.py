@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["numerics_signature", "resolve_device"]
+__all__ = ["resolve_device"]
 
 
 def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
-    """``"auto"``/``None`` → ``cuda`` if available else ``cpu``; otherwise ``torch.device(name)``.
-
-    Asking for CUDA on a machine without it is refused here, before any work starts.
-    """
+    """``"auto"``/``None`` → ``cuda`` if available else ``cpu``; otherwise ``torch.device(name)``,
+    refusing CUDA on a machine without it."""
     if name is None or (isinstance(name, str) and name == "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -24,12 +22,9 @@ def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
 
 
 def numerics_signature(device: str | torch.device | None = "auto") -> str:
-    """What a computation's floating-point results depend on besides its inputs and seeds: the
-    torch version and, on a CPU, the thread count (it may split the reductions) and the vector
-    instructions torch's kernels use (``torch.backends.cpu.get_cpu_capability()``, e.g. AVX2 or
-    AVX512: they order the sums differently), as ``"cpu:<threads>:<capability>:torch<version>"``;
-    on CUDA ``"cuda:<device name>:torch<version>"``. A cache keyed on it hands a run only
-    results it would compute itself."""
+    """What floating-point results depend on besides inputs and seeds, for a cache key:
+    ``"cpu:<threads>:<capability>:torch<version>"`` (the thread count may split reductions,
+    the vector capability orders sums) or ``"cuda:<device name>:torch<version>"``."""
     device = resolve_device(device)
     if device.type == "cpu":
         capability = torch.backends.cpu.get_cpu_capability()

@@ -1,14 +1,6 @@
-"""Network factories for the DOI pipeline (value, actor, discriminators, projections).
-
-Everything here is an ordinary ``TensorDictModule``: a user pipeline may replace any of them with
-its own networks as long as the keys and shapes of docs/algorithm.md, "Loss API" are kept.
-Observation standardisation lives *inside* each network (a :class:`Standardize` layer with
-registered buffers), so the statistics travel with every saved or exported policy.
-
-Observation projection Π (paper §4): the discriminators read only some features.
-:class:`FeatureProjection` slices named keys into one feature vector (e.g. (v_x, v_y, ω_z) from
-``base_linvel`` / ``base_angvel`` for the expert classifier c(s)) and standardises it.
-"""
+"""Networks (value, actor, discriminators, the projection Π) and exported policies: ordinary
+``TensorDictModule`` s (keys and shapes: docs/algorithm.md, "Loss API") that standardise their
+input inside, so the statistics travel with every saved or exported policy."""
 
 from __future__ import annotations
 
@@ -25,20 +17,11 @@ from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhN
 from doi_torchrl.io import ReadBackError
 
 __all__ = [
-    "AbsorbingInput",
-    "DeployablePolicy",
-    "ExportedPolicy",
-    "FeatureProjection",
-    "SkillConditionedPolicy",
-    "SkillEnsembleMLP",
-    "Standardize",
+    "load_policy",
     "make_actor",
     "make_skill_discriminator",
     "make_state_discriminator",
-    "check_observation",
-    "load_policy",
     "make_value_network",
-    "mlp",
 ]
 
 
@@ -69,18 +52,11 @@ def mlp(in_features: int, out_features: int, hidden: Sequence[int] = (256, 256))
 
 
 class SkillEnsembleMLP(nn.Module):
-    """One ReLU MLP per skill, evaluated batched: ``(x [B, in], skill one-hot [B, Z]) -> [B, out]``.
+    """One ReLU MLP per skill, run batched: ``(x [B, in], skill one-hot [B, Z]) -> [B, out]``.
 
-    Every layer holds ``[Z, in, out]`` weights (initialised like ``nn.Linear``); a forward pass
-    runs all Z members with ``einsum`` and keeps each row's own member through the one-hot, so a
-    batch mixing skills costs one pass (Z times the arithmetic of one MLP, no loop over skills)
-    and the skills share no parameters. A batch laid out skill-major (Z equal blocks of one-hot
-    rows, skill 0 first: what :class:`~doi_torchrl.trainers.extraction.SkillWeightedSampler`
-    draws) runs each block through its own member only, one ``bmm`` per
-    layer: the same outputs up to float rounding, for 1/Z of the arithmetic.
-
-    ``dropout`` p: in training mode (``module.train()``) every hidden unit is zeroed with
-    probability p (and the others scaled by 1/(1 − p)) after its ReLU; in ``eval()`` mode none.
+    Layers hold ``[Z, in, out]`` weights (``nn.Linear``'s init), no parameter shared. A skill-major
+    batch (Z equal one-hot blocks, skill 0 first) runs each block through its own member only
+    (``bmm``); any other through every member. ``dropout``: after each hidden ReLU, training only.
     """
 
     def __init__(
@@ -100,12 +76,10 @@ class SkillEnsembleMLP(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
             bound = 1.0 / fan_in**0.5  # nn.Linear's default initialisation
-            self.weights.append(
-                nn.Parameter(torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound))
-            )
-            self.biases.append(
-                nn.Parameter(torch.empty(num_members, fan_out).uniform_(-bound, bound))
-            )
+            weight = torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound)
+            bias = torch.empty(num_members, fan_out).uniform_(-bound, bound)
+            self.weights.append(nn.Parameter(weight))
+            self.biases.append(nn.Parameter(bias))
 
     def forward(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]  # any leading batch dimensions
@@ -117,22 +91,17 @@ class SkillEnsembleMLP(nn.Module):
         return out.reshape(*lead, out.shape[-1])
 
     def _skill_major(self, skill: torch.Tensor) -> bool:
-        """Whether ``skill`` is exactly ``Z`` equal blocks of one-hot rows in member order (the
-        layout of weighted-BC batches and of held-out scoring). Never under ``torch.compile``
-        or ``torch.export``, which trace the general path."""
+        """Whether ``skill`` is ``Z`` equal blocks of one-hot rows in member order; never under
+        ``torch.compile`` or ``torch.export``, which trace the general path."""
         rows, members = skill.shape
         if torch.compiler.is_compiling() or torch.compiler.is_exporting():
             return False
-        if members != self.weights[0].shape[0]:
-            return False
-        if rows == 0 or rows % members:
+        if members != self.weights[0].shape[0] or rows == 0 or rows % members:
             return False
         blocks = torch.eye(members, dtype=skill.dtype, device=skill.device)
         return torch.equal(skill, blocks.repeat_interleave(rows // members, dim=0))
 
     def _forward_skill_major(self, x: torch.Tensor) -> torch.Tensor:
-        """Each block of rows through its own member only (``bmm``): 1/Z of the arithmetic of
-        :meth:`_forward_every_member`, and its outputs up to float rounding."""
         members = self.weights[0].shape[0]
         h = x.reshape(members, -1, x.shape[-1])
         h = torch.bmm(h, self.weights[0]) + self.biases[0].unsqueeze(1)
@@ -148,8 +117,7 @@ class SkillEnsembleMLP(nn.Module):
         return h
 
     def _forward_every_member(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
-        """Every row through every member, each row keeping its skill's output (any mix of
-        skills, also soft ones)."""
+        """Every row through every member, each keeping its skill's output (also soft skills)."""
         h = torch.einsum("bi,zio->bzo", x, self.weights[0]) + self.biases[0]
         for w, b in zip(self.weights[1:], self.biases[1:], strict=True):
             h = torch.einsum("bzi,zio->bzo", self.hidden_activation(h), w) + b
@@ -157,9 +125,7 @@ class SkillEnsembleMLP(nn.Module):
 
 
 def _stats(stats: tuple[torch.Tensor, torch.Tensor] | None, dim: int) -> Standardize:
-    if stats is None:
-        return Standardize(torch.zeros(dim), torch.ones(dim))
-    mean, std = stats
+    mean, std = (torch.zeros(dim), torch.ones(dim)) if stats is None else stats
     if torch.as_tensor(mean).numel() != dim:
         raise ValueError(
             f"normalisation statistics have {torch.as_tensor(mean).numel()} entries, "
@@ -169,9 +135,8 @@ def _stats(stats: tuple[torch.Tensor, torch.Tensor] | None, dim: int) -> Standar
 
 
 class AbsorbingInput(nn.Module):
-    """``(obs, flag) -> net([standardise(obs) · (1 − flag), flag])``: a network input that tells
-    the absorbing state s_abs (``flag`` 1, :func:`doi_torchrl.data.add_absorbing_states`) from
-    every real state; on s_abs the observation part is 0, so the flag alone sets its output."""
+    """``(obs, flag) -> net([standardise(obs) · (1 − flag), flag])``: on the absorbing state
+    (``flag`` 1) the flag alone sets the output."""
 
     def __init__(self, standardize: nn.Module, net: nn.Module) -> None:
         super().__init__()
@@ -192,12 +157,8 @@ def make_value_network(
     hidden: Sequence[int] = (256, 256),
     absorbing_key: NestedKey | None = None,
 ) -> TensorDictModule:
-    """V(s): reads ``obs_key`` and writes ``"state_value"`` ``[B, num_skills]`` in one pass.
-
-    ``absorbing_key`` (e.g. ``"absorbing"``): also read the absorbing-state flag ``[B, 1]``
-    (:class:`AbsorbingInput`), so that V(s_abs) is a value of its own; the losses then read it
-    at the root, under ``"next"`` and under ``"initial"`` through the network's in_keys.
-    ``None`` (default): the observation only."""
+    """V(s): reads ``obs_key`` (and the absorbing flag ``[B, 1]`` at ``absorbing_key``, so that
+    V(s_abs) is a value of its own) and writes ``"state_value"`` ``[B, num_skills]``."""
     if absorbing_key is None:
         net = nn.Sequential(_stats(stats, obs_dim), mlp(obs_dim, num_skills, hidden))
         return TensorDictModule(net, in_keys=[obs_key], out_keys=["state_value"])
@@ -246,7 +207,7 @@ class _SkillActorNet(nn.Module):
         return self.params(self.body(torch.cat([x, skill.to(x.dtype)], dim=-1)))
 
     def deterministic_action(self, obs: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
-        """``tanh(loc)``: what the actor does in its deterministic mode."""
+        """``tanh(loc)``: the actor's deterministic action."""
         loc, _ = self(obs, skill)
         return torch.tanh(loc)
 
@@ -264,16 +225,8 @@ def make_actor(
     dropout: float = 0.0,
 ) -> ProbabilisticActor:
     """π(a | s, z): a Tanh-Gaussian ``ProbabilisticActor`` on ``[-1, 1]`` reading ``obs_key`` and
-    ``"skill"`` (one-hot ``[B, Z]``). Its deterministic action is ``tanh(loc)``.
-
-    ``per_skill=True`` gives every skill its own network (:class:`SkillEnsembleMLP`: the skills
-    share no parameters; what policy extraction fits) instead of one network reading the
-    one-hot skill. ``dropout`` p (with ``per_skill``): dropout on the hidden units in training
-    mode (:class:`SkillEnsembleMLP`); put the actor in ``eval()`` mode to act.
-
-    ``obs_indices`` restricts the policy to some features of the observation; the full
-    observation is still what it is fed, so exported policies keep the env's observation
-    layout."""
+    ``"skill"`` (one-hot ``[B, Z]``). ``per_skill``: one network per skill
+    (:class:`SkillEnsembleMLP`, with ``dropout``); ``obs_indices``: the features it reads."""
     net = _SkillActorNet(
         obs_dim, action_dim, num_skills, stats, hidden, obs_indices, per_skill, dropout
     )
@@ -310,13 +263,9 @@ def make_state_discriminator(
 
 
 class FeatureProjection(TensorDictModuleBase):
-    """The observation projection Π (paper §4): slices of named keys, concatenated, standardised.
-
-    Args:
-        spec: ``[(key, indices or None), ...]``; ``None`` takes the whole last dimension.
-        out_key: where the ``[*, F]`` feature vector is written.
-        stats: optional ``(mean, std)`` of the *projected* features (e.g. from the expert data).
-    """
+    """The projection Π: ``spec`` ``[(key, indices or None), ...]`` (``None``: the whole last
+    dimension) sliced, concatenated to ``[*, F]`` under ``out_key`` and standardised with
+    ``stats`` (mean, std of the projected features) when given."""
 
     def __init__(
         self,
@@ -331,6 +280,7 @@ class FeatureProjection(TensorDictModuleBase):
         self.standardize = None if stats is None else Standardize(*stats)
 
     def project(self, td: TensorDictBase) -> torch.Tensor:
+        """The raw (not standardised) features ``[*, F]``."""
         parts = []
         for key, idx in self.spec:
             if key not in td.keys(include_nested=True):
@@ -348,11 +298,8 @@ class FeatureProjection(TensorDictModuleBase):
 
 
 class SkillConditionedPolicy(TensorDictModuleBase):
-    """Writes a fixed skill (one-hot ``"skill"``) per batch element, then runs the actor.
-
-    ``skills`` is an int tensor with one skill index per env (shape = the env's batch size), so
-    one batched env can evaluate every skill at once.
-    """
+    """Writes a fixed one-hot ``"skill"`` per batch element (``skills``: one index per env of a
+    batched env), then runs the actor."""
 
     def __init__(self, actor: TensorDictModuleBase, skills: torch.Tensor, num_skills: int) -> None:
         super().__init__()
@@ -368,50 +315,33 @@ class SkillConditionedPolicy(TensorDictModuleBase):
         return self.actor(td)
 
 
-def check_observation(observation: torch.Tensor, obs_dim: int, what: str = "policy") -> None:
-    """Refuse an observation that is not a real ``[B, obs_dim]`` tensor (exported policies
-    cast any real dtype to float32), naming what was expected and what came."""
+def _check_observation(observation: torch.Tensor, obs_dim: int, what: str) -> None:
+    """Refuse an observation that is not a real ``[B, obs_dim]`` tensor, naming what came."""
+    expected = f"{what}: expected observation [B, {obs_dim}] float32"
     if not isinstance(observation, torch.Tensor):
-        raise TypeError(
-            f"{what}: expected observation [B, {obs_dim}] float32 tensor, "
-            f"got {type(observation).__name__}"
-        )
+        raise TypeError(f"{expected} tensor, got {type(observation).__name__}")
     if observation.dim() != 2 or observation.shape[-1] != obs_dim:
-        raise ValueError(
-            f"{what}: expected observation [B, {obs_dim}] float32, got shape "
-            f"{list(observation.shape)} {str(observation.dtype).removeprefix('torch.')}"
-        )
+        dtype = str(observation.dtype).removeprefix("torch.")
+        raise ValueError(f"{expected}, got shape {list(observation.shape)} {dtype}")
     if observation.dtype.is_complex:
-        raise TypeError(
-            f"{what}: expected observation [B, {obs_dim}] float32, got dtype {observation.dtype}"
-        )
-
-
-def _actor_net(actor: nn.Module, what: str = "expected") -> _SkillActorNet:
-    """The network inside an actor built by :func:`make_actor`; ``what`` starts the error."""
-    try:
-        net = actor.module[0].module
-    except (AttributeError, IndexError, TypeError):
-        net = None
-    if not isinstance(net, _SkillActorNet):
-        raise TypeError(f"{what} an actor built by make_actor, got {type(actor).__name__}")
-    return net
+        raise TypeError(f"{expected}, got dtype {observation.dtype}")
 
 
 class DeployablePolicy(nn.Module):
-    """A plain ``observation -> action`` module for export (``torch.export``): the actor's
-    deterministic action (``tanh(loc)``) for one fixed skill, normalisation included.
-
-    Input: ``observation [B, obs_dim]``. Inside the exported program the observation is cast
-    to float32 (a float64 observation is accepted, an exact copy for float32) and a NaN or inf
-    entry raises ``RuntimeError`` instead of producing NaN actions; eagerly, a wrongly shaped
-    observation is refused by :func:`check_observation` (exported programs refuse it through
-    torch's shape guards; :func:`load_policy` gives the clear message).
-    """
+    """``observation [B, obs_dim] -> action``, for ``torch.export``: the actor's deterministic
+    action for one fixed skill, normalisation included. The program casts the observation to
+    float32 and raises ``RuntimeError`` on NaN or inf; eagerly a wrong shape is refused too."""
 
     def __init__(self, actor: ProbabilisticActor, skill: int, num_skills: int) -> None:
         super().__init__()
-        self.net = _actor_net(actor, "DeployablePolicy expects")
+        try:
+            self.net = actor.module[0].module
+        except (AttributeError, IndexError, TypeError):
+            self.net = None
+        if not isinstance(self.net, _SkillActorNet):
+            raise TypeError(
+                f"DeployablePolicy expects an actor built by make_actor, got {type(actor).__name__}"
+            )
         self.obs_dim = self.net.obs_dim
         self.skill_index = int(skill)
         onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
@@ -419,7 +349,7 @@ class DeployablePolicy(nn.Module):
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         what = f"policy of skill {self.skill_index}"
-        check_observation(observation, self.obs_dim, what)  # static under export: no graph op
+        _check_observation(observation, self.obs_dim, what)  # static under export: no graph op
         # an explicit copy, so that the cast is recorded in the exported program
         observation = torch.ops.aten._to_copy(observation, dtype=torch.float32)
         torch._assert_async(
@@ -432,8 +362,8 @@ class DeployablePolicy(nn.Module):
 
 
 class ExportedPolicy(nn.Module):
-    """An exported policy program (``torch.export``) behind :func:`check_observation`, so that a
-    wrongly shaped observation gets a clear message rather than torch's guard failure."""
+    """An exported policy program whose input is checked first: a wrongly shaped observation
+    gets a clear message rather than torch's guard failure."""
 
     def __init__(self, program: torch.export.ExportedProgram, path: str = "policy") -> None:
         super().__init__()
@@ -444,13 +374,13 @@ class ExportedPolicy(nn.Module):
         self.what = f"policy {path}"
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        check_observation(observation, self.obs_dim, self.what)
+        _check_observation(observation, self.obs_dim, self.what)
         return self.module_(observation)
 
 
 def load_policy(path) -> ExportedPolicy:
-    """Load ``skill_<z>.pt2`` written by :func:`doi_torchrl.pipeline.export_policies`: the
-    program (also loadable with ``torch.export.load(path).module()``) with its input checked."""
+    """Load ``skill_<z>.pt2`` (:func:`doi_torchrl.pipeline.export_policies`) with its input
+    checked; a damaged file raises :class:`~doi_torchrl.io.ReadBackError` naming it."""
     try:
         program = torch.export.load(os.fspath(path))
     except FileNotFoundError:

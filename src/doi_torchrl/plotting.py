@@ -12,7 +12,7 @@ __all__ = ["pyplot", "save_figure"]
 
 
 def pyplot() -> Any:
-    """``matplotlib.pyplot`` on the headless Agg backend (no display needed)."""
+    """``matplotlib.pyplot`` on the headless Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -22,8 +22,7 @@ def pyplot() -> Any:
 
 
 def save_figure(fig: Any, path: str | os.PathLike, *, dpi: int = 120) -> Path:
-    """Save ``fig`` to ``path`` atomically (format from the suffix, PNG by default), then close
-    it."""
+    """Save ``fig`` to ``path`` atomically (format from the suffix, default PNG), then close it."""
     path = Path(path)
     fmt = path.suffix.lstrip(".") or "png"
     try:

@@ -1,22 +1,6 @@
-"""Progress bars and warnings for a terminal or a log file: the one place both are decided.
-
-:func:`progress_bar` is tqdm, as before, when its stream (``sys.stderr``) is a terminal or the
-process runs in a Jupyter kernel (tqdm's notebook widget). Written to a file or a pipe
-(``make run > log 2>&1``, a launcher's job log) it is a :class:`LineProgress` instead: one plain
-line each time a further tenth of the total is done and one at the end, e.g.::
-
-    DOI: 45/150 (30%) 19.2 s elapsed, 2.35 it/s, phi=1.040 lam=0.710
-
-rather than tqdm's carriage-return redraws (about ten a second per bar), which pile up in a
-file as thousands of ``\\r`` updates. Both take the arguments the package uses (``total``,
-``initial``, ``desc``, ``unit``, ``disable``, ``leave``) and offer ``update``,
-``set_postfix``, ``close``, iteration and ``with``.
-
-:func:`setup_console` does the same for warnings: off a terminal each warning is one line,
-``file:line: Category: message``, instead of Python's two (the message, then the source line).
-A recipe calls it at module level, before its ``@hydra.main`` decorator runs (which may itself
-warn).
-"""
+"""Progress bars and warnings for a terminal or a log file: tqdm on a terminal or in a Jupyter
+kernel; in a file or a pipe one plain line per tenth of a bar (:class:`LineProgress`) and one
+line per warning (:func:`setup_console`, called by a recipe before ``@hydra.main``)."""
 
 from __future__ import annotations
 
@@ -31,11 +15,10 @@ import tqdm.autonotebook
 import tqdm.std
 from tqdm.auto import tqdm as _auto_tqdm
 
-__all__ = ["LineProgress", "is_terminal", "one_line_warning", "progress_bar", "setup_console"]
+__all__ = ["setup_console"]
 
 #: Lines a :class:`LineProgress` with a known total prints at most (one per tenth done).
 PARTS = 10
-
 #: Without a known total, a :class:`LineProgress` prints a line at most this often (seconds).
 HEARTBEAT_SECONDS = 60.0
 
@@ -43,9 +26,7 @@ HEARTBEAT_SECONDS = 60.0
 _IN_NOTEBOOK = tqdm.autonotebook.tqdm is not tqdm.std.tqdm
 
 
-def is_terminal(stream: Any = None) -> bool:
-    """Whether ``stream`` (default ``sys.stderr``) is a terminal; ``False`` if it cannot say."""
-    stream = sys.stderr if stream is None else stream
+def _is_terminal(stream: Any) -> bool:
     try:
         return bool(stream.isatty())
     except (AttributeError, ValueError, OSError):  # no isatty, or a closed stream
@@ -53,14 +34,10 @@ def is_terminal(stream: Any = None) -> bool:
 
 
 class LineProgress:
-    """A progress bar for a log file: a line at each further tenth of ``total`` and at the end.
-
-    ``DESC: N/TOTAL (P%) T s elapsed, R UNIT/s, k=v k=v`` (the postfix last, if set); without
-    a ``total`` (an iterable with no length) ``DESC: N UNIT, T s elapsed, R UNIT/s`` at most
-    every :data:`HEARTBEAT_SECONDS` and at the end. The rate counts the steps done since the
-    bar was made (not ``initial``). Lines go to ``file`` (default ``sys.stderr`` when written),
-    flushed at once.
-    """
+    """A progress bar for a log file, with tqdm's ``update``, ``set_postfix``, ``close``,
+    iteration and ``with``: ``DOI: 45/150 (30%) 19.2 s elapsed, 2.35 it/s, phi=1.04`` at each
+    further tenth of ``total`` and at the end (no total: ``N UNIT, T s elapsed, R UNIT/s`` at
+    most every :data:`HEARTBEAT_SECONDS`). The rate counts the steps since the bar was made."""
 
     def __init__(
         self,
@@ -73,13 +50,9 @@ class LineProgress:
         file: IO[str] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        if total is None and iterable is not None:
-            try:
-                total = len(iterable)  # type: ignore[arg-type]
-            except TypeError:
-                total = None
-        self.iterable = iterable
-        self.total = total
+        if total is None and hasattr(iterable, "__len__"):
+            total = len(iterable)  # type: ignore[arg-type]
+        self.iterable, self.total = iterable, total
         self.n = self.initial = int(initial)
         self.desc, self.unit, self.postfix = desc or "", unit, ""
         self._file, self._clock = file, clock
@@ -115,8 +88,7 @@ class LineProgress:
         self.close()
 
     def update(self, n: int = 1) -> None:
-        """Count ``n`` more; print a line when a further tenth is done (or, without a total,
-        when :data:`HEARTBEAT_SECONDS` have passed since the last line)."""
+        """Count ``n`` more; print a line when one is due."""
         self.n += n
         if self.n >= self._next:
             self._emit()
@@ -134,20 +106,13 @@ class LineProgress:
             for k, v in items.items()
         )
 
-    def set_postfix_str(self, s: str = "", refresh: bool = True) -> None:
-        """Show ``s`` at the end of the next lines."""
-        self.postfix = str(s)
-
     def close(self) -> None:
         """Print the last line, unless the count is the one printed last; then stay silent."""
-        if self._closed:
-            return
-        self._closed = True
-        if self.n != self._printed:
+        if not self._closed and self.n != self._printed:
             self._emit()
+        self._closed = True
 
-    def format_line(self) -> str:
-        """The line for the count so far."""
+    def _emit(self) -> None:
         elapsed = max(0.0, self._clock() - self._start)
         head = f"{self.desc}: " if self.desc else ""
         if self.total:
@@ -161,11 +126,8 @@ class LineProgress:
             parts.append(f"{shown} {self.unit}/s")
         if self.postfix:
             parts.append(self.postfix)
-        return ", ".join(parts)
-
-    def _emit(self) -> None:
         file = sys.stderr if self._file is None else self._file
-        file.write(self.format_line() + "\n")
+        file.write(", ".join(parts) + "\n")
         file.flush()
         self._printed, self._last_time = self.n, self._clock()
 
@@ -182,21 +144,12 @@ def progress_bar(
     **tqdm_kwargs: Any,
 ) -> Any:
     """A progress bar on ``sys.stderr``: tqdm on a terminal or in a notebook (``tqdm_kwargs``
-    passed on, e.g. ``dynamic_ncols``), a :class:`LineProgress` otherwise (``leave=False``
-    bars print their lines too: a log keeps them); disabled, tqdm's silent bar. Iterate over
-    it or call ``update``; ``close`` (or ``with``) ends it."""
-    if disable or _IN_NOTEBOOK or is_terminal(sys.stderr):
-        return _auto_tqdm(
-            iterable,
-            total=total,
-            initial=initial,
-            desc=desc,
-            unit=unit,
-            disable=disable,
-            leave=leave,
-            **tqdm_kwargs,
-        )
-    return LineProgress(iterable, total=total, initial=initial, desc=desc, unit=unit)
+    passed on), a :class:`LineProgress` otherwise (``leave=False`` bars print their lines too);
+    disabled, tqdm's silent bar."""
+    common = {"total": total, "initial": initial, "desc": desc, "unit": unit}
+    if disable or _IN_NOTEBOOK or _is_terminal(sys.stderr):
+        return _auto_tqdm(iterable, disable=disable, leave=leave, **common, **tqdm_kwargs)
+    return LineProgress(iterable, **common)
 
 
 def one_line_warning(
@@ -206,18 +159,16 @@ def one_line_warning(
     lineno: int,
     line: str | None = None,
 ) -> str:
-    """``file:line: Category: message`` on one line (the message's line breaks become spaces),
-    with the signature of :func:`warnings.formatwarning`; the source line is left out."""
+    """:func:`warnings.formatwarning` on one line, ``file:line: Category: message`` (line
+    breaks become spaces, no source line)."""
     text = " ".join(str(message).split())
     return f"{filename}:{lineno}: {category.__name__}: {text}\n"
 
 
 def setup_console(stream: Any = None) -> bool:
-    """Off a terminal (``stream``, default ``sys.stderr``, is not a TTY) make every warning one
-    line in the log (:func:`one_line_warning`, also for warnings routed to :mod:`logging` by
-    ``logging.captureWarnings``). Returns whether it did. Progress bars need no setup:
-    :func:`progress_bar` decides for each bar."""
-    if _IN_NOTEBOOK or is_terminal(stream):
+    """Off a terminal (``stream``, default ``sys.stderr``) make every warning one line
+    (:func:`one_line_warning`, also those routed to :mod:`logging`); returns whether it did."""
+    if _IN_NOTEBOOK or _is_terminal(sys.stderr if stream is None else stream):
         return False
     warnings.formatwarning = one_line_warning
     return True

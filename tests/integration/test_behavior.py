@@ -14,7 +14,8 @@ import torch
 from tensordict import TensorDict
 
 from doi_torchrl.collect.pipeline import COLLECTION_FILE, _config_hash
-from doi_torchrl.data import BEHAVIORS, OfflineDataset
+from doi_torchrl.data import OfflineDataset
+from doi_torchrl.data.layout import BEHAVIORS
 from doi_torchrl.metrics import RunMetrics, SkillMetrics, SMODICERunMetrics
 from doi_torchrl.metrics.behavior import (
     FALL_HORIZON,
@@ -23,7 +24,6 @@ from doi_torchrl.metrics.behavior import (
     column_diagnostics,
     mass_before_fall,
     mass_by_behavior,
-    steps_to_termination,
     weighted_mean,
     weighted_rank,
 )
@@ -53,12 +53,13 @@ def test_mass_by_behavior_normalises_each_column():
         mass_by_behavior(torch.zeros(5, 1), behavior)
 
 
-def test_steps_to_termination_and_the_before_fall_window():
+def test_the_before_fall_window():
     # episode 0 falls after 3 steps, episode 1 is cut (truncated), episode 2 falls after 4
     episode = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2, 2])
     terminated = torch.tensor([0, 0, 1, 0, 0, 0, 0, 0, 1], dtype=torch.bool).unsqueeze(-1)
-    steps = steps_to_termination(episode, terminated)
-    assert steps.tolist() == [3, 2, 1, -1, -1, 4, 3, 2, 1]
+    assert before_fall_mask(episode, terminated, horizon=4).tolist() == [
+        True, True, True, False, False, True, True, True, True,
+    ]  # fmt: skip
     assert before_fall_mask(episode, terminated, horizon=2).tolist() == [
         False, True, True, False, False, False, False, True, True,
     ]  # fmt: skip

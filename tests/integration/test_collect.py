@@ -19,19 +19,17 @@ import pytest
 import torch
 
 from doi_torchrl.collect import (
-    COLLECTION_FILE,
     PRESETS,
     CollectPreset,
-    allocate_budgets,
     collect_datasets,
     ensure_datasets,
-    get_preset,
     offline_sources,
-    resolve_config,
-    source_grid,
 )
 from doi_torchrl.collect import pipeline as pipeline_mod
-from doi_torchrl.data import BEHAVIORS, DatasetError, OfflineDataset
+from doi_torchrl.collect.pipeline import COLLECTION_FILE, resolve_config
+from doi_torchrl.collect.rollout import allocate_budgets, source_grid
+from doi_torchrl.data import DatasetError, OfflineDataset
+from doi_torchrl.data.layout import BEHAVIORS
 from doi_torchrl.io import DirLock
 
 REPO = Path(__file__).resolve().parents[2]
@@ -50,9 +48,13 @@ def _sources(ds):
 
 
 def test_preset_lookup_and_size_overrides():
-    assert get_preset("tiny") is PRESETS["tiny"]
+    assert resolve_config("tiny")["sizes"] == {
+        "expert_transitions": 2_500,
+        "offline_transitions": 20_000,
+        "num_envs": 80,
+    }
     with pytest.raises(ValueError, match=r"unknown preset 'huge'.*paper.*quick.*tiny"):
-        get_preset("huge")
+        resolve_config("huge")
     with pytest.raises(ValueError, match="num_envs must be >= 1"):
         CollectPreset(expert_transitions=10, offline_transitions=10, num_envs=0)
     cfg = resolve_config("tiny", 3, {"offline_transitions": 1000, "env_options": {"x": 1}})

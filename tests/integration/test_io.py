@@ -25,7 +25,6 @@ from doi_torchrl.io import (
     atomic_save_program,
     atomic_save_torch,
     atomic_write,
-    atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     load_torch,
@@ -119,9 +118,9 @@ def test_lock_refuses_a_second_process_and_is_free_after_any_exit(tmp_path, sig)
         proc.send_signal(sig)
         proc.wait()
     assert (folder / DirLock.FILE).exists()  # the stale file stays, but does not block
-    with DirLock(folder) as lock:
-        assert lock.held
-    assert not lock.held
+    with DirLock(folder), pytest.raises(LockedError):
+        DirLock(folder).acquire()  # held: even this process's second lock is refused
+    DirLock(folder).acquire().release()  # released on leaving the block
 
 
 # ------------------------------------------------------------------- lack of space, file size
@@ -249,7 +248,7 @@ def test_a_writer_that_swallows_a_full_disk_is_refused_too(tiny_disk):
     """A writer that stops at the full disk without raising (as imageio-ffmpeg does for a video)
     leaves a truncated file: it is refused like a failed write, the old version kept."""
     video = tiny_disk / "skill_0.mp4"
-    atomic_write_bytes(b"old video", video)
+    atomic_write(video, lambda tmp: tmp.write_bytes(b"old video"))
 
     def swallowing(tmp):
         with contextlib.suppress(OSError), open(tmp, "wb") as f:

@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from doi_torchrl.analysis import SweepError, aligned_history, discover_runs, group_runs, load_run
+from doi_torchrl.analysis.report import aligned_history, group_runs
+from doi_torchrl.analysis.runs import discover_runs, load_run
+from doi_torchrl.io import ReadBackError
 from support.runs import Z, run_history, run_metrics, write_run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -180,9 +182,9 @@ def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
     main = _recipe().main
     empty = tmp_path / "empty_sweep"
     (empty / "job0").mkdir(parents=True)
-    with pytest.raises(SweepError, match="no DOI runs.*empty_sweep"):
+    with pytest.raises(ReadBackError, match="no DOI runs.*empty_sweep"):
         main([str(empty)])
-    with pytest.raises(SweepError, match="not a directory.*nowhere"):
+    with pytest.raises(ReadBackError, match="not a directory.*nowhere"):
         main([str(tmp_path / "nowhere")])
 
     root, _ = sweep
@@ -190,7 +192,7 @@ def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
     m = json.loads(bad.read_text())
     del m["return_pct_expert"]
     bad.write_text(json.dumps(m))
-    with pytest.raises(SweepError, match=r"0-eps0\.5-z3-s0/metrics\.json.*'return_pct_expert'"):
+    with pytest.raises(ReadBackError, match=r"0-eps0\.5-z3-s0/metrics\.json.*'return_pct_expert'"):
         main([str(root)])
 
     other = tmp_path / "other" / "run"
@@ -198,14 +200,14 @@ def test_errors_name_the_directory_file_and_key(sweep, tmp_path):
     m = run_metrics(1.0, 0)
     m["per_skill"][1]["base_height"] = "tall"
     (other / "metrics.json").write_text(json.dumps(m))
-    with pytest.raises(SweepError, match=r"run/metrics\.json.*per_skill\[1\]\.base_height"):
+    with pytest.raises(ReadBackError, match=r"run/metrics\.json.*per_skill\[1\]\.base_height"):
         load_run(other)
     m = run_metrics(1.0, 0)
     (other / "metrics.json").write_text(json.dumps(m))
     h = run_history(1.0, 0)
     h["multiplier"] = [row[:2] for row in h["multiplier"]]
     (other / "history.json").write_text(json.dumps(h))
-    with pytest.raises(SweepError, match=r"history\.json.*'multiplier'.*\[6, 2\]"):
+    with pytest.raises(ReadBackError, match=r"history\.json.*'multiplier'.*\[6, 2\]"):
         load_run(other)
 
 

@@ -43,7 +43,7 @@ def test_routes_have_equal_shortest_length(num_routes):
     shortest = maze.distances_to(maze.start)[maze.goal]
     graph = maze.neighbours
     for k, cells in enumerate(maze.routes):
-        assert maze.route_length(k) == shortest, k
+        assert len(cells) - 1 == shortest, k
         assert cells[0] == maze.start and cells[-1] == maze.goal
         assert all(b in graph[a] for a, b in zip(cells[:-1], cells[1:], strict=True))
     # the routes are apart between the left and right columns
@@ -145,8 +145,7 @@ def test_a_read_only_store_that_holds_the_datasets_is_read_without_a_lock(
     from hydra import compose, initialize_config_dir
 
     from doi_torchrl.config import validate_config
-    from doi_torchrl.tasks import make_task
-    from support.recipes import CONFIG_DIR
+    from support.recipes import CONFIG_DIR, load_recipe
 
     collection = collect_pointmaze("tiny", 0)
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
@@ -155,7 +154,7 @@ def test_a_read_only_store_that_holds_the_datasets_is_read_without_a_lock(
     before = tree_state(store)
     with read_only(store, mode) as view:
         monkeypatch.setenv("MINARI_DATASETS_PATH", str(view))
-        task = make_task(cfg, torch.device("cpu"))
+        task = load_recipe().make_task(cfg, torch.device("cpu"))
         assert (task.expert_path, task.offline_path) == (
             collection.expert_id,
             collection.offline_id,

@@ -42,9 +42,9 @@ def test_line_format_with_postfix():
     bar.update(45)
     assert _lines(buf) == ["DOI: 45/150 (30%) 19.2 s elapsed, 2.34 it/s, phi=1.04 lam=0.71"]
     clock.now += 60.0
-    bar.set_postfix_str("done")
+    bar.set_postfix(phase=" done ")
     bar.update(105)
-    assert _lines(buf)[-1] == "DOI: 150/150 (100%) 79.2 s elapsed, 1.89 it/s, done"
+    assert _lines(buf)[-1] == "DOI: 150/150 (100%) 79.2 s elapsed, 1.89 it/s, phase=done"
 
 
 def test_a_line_at_every_tenth_and_none_twice():
@@ -121,17 +121,14 @@ def test_one_line_warnings_off_a_terminal(monkeypatch):
 PIPED = """
 import warnings
 import torch
-from tensordict import TensorDict
-from doi_torchrl.data.chunking import chunks
-from doi_torchrl.progress import setup_console
+from doi_torchrl.progress import progress_bar, setup_console
 from doi_torchrl.trainers.loop import train_loop
 
 setup_console()
 warnings.warn("the first line\\nand the second", UserWarning)
 train_loop(lambda step: {"loss_x": torch.tensor(float(step))}, 2000, desc="DOI",
            postfix=lambda m: {"x": f"{float(m['loss_x']):.0f}"}, log_every=50)
-data = TensorDict({"x": torch.zeros(1000)}, [1000])
-for _ in chunks(data, 10, progress=True, desc="chunks"):
+for _ in progress_bar(range(100), desc="chunks", total=100):
     pass
 """
 

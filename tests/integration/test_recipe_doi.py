@@ -216,7 +216,7 @@ def stop_after_run_dir(recipe, monkeypatch) -> None:
     def stop(*args, **kwargs):
         raise _Stop
 
-    monkeypatch.setattr(recipe, "expert_stage", stop)
+    monkeypatch.setattr(recipe, "train_expert_ratios", stop)
 
 
 def test_different_config_in_the_same_out_dir_is_refused(
@@ -474,7 +474,7 @@ def test_a_failed_run_does_not_block_its_corrected_rerun(recipe, data_dir, tmp_p
     def fails(*args, **kwargs):
         raise RuntimeError("the data stage failed")
 
-    monkeypatch.setattr(recipe, "expert_stage", fails)
+    monkeypatch.setattr(recipe, "train_expert_ratios", fails)
     with pytest.raises(RuntimeError, match="the data stage failed"):
         recipe.run(compose_cfg(tiny_overrides(data_dir, out_dir, "logger=csv", "epsilon=3")))
     assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 3

@@ -120,7 +120,7 @@ def test_the_next_run_in_the_folder_removes_the_killed_runs_staging(tmp_path):
 
 def test_readers_of_datasets_and_runs_skip_hidden_names(tmp_path, monkeypatch):
     """A staging file or a set-aside copy (hidden names) changes no cache key and is no run."""
-    from doi_torchrl.analysis import discover_runs
+    from doi_torchrl.analysis.runs import discover_runs
     from doi_torchrl.tasks.minari import minari_cache_dir
     from doi_torchrl.tasks.solo12 import expert_cache_dir
     from support.runs import write_run

@@ -1,4 +1,4 @@
-"""The CPU thread policy: cores, load sample, launcher jobs, explicit counts, passive waiting."""
+"""The CPU thread policy: cores, load sample, launcher jobs, explicit counts, the governor."""
 
 from __future__ import annotations
 
@@ -21,7 +21,6 @@ from doi_torchrl.threads import (
     default_num_threads,
     launcher_jobs,
     other_busy_cores,
-    passive_wait_env,
     resolve_jobs,
 )
 
@@ -228,30 +227,6 @@ def test_policy_beside_busy_processes_in_a_subprocess():
         for p in procs:
             p.kill()
             p.wait()
-
-
-def _openmp_spin_count(env: dict[str, str], code: str = "import torch") -> str:
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        env=dict(env, OMP_DISPLAY_ENV="VERBOSE"),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 0, out.stderr
-    lines = [ln for ln in out.stderr.splitlines() if "GOMP_SPINCOUNT" in ln]
-    if not lines:
-        pytest.skip("torch's OpenMP runtime is not GNU OpenMP")
-    return lines[0].split("=")[1].strip().strip("'")
-
-
-def test_passive_wait_env_reaches_the_openmp_runtime_of_a_child():
-    base = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    assert _openmp_spin_count(base) != "0"  # threads spin before sleeping by default
-    env = passive_wait_env(base)
-    assert env["OMP_WAIT_POLICY"] == "PASSIVE"
-    assert _openmp_spin_count(env) == "0"  # read when torch loads the runtime
-    assert passive_wait_env(dict(base, OMP_WAIT_POLICY="ACTIVE"))["OMP_WAIT_POLICY"] == "ACTIVE"
 
 
 class _FakeMachine:

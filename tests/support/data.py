@@ -90,13 +90,10 @@ def make_dataset(
 
 
 def bc_task(td: TensorDict, *, bc_steps: int = 40, batch_size: int = 48) -> tuple[Any, Any]:
-    """``(cfg, data)``: the least of a recipe config and of task data that
-    ``pipeline.config.train_policy`` reads, for BC on ``td`` (``"observation"``, ``"action"``)
+    """``(preset, data)``: the least of a preset and of task data that
+    ``pipeline.stages.train_policy`` reads, for BC on ``td`` (``"observation"``, ``"action"``)
     with 16-16 networks at learning rate 1e-3."""
-    cfg = SimpleNamespace(
-        preset=SimpleNamespace(hidden=(16, 16), batch_size=batch_size, bc_steps=bc_steps, lr=1e-3),
-        progress=False,
-    )
+    preset = SimpleNamespace(hidden=(16, 16), batch_size=batch_size, bc_steps=bc_steps, lr=1e-3)
     data = SimpleNamespace(
         transitions_td=td,
         obs_dim=td["observation"].shape[-1],
@@ -104,4 +101,4 @@ def bc_task(td: TensorDict, *, bc_steps: int = 40, batch_size: int = 48) -> tupl
         observation_stats=None,
         policy_observation=None,
     )
-    return cfg, data
+    return preset, data

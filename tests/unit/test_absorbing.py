@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from doi_torchrl.data import AddAbsorbingStates, add_absorbing_states
+from doi_torchrl.data import add_absorbing_states
 from doi_torchrl.objectives import SMODICELoss
 from support import tabular as tb
 
@@ -120,16 +119,6 @@ def test_refusals_name_the_key_and_shape():
         add_absorbing_states(tb.transitions_tensordict(tb.falling_chain_mdp()))
     with pytest.raises(KeyError, match="state key 'height'"):
         add_absorbing_states(td, state_keys=["height"])
-
-
-def test_replay_buffer_extend_stores_the_augmented_rows():
-    td = _episodes()
-    rb = ReplayBuffer(storage=LazyTensorStorage(64), transform=AddAbsorbingStates())
-    rb.extend(td)
-    assert len(rb) == td.shape[0] + 2
-    stored = rb.storage[: len(rb)]
-    torch.testing.assert_close(stored["absorbing"], add_absorbing_states(td)["absorbing"])
-    assert not stored["next", "terminated"].any()
 
 
 # ------------------------------------------------------------------ the exact anchor
@@ -273,20 +262,20 @@ def test_an_expert_that_never_terminates_gets_no_absorbing_rows():
 
 
 def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path):
+    from types import SimpleNamespace
+
     from doi_torchrl.pipeline.expert import train_expert_ratios
 
     def ratios(data):
-        return train_expert_ratios(
-            data,
+        preset = SimpleNamespace(
             batch_size=16,
-            disc_steps=3,
+            state_disc_steps=3,
             smodice_steps=3,
-            gamma=0.9,
             hidden=(8,),
             disc_hidden=(8,),
-            cache_dir=tmp_path,
-            progress=False,
+            lr=3e-4,
         )
+        return train_expert_ratios(data, preset, gamma=0.9, cache_dir=tmp_path, progress=False)
 
     on, off = _task_data(True), _task_data(False)
     r_on, r_off = ratios(on), ratios(off)
@@ -325,20 +314,18 @@ def test_policy_extraction_never_reads_absorbing_rows(monkeypatch):
     monkeypatch.setattr(
         stages, "extract_policy", lambda actor, sampler, *a, **k: seen.append(sampler)
     )
-    cfg = SimpleNamespace(
-        preset=SimpleNamespace(hidden=[8], batch_size=8, bc_steps=1, lr=1e-3), progress=False
-    )
+    preset = SimpleNamespace(hidden=[8], batch_size=8, bc_steps=1, lr=1e-3)
     log_w = torch.zeros(total, 2)
     log_w[n:] = 30.0  # all the mass on s_abs: extraction must still ignore it
-    train_policy(cfg, data, log_w, "cpu", ExtractionConfig())
+    train_policy(data, log_w, preset, ExtractionConfig(), progress=False)
     (sampler,) = seen
     assert sampler.data.shape == (n,) and sampler.weights.shape == (n, 2)
     torch.testing.assert_close(sampler.weights.mean(0), torch.ones(2))
 
 
 def test_metrics_schema_reads_and_checks_the_absorbing_mass():
+    from doi_torchrl.io import ReadBackError
     from doi_torchrl.metrics import RunMetrics, SMODICERunMetrics
-    from doi_torchrl.metrics.run import MetricsFileError
 
     skill = {"return_pct_expert": 90.0, "base_height": 0.25, "eta_mass_absorbing": 0.01}
     d = {
@@ -357,7 +344,7 @@ def test_metrics_schema_reads_and_checks_the_absorbing_mass():
     assert record.per_skill[0].eta_mass_absorbing == 0.01
     assert record.to_dict()["per_skill"][0]["eta_mass_absorbing"] == 0.01
     assert list(record.to_dict())[-1] == "expert_eta_mass_absorbing"
-    with pytest.raises(MetricsFileError, match=r"per_skill\[0\]\.eta_mass_absorbing"):
+    with pytest.raises(ReadBackError, match=r"per_skill\[0\]\.eta_mass_absorbing"):
         RunMetrics.from_dict({**d, "per_skill": [{**skill, "eta_mass_absorbing": "x"}]})
     smodice = SMODICERunMetrics.from_dict(
         {"seed": 0, "return_pct_expert": 95.0, "expert_eta_mass_absorbing": [0.0]}

@@ -2,30 +2,23 @@
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from tensordict import MemoryMappedTensor, TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-import doi_torchrl.data.dataset as dataset_module
-from doi_torchrl.data import (
-    EXPERT_LOG_WEIGHT,
-    DatasetCard,
-    DatasetError,
-    ObservationNormalizer,
-    OfflineDataset,
-    chunks,
-    compute_normalization,
-    validate_pair,
-)
+from doi_torchrl.data import DatasetCard, DatasetError, OfflineDataset, validate_pair
+from doi_torchrl.data.chunking import chunks
+from doi_torchrl.data.normalization import compute_normalization
+from doi_torchrl.data.sampling import TransitionSampler
 from support.data import FEATURES, make_dataset, make_transitions
+
+EXPERT_LOG_WEIGHT = "expert_log_weight"
 
 # ---------------------------------------------------------------------------- helpers
 
@@ -52,18 +45,33 @@ def _expect_load_error(path: Path, *fragments: str) -> DatasetError:
     return info.value
 
 
+def _starts(ds: OfflineDataset) -> torch.Tensor:
+    return ds.td["is_init"].reshape(-1).nonzero().reshape(-1)
+
+
+def _sampler(ds: OfflineDataset, batch_size: int, **kwargs) -> TransitionSampler:
+    """A sampler over ``ds`` with an ``"initial"`` sub-batch of its episode starts."""
+    return TransitionSampler(
+        ds.td, batch_size, initial_indices=_starts(ds), initial_keys=ds.observation_keys, **kwargs
+    )
+
+
+def _is_memmap(ds: OfflineDataset) -> bool:
+    return all(isinstance(v, MemoryMappedTensor) for v in ds.td.values(True, True))
+
+
 # ---------------------------------------------------------------------------- building
 
 
 def test_from_tensordict_card_and_layout():
     ds = make_dataset(num_episodes=6, episode_length=10)
     assert len(ds) == 3 * 10 + 3 * 7  # 3 full episodes of 10 steps, 3 terminated after 7
-    assert ds.num_episodes == 6
+    assert ds.card.num_episodes == 6
     assert ds.observation_keys == ["observation", "pos", "vel"]
     assert ds.td["is_init"].shape == (51, 1) and ds.td["is_init"].dtype == torch.bool
     assert ds.card.sources[0].transitions + ds.card.sources[1].transitions == 51
     assert ds.card.sources[0].fraction == pytest.approx(30 / 51)
-    assert ds.initial_indices().tolist() == [0, 10, 17, 27, 34, 44]
+    assert _starts(ds).tolist() == [0, 10, 17, 27, 34, 44]
 
 
 def test_from_tensordict_builds_observation_and_does_not_mutate_input():
@@ -86,26 +94,6 @@ def test_from_tensordict_builds_observation_and_does_not_mutate_input():
     torch.testing.assert_close(td["next", "terminated"], before)
 
 
-def test_from_numpy_nested_and_slash_keys():
-    td = make_transitions()
-    arrays = {
-        "observation": td["observation"].numpy(),
-        "action": td["action"].numpy(),
-        "episode": td["episode"].numpy(),
-        "next/observation": td["next", "observation"].numpy(),
-        "next": {
-            "reward": td["next", "reward"].numpy()[:, 0],
-            "terminated": td["next", "terminated"].numpy()[:, 0].astype(np.float32),
-            "truncated": td["next", "truncated"].numpy()[:, 0],
-        },
-    }
-    ds = OfflineDataset.from_numpy(arrays, episode_length=10)
-    assert ds.td["next", "reward"].shape == (51, 1)
-    torch.testing.assert_close(ds.td["is_init"], td["is_init"])
-    torch.testing.assert_close(ds.td["next", "observation"], td["next", "observation"])
-    assert ds.normalization["observation"][0].shape == (5,)
-
-
 def test_from_replay_buffer_sorts_interleaved_episodes():
     td = make_transitions(num_episodes=2, episode_length=6)  # episodes of 6 and 3 steps
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
@@ -119,7 +107,7 @@ def test_from_replay_buffer_sorts_interleaved_episodes():
         rb, episode_length=6, sources=[{"name": "a"}, {"name": "b"}]
     )
     assert ds.td["episode"].tolist() == [5] * 6 + [6] * 3
-    assert ds.initial_indices().tolist() == [0, 6]
+    assert _starts(ds).tolist() == [0, 6]
     torch.testing.assert_close(ds.td["observation"], td["observation"])
     assert "collector" not in ds.td.keys() and "index" not in ds.td.keys()
 
@@ -136,8 +124,7 @@ def test_from_replay_buffer_empty_refused():
 def test_save_load_round_trip(tmp_path):
     ds = make_dataset()
     loaded = ds.save(tmp_path / "ds")
-    assert loaded.is_memmap() and not ds.is_memmap()
-    assert isinstance(loaded.td["next", "observation"], MemoryMappedTensor)
+    assert _is_memmap(loaded) and not _is_memmap(ds)
     assert set(loaded.td.keys(True, True)) == set(ds.td.keys(True, True))
     for key in ds.td.keys(True, True):
         torch.testing.assert_close(loaded.td[key], ds.td[key])
@@ -181,18 +168,18 @@ def test_overwrite_refused_and_allowed(tmp_path):
     assert (other / "precious.txt").read_text() == "keep me"
 
 
-@pytest.mark.parametrize("fail_in", ["_write_data", "_write_card"])
+@pytest.mark.parametrize("fail_in", [(TensorDict, "memmap"), (DatasetCard, "save")])
 def test_interrupted_save_leaves_old_dataset_intact(tmp_path, monkeypatch, fail_in):
     target = tmp_path / "ds"
     old = make_dataset(seed=0).save(target)
     old_obs = old.td["observation"].clone()
-    real = getattr(dataset_module, fail_in)
+    real = getattr(*fail_in)
 
     def write_then_fail(*args, **kwargs):
         real(*args, **kwargs)  # part of the new dataset is on disk in the temp dir ...
         raise OSError("disk full")  # ... then the write dies
 
-    monkeypatch.setattr(dataset_module, fail_in, write_then_fail)
+    monkeypatch.setattr(*fail_in, write_then_fail)
     with pytest.raises(OSError, match="disk full"):
         make_dataset(seed=1).save(target, overwrite=True)
     monkeypatch.undo()
@@ -210,26 +197,6 @@ def test_expert_dataset_has_no_action(tmp_path):
         OfflineDataset.load(tmp_path / "expert", expert=False)
 
 
-def test_set_new_key_persists(tmp_path):
-    make_dataset().save(tmp_path / "ds")
-    ds = OfflineDataset.load(tmp_path / "ds", writable=True)
-    weight = torch.linspace(-3, 1, len(ds))
-    ds.set(EXPERT_LOG_WEIGHT, weight)  # [N] stored as [N, 1]
-    assert ds.td[EXPERT_LOG_WEIGHT].shape == (len(ds), 1)
-    assert ds.is_memmap()
-    reloaded = OfflineDataset.load(tmp_path / "ds", writable=True)
-    torch.testing.assert_close(reloaded.td[EXPERT_LOG_WEIGHT], weight.unsqueeze(-1))
-    assert reloaded.card.entries[EXPERT_LOG_WEIGHT] == {"dtype": "float32", "shape": [1]}
-    reloaded.set(EXPERT_LOG_WEIGHT, torch.zeros(len(ds), 1))  # in place into the memmap file
-    torch.testing.assert_close(
-        OfflineDataset.load(tmp_path / "ds").td[EXPERT_LOG_WEIGHT], torch.zeros(len(ds), 1)
-    )
-    with pytest.raises(DatasetError, match="non-finite"):
-        ds.set(EXPERT_LOG_WEIGHT, torch.full((len(ds), 1), float("nan")))
-    with pytest.raises(DatasetError, match=r"shape \[51, \.\.\.\]"):
-        ds.set(EXPERT_LOG_WEIGHT, torch.zeros(3, 1))
-
-
 def test_loaded_dataset_is_read_only(tmp_path):
     """A user's dataset is never written by loading it: in-place changes stay in memory."""
     make_dataset().save(tmp_path / "ds")
@@ -237,18 +204,9 @@ def test_loaded_dataset_is_read_only(tmp_path):
     ds = OfflineDataset.load(tmp_path / "ds")
     ds.td["observation"].zero_()  # copy-on-write: this process only
     assert float(ds.td["observation"].abs().sum()) == 0.0
-    with pytest.raises(DatasetError, match="read-only.*writable=True") as err:
-        ds.set(EXPERT_LOG_WEIGHT, torch.zeros(len(ds), 1))
-    assert str(tmp_path / "ds") in str(err.value)
     del ds
     after = {p: p.read_bytes() for p in sorted((tmp_path / "ds").rglob("*")) if p.is_file()}
     assert after == before
-
-
-def test_set_in_memory_dataset():
-    ds = make_dataset()
-    ds.set("skill_label", torch.arange(len(ds)))
-    assert ds.td["skill_label"].tolist() == list(range(len(ds)))
 
 
 # ---------------------------------------------------------------------------- refusals
@@ -433,34 +391,37 @@ def test_validate_pair(tmp_path):
 
 def test_sampler_shapes_and_initial_rows(tmp_path):
     ds = make_dataset().save(tmp_path / "ds")
-    batch = ds.sampler(32, seed=0, device="cpu").sample()
+    batch = _sampler(ds, 32, seed=0, device="cpu").sample()
     assert batch.batch_size == (32,)
     assert batch["initial"].batch_size == (32,)
     assert set(batch["initial"].keys()) == {"observation", "pos", "vel"}
     assert batch["next", "reward"].shape == (32, 1)
     torch.testing.assert_close(batch["observation"], ds.td["observation"][batch["index"]])
-    starts = ds.td["observation"][ds.initial_indices()]
+    starts = ds.td["observation"][_starts(ds)]
     match = (batch["initial", "observation"][:, None] == starts[None]).all(-1)
     assert match.any(-1).all()  # every initial state is an episode start
     assert batch.device == torch.device("cpu")
 
 
-def test_sampler_determinism_and_iteration(tmp_path):
+def test_sampler_determinism(tmp_path):
     ds = make_dataset().save(tmp_path / "ds")
-    a = [b["index"] for b in itertools.islice(ds.sampler(16, seed=1), 3)]
-    b = [b["index"] for b in itertools.islice(ds.sampler(16, seed=1), 3)]
-    c = [b["index"] for b in itertools.islice(ds.sampler(16, seed=2), 3)]
+
+    def indices(seed):
+        sampler = _sampler(ds, 16, seed=seed)
+        return [sampler.sample()["index"] for _ in range(3)]
+
+    a, b, c = indices(1), indices(1), indices(2)
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     assert not all(torch.equal(x, y) for x, y in zip(a, c, strict=True))
-    i1 = ds.sampler(16, seed=1).sample()["initial", "observation"]
-    i2 = ds.sampler(16, seed=1).sample()["initial", "observation"]
+    i1 = _sampler(ds, 16, seed=1).sample()["initial", "observation"]
+    i2 = _sampler(ds, 16, seed=1).sample()["initial", "observation"]
     torch.testing.assert_close(i1, i2)
 
 
 def test_sampler_reads_the_memmap_without_copy(tmp_path):
     ds = make_dataset().save(tmp_path / "ds")
-    assert ds.is_memmap()
-    sampler = ds.sampler(8, seed=0, keys=["observation", ("next", "observation")])
+    assert _is_memmap(ds)
+    sampler = _sampler(ds, 8, seed=0, keys=["observation", ("next", "observation")])
     stored = sampler.storage_td["observation"]
     assert isinstance(stored, MemoryMappedTensor)
     assert stored.data_ptr() == ds.td["observation"].data_ptr()
@@ -468,17 +429,7 @@ def test_sampler_reads_the_memmap_without_copy(tmp_path):
     batch = sampler.sample()
     assert (batch["observation"] == 7.0).all()
     assert set(batch.keys()) == {"observation", "next", "index", "initial"}
-    assert (
-        OfflineDataset.load(tmp_path / "ds", validate=False).td["observation"][0, 0] != 7.0
-    )  # the file is unchanged
-
-
-def test_sampler_without_replacement_covers_epoch():
-    ds = make_dataset()
-    sampler = ds.sampler(17, seed=0, replacement=False, with_initial=False)
-    seen = torch.cat([sampler.sample()["index"] for _ in range(3)])
-    assert sorted(seen.tolist()) == list(range(51))
-    assert "initial" not in sampler.sample().keys()
+    assert OfflineDataset.load(tmp_path / "ds").td["observation"][0, 0] != 7.0  # file unchanged
 
 
 # ---------------------------------------------------------------------------- normalisation
@@ -489,48 +440,17 @@ def test_normalization_stats_and_floor():
     td = td.exclude("source")
     td["pos"][:, 1] = 3.0  # a constant feature
     ds = OfflineDataset.from_tensordict(td, episode_length=10)  # "observation" only
-    stats = compute_normalization(ds, ["observation", "pos"], chunk_size=7)
+    stats = compute_normalization(ds.td, ["observation", "pos"], chunk_size=7)
     torch.testing.assert_close(stats["observation"][0], td["observation"].mean(0))
     torch.testing.assert_close(stats["observation"][1], td["observation"].std(0, unbiased=False))
     assert stats["pos"][1][1] == pytest.approx(1e-6)
-    torch.testing.assert_close(ds.normalization["observation"][0], stats["observation"][0])
-
-
-def test_observation_normalizer_buffers_and_other_dataset_stats():
-    expert = make_dataset(expert=True, seed=5)
-    offline = make_dataset(seed=6)
-    norm = ObservationNormalizer.from_dataset(expert, ["vel"], ["vel_std"])
-    assert set(norm.state_dict()) == {"vel_loc", "vel_scale"}
-    out = norm(offline.td[:10].clone())
-    mean, std = expert.normalization["vel"]
-    torch.testing.assert_close(out["vel_std"], (offline.td["vel"][:10] - mean) / std)
-    torch.testing.assert_close(out["vel"], offline.td["vel"][:10])  # input untouched
-    # stats travel in state_dict
-    fresh = ObservationNormalizer({"vel": (torch.zeros(3), torch.ones(3))}, ["vel"], ["vel_std"])
-    fresh.load_state_dict(norm.state_dict())
-    torch.testing.assert_close(fresh(offline.td[:10].clone())["vel_std"], out["vel_std"])
-    # in place, and as TorchRL transforms
-    inplace = ObservationNormalizer(expert.normalization, ["pos"])
-    td = inplace(offline.td[:4].clone())
-    ref = (offline.td["pos"][:4] - expert.normalization["pos"][0]) / expert.normalization["pos"][1]
-    torch.testing.assert_close(td["pos"], ref)
-    transformed = inplace.to_transform()(offline.td[:4].clone())
-    torch.testing.assert_close(transformed["pos"], ref)
-    # nested keys fall back to the stats of their last component
-    nested = ObservationNormalizer(expert.normalization, [("next", "pos")])
-    assert set(nested.state_dict()) == {"next__pos_loc", "next__pos_scale"}
-    out = nested(offline.td[:4].clone())
-    ref_next = (offline.td["next", "pos"][:4] - expert.normalization["pos"][0]) / (
-        expert.normalization["pos"][1]
-    )
-    torch.testing.assert_close(out["next", "pos"], ref_next)
-    with pytest.raises(KeyError, match="action"):
-        ObservationNormalizer(expert.normalization, ["action"])
+    card_mean = torch.tensor(ds.card.normalization["observation"]["mean"])
+    torch.testing.assert_close(card_mean, stats["observation"][0])
 
 
 def test_chunks_cover_dataset():
     ds = make_dataset()
-    parts = list(chunks(ds, 20))
+    parts = list(chunks(ds.td, 20))
     assert [p.shape[0] for p in parts] == [20, 20, 11]
     torch.testing.assert_close(torch.cat([p["observation"] for p in parts]), ds.td["observation"])
     with pytest.raises(ValueError, match="positive"):

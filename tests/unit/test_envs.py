@@ -188,7 +188,7 @@ def test_dm_control_env_step() -> None:
     assert set(OBSERVATION_KEYS) <= set(ts.observation)
     physics = env.physics
     assert physics.named.data.qpos["FL_HFE"].shape == (1,)
-    assert abs(physics.base_height() - 0.23) < 0.03
+    assert abs(physics.data.qpos[2] - 0.23) < 0.03  # the base height
     n = 0
     while not ts.last():
         ts = env.step(np.zeros(12))
@@ -211,14 +211,15 @@ def test_render_rollout_frames(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_reference_gait_and_family_over_20_seeds() -> None:
-    from doi_torchrl.envs.gaits import GAIT_FAMILY, gait_table
+    from doi_torchrl.envs import GAIT_FAMILY
 
-    rows = gait_table(GAIT_FAMILY, num_envs=20, seed=0)
-    for row in rows:
-        assert row["falls"] == 0, row
-        assert row["mean_vx"] >= 0.8, row
-    ref = next(r for r in rows if abs(r["base_height"] - 0.24) < 1e-6)
-    assert abs(ref["mean_vx"] - 1.0) <= 0.1, ref
+    for params in GAIT_FAMILY:  # 20 envs, one episode each: no falls, about 1 m/s
+        env = Solo12Env(num_envs=20, device="cpu", seed=0)
+        with torch.no_grad():
+            ro = env.rollout(250, TrotGait.for_env(env, **params), break_when_any_done=False)
+        assert not ro["next", "terminated"].any(), params
+        vx = float(ro["next", "base_linvel"][..., 0].mean())
+        assert vx >= 0.8 and (params != {"base_height": 0.24} or abs(vx - 1.0) <= 0.1), params
 
 
 def test_domain_randomisation_options() -> None:

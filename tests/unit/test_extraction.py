@@ -6,8 +6,8 @@ import torch
 from tensordict import TensorDict
 
 from doi_torchrl.config import ExtractionConfig
+from doi_torchrl.data.sampling import SkillWeightedSampler
 from doi_torchrl.pipeline.stages import train_policy
-from doi_torchrl.trainers import SkillWeightedSampler
 from support.data import bc_task
 
 
@@ -61,8 +61,8 @@ def test_train_policy_fits_with_dropout_and_returns_an_acting_policy():
     action = torch.where(torch.arange(n)[:, None] % 2 == 0, 0.6, -0.6).expand(n, 2)
     td = TensorDict({"observation": obs, "action": action.clone()}, [n])
     log_w = torch.stack([(action[:, 0] > 0).float(), (action[:, 0] < 0).float()], -1).log()
-    cfg, data = bc_task(td, bc_steps=300)
-    actor = train_policy(cfg, data, log_w, torch.device("cpu"), ExtractionConfig(), seed=0)
+    preset, data = bc_task(td, bc_steps=300)
+    actor = train_policy(data, log_w, preset, ExtractionConfig(), seed=0, progress=False)
     net = actor.module[0].module
     assert not actor.training and net.body.dropout == 0.3
     probe = torch.randn(8, 3)

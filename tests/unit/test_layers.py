@@ -43,7 +43,7 @@ def test_a_task_importing_a_stage_breaks_the_contract(tmp_path):
     copy = tmp_path / "src" / "doi_torchrl"
     shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
     task = copy / "tasks" / "pointmaze.py"
-    task.write_text(task.read_text() + "\nfrom doi_torchrl.pipeline.stages import expert_stage\n")
+    task.write_text(task.read_text() + "\nfrom doi_torchrl.pipeline.stages import train_policy\n")
     proc = lint_imports(tmp_path / "src", tmp_path)
     assert proc.returncode != 0
     assert "Layers run one way BROKEN" in proc.stdout

@@ -20,11 +20,9 @@ def test_eta_l1_identical_disjoint_and_single():
         disjoint[z * 4 : (z + 1) * 4, z] = 3.0
     torch.testing.assert_close(M.eta_l1_distance(disjoint), torch.tensor(2.0))
     assert M.eta_l1_distance(torch.rand(n, 1)) == 0
-    d = M.pairwise_eta_l1(torch.tensor([[0.0, 1.0, 2.0], [2.0, 1.0, 0.0]]))
-    torch.testing.assert_close(d, torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 1.0], [2.0, 1.0, 0.0]]))
-    torch.testing.assert_close(
-        M.eta_l1_distance(torch.tensor([[0.0, 1.0, 2.0]] * 2)), d.mean() * 9 / 6
-    )
+    # pairwise E|η_i − η_j|: 1 (0, 1), 2 (0, 2), 1 (1, 2)
+    eta = torch.tensor([[0.0, 1.0, 2.0], [2.0, 1.0, 0.0]])
+    torch.testing.assert_close(M.eta_l1_distance(eta), torch.tensor(4.0 / 3))
 
 
 def test_kl_estimate_matches_kl_of_distributions():
@@ -38,12 +36,14 @@ def test_kl_estimate_matches_kl_of_distributions():
 
 
 def test_effective_sample_size_and_max_weight():
+    from doi_torchrl.metrics.weights import weight_diagnostics
+
     n = 10
     w = torch.stack([torch.ones(n), torch.nn.functional.one_hot(torch.tensor(3), n).float()], -1)
     torch.testing.assert_close(M.effective_sample_size(w), torch.tensor([1.0, 1.0 / n]))
-    torch.testing.assert_close(M.max_weight(w), torch.tensor([1.0, float(n)]))
     assert M.effective_sample_size(torch.zeros(n)) == 0
-    diag = M.weight_diagnostics(w, prefix="eta/")
+    diag = weight_diagnostics(w, prefix="eta/")
+    assert diag["eta/max_weight/0"] == pytest.approx(1.0)
     assert diag["eta/ess/1"] == pytest.approx(0.1) and diag["eta/max_weight/1"] == pytest.approx(n)
     assert diag["eta/ess_min"] == pytest.approx(0.1) and "eta/eta_l1" in diag
 
@@ -66,20 +66,12 @@ def test_successor_features_closed_form_and_mask():
         M.successor_features(feats, gamma, valid[..., :2])
 
 
-def test_task_metrics():
-    returns = torch.tensor([[100.0, 120.0], [50.0, 50.0]])
-    out = M.task_metrics(returns, 200.0, prefix="eval/")
-    assert out["eval/return_pct/0"] == pytest.approx(55.0)
-    assert out["eval/return_pct/1"] == pytest.approx(25.0)
-    assert out["eval/return_pct_mean"] == pytest.approx(40.0)
-    assert out["eval/return_pct_min"] == pytest.approx(25.0)
+def test_return_percent_of_expert():
     torch.testing.assert_close(
         M.return_percent_of_expert(torch.tensor(50.0), 200.0), torch.tensor(25.0)
     )
     with pytest.raises(ValueError):
         M.return_percent_of_expert(torch.tensor(1.0), 0.0)
-    heights = torch.tensor([[0.2, 0.2], [0.3, 0.3]])
-    torch.testing.assert_close(M.skill_spread(heights), torch.tensor(0.05))
 
 
 # ------------------------------------------------------------------ metrics.json / history.json
@@ -179,14 +171,15 @@ def test_run_metrics_round_trips_the_recipes_file_exactly(tmp_path):
     ],
 )
 def test_run_metrics_names_the_file_and_the_key(tmp_path, change, message):
-    from doi_torchrl.metrics import MetricsFileError, RunMetrics
+    from doi_torchrl.io import ReadBackError
+    from doi_torchrl.metrics import RunMetrics
 
     raw = _doi_metrics()
     change(raw)
     path = tmp_path / "run" / "metrics.json"
     path.parent.mkdir()
     path.write_text(json.dumps(raw))
-    with pytest.raises(MetricsFileError, match=rf"run/metrics\.json: .*{message}"):
+    with pytest.raises(ReadBackError, match=rf"run/metrics\.json: .*{message}"):
         RunMetrics.read(path)
 
 
@@ -219,24 +212,23 @@ def test_run_metrics_of_a_task_without_solo12_quantities_leaves_them_out(tmp_pat
 
 
 def test_unreadable_metrics_and_history_name_the_file(tmp_path):
-    from doi_torchrl.metrics import MetricsFileError, RunHistory, RunMetrics
+    from doi_torchrl.io import ReadBackError
+    from doi_torchrl.metrics import RunHistory, RunMetrics
 
     bad = tmp_path / "metrics.json"
     bad.write_bytes(b"\xff\xfe not json")
-    with pytest.raises(MetricsFileError, match=r"metrics\.json"):
+    with pytest.raises(ReadBackError, match=r"metrics\.json"):
         RunMetrics.read(bad)
     bad.write_text("[1, 2]")
-    with pytest.raises(MetricsFileError, match=r"metrics\.json: expected a JSON object"):
+    with pytest.raises(ReadBackError, match=r"metrics\.json: expected a JSON object"):
         RunMetrics.read(bad)
     h = tmp_path / "history.json"
     h.write_text(json.dumps({"iteration": [1, 2], "multiplier": [[0.5, 0.5]] * 2}))
-    with pytest.raises(
-        MetricsFileError, match=r"history\.json: missing required key 'kl_estimate'"
-    ):
+    with pytest.raises(ReadBackError, match=r"history\.json: missing required key 'kl_estimate'"):
         RunHistory.read(h)
     curves = {"iteration": [1, 2], "multiplier": [[0.5, 0.5]] * 2, "kl_estimate": [[1.0]] * 2}
     h.write_text(json.dumps({**curves, "eta_l1": [0.1, 0.2]}))
-    with pytest.raises(MetricsFileError, match=r"'kl_estimate' must have shape .*\[2, 1\]"):
+    with pytest.raises(ReadBackError, match=r"'kl_estimate' must have shape .*\[2, 1\]"):
         RunHistory.read(h, num_skills=2)
     hist = RunHistory.read(h, num_skills=None)
     assert hist.columns == {"eta_l1": [0.1, 0.2]} and hist.to_dict()["eta_l1"] == [0.1, 0.2]

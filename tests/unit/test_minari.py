@@ -64,7 +64,7 @@ def test_flat_dataset_layout():
     _create("test/flat-v0", buffers)
     ds = from_minari("test/flat-v0")
     td = ds.td
-    assert len(ds) == 16 and ds.num_episodes == 3 and ds.card.observation_keys == []
+    assert len(ds) == 16 and ds.card.num_episodes == 3 and ds.card.observation_keys == []
     assert td["episode"].tolist() == [0] * 5 + [1] * 7 + [2] * 4
     assert td["is_init"].reshape(-1).nonzero().reshape(-1).tolist() == [0, 5, 12]
     first = buffers[1]

@@ -14,9 +14,7 @@ from doi_torchrl.envs.pointmaze_eval import (  # noqa: E402
     evaluate_pointmaze_skills,
     json_metrics,
     plot_trajectories,
-    route_mass,
     route_shares,
-    transition_routes,
     write_pointmaze_videos,
 )
 from doi_torchrl.models import make_actor  # noqa: E402
@@ -98,20 +96,6 @@ def test_failed_episodes_count_by_the_route_taken_or_none():
     assert maze.classify_route(np.stack([start, start + 0.1])) == -1
     top = np.stack([maze.cell_to_xy((maze.route_rows[0], j)) for j in range(1, 4)])
     assert maze.classify_route(top) == 0
-
-
-def test_weighted_route_mass_of_transitions():
-    top = MAZE.cell_to_xy((MAZE.route_rows[0], 2))
-    bottom = MAZE.cell_to_xy((MAZE.route_rows[1], 3))
-    start = MAZE.cell_to_xy(MAZE.start)
-    routes = transition_routes(MAZE, np.stack([top, bottom, start, bottom]))
-    assert routes.tolist() == [0, 1, -1, 1]
-    weights = torch.tensor([[1.0, 0.0], [1.0, 2.0], [2.0, 0.0], [0.0, 2.0]])
-    mass = route_mass(weights, routes, 2)
-    assert mass[0] == {"route_0": 0.25, "route_1": 0.25, "none": 0.5}
-    assert mass[1] == {"route_0": 0.0, "route_1": 1.0, "none": 0.0}
-    with pytest.raises(ValueError, match=r"weights must be \[N=4, K\]"):
-        route_mass(weights[:3], routes, 2)
 
 
 def test_untrained_actor_deterministic_rollouts_and_plot(tmp_path):

@@ -6,7 +6,14 @@ import os
 import pytest
 
 from doi_torchrl.io import LockedError
-from doi_torchrl.pipeline.runs import open_run_dir, prepare_out_dir, wandb_configured
+from doi_torchrl.pipeline.runs import open_run_dir, wandb_configured
+
+
+def prepare_out_dir(out_dir, signature: dict, overwrite: bool) -> bool:
+    """:func:`open_run_dir`, the lock released at once: whether it resumes."""
+    lock, resumed = open_run_dir(out_dir, signature, overwrite)
+    lock.release()
+    return resumed
 
 
 def test_prepare_out_dir_resumes_same_and_names_keys_present_on_one_side(tmp_path):

@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from doi_torchrl.objectives.skill_discriminator import SkillDiscriminatorLoss, fresh_copies
+from doi_torchrl.objectives.skill_discriminator import SkillDiscriminatorLoss, _fresh_copies
 
 B, D, Z = 16, 4, 3
 
@@ -98,7 +98,7 @@ def test_fresh_copies_refuses_modules_without_reset():
             return x @ self.table
 
     with pytest.raises(ValueError, match="reset_parameters"):
-        fresh_copies(TensorDictModule(Custom(), ["feat"], ["logits"]), 2)
+        _fresh_copies(TensorDictModule(Custom(), ["feat"], ["logits"]), 2)
 
 
 def test_bad_inputs_fail_with_the_key_name():

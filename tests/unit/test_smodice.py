@@ -5,8 +5,9 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-from doi_torchrl.objectives import SMODICELoss, dataset_log_weights
+from doi_torchrl.objectives import SMODICELoss
 from doi_torchrl.objectives.functional import normalize_log_weights
+from doi_torchrl.objectives.smodice import dataset_log_weights
 from support.tabular import (
     aggregate_occupancy,
     bellman_flow_violation,

@@ -16,20 +16,18 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 from torchrl.record.loggers.csv import CSVLogger
 
+from doi_torchrl.data.sampling import SkillWeightedSampler
 from doi_torchrl.io import ReadBackError
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.smodice import SMODICELoss
 from doi_torchrl.objectives.state_discriminator import StateDiscriminatorLoss
 from doi_torchrl.trainers import (
     DOITrainer,
-    SkillWeightedSampler,
     extract_policy,
-    logged_scalars,
     precompute_expert_log_weights,
     train_loss,
-    train_smodice,
-    train_state_discriminator,
 )
+from doi_torchrl.trainers.loop import logged_scalars
 from support import tabular as tb
 from support.tabular import multimodal_doi_problem, tabular_doi_loss
 
@@ -244,7 +242,7 @@ def test_bad_arguments(problem):
 
 
 def test_smodice_pretraining_and_expert_log_weights(problem):
-    """train_smodice on the full batch recovers the exact expert ratios; they get stored."""
+    """train_loss on SMODICE's full batch recovers the exact expert ratios; they get stored."""
     mdp = problem.mdp
     reward = tb.smodice_reward(tb.multimodal_expert(mdp), problem.d_o)
     td = tb.transitions_tensordict(mdp, reward=reward)
@@ -256,7 +254,7 @@ def test_smodice_pretraining_and_expert_log_weights(problem):
         def sample(self):
             return td
 
-    hist = train_smodice(loss, Full(), 800, lr=0.05, progress=False, device="cpu")
+    hist = train_loss(loss, Full(), 800, lr=0.05, progress=False, device="cpu")
     assert hist["loss_value"][-1] < hist["loss_value"][0]
     log_w = precompute_expert_log_weights(loss, td, chunk_size=7, device="cpu")
     assert log_w.shape == (td.shape[0], 1) and "expert_log_weight" in td.keys()
@@ -277,7 +275,7 @@ def test_state_discriminator_pretraining_learns_the_log_ratio():
 
     disc = TensorDictModule(nn.Linear(1, 1), ["x"], ["logit"])
     loss = StateDiscriminatorLoss(disc, gradient_penalty=0.0)
-    hist = train_state_discriminator(loss, Pairs(), 300, lr=0.05, progress=False, device="cpu")
+    hist = train_loss(loss, Pairs(), 300, lr=0.05, progress=False, device="cpu")
     assert hist["step"] == [0, 100, 200, 299]  # every log_every steps from 0, and the last
     assert hist["accuracy"][-1] > 0.8
     assert float(disc.module.weight.detach()) > 0.5  # the logit grows toward the expert mean

@@ -1,29 +1,13 @@
-"""The PointMaze datasets D_E and D_O, collected the way D4RL's maze datasets were, as Minari
-datasets.
+"""The PointMaze datasets, collected the way D4RL's maze datasets were, as Minari datasets.
 
-A waypoint planner over the maze cells plus the PD controller of
-:mod:`doi_torchrl.envs.pointmaze` drives the point; every episode starts at the maze's start
-cell (the env's reset, position noise included) and ends when the point reaches the goal
-(``terminated``), at the time limit or where its source's budget runs out (``truncated``).
-
-- **D_E** (states only, card kind ``"expert"``): the scripted expert from the start to the
-  goal, each episode on one route drawn uniformly (per-transition ``route``).
-- **D_O** (card order = ``source`` ids):
-
-  * ``coverage``: the controller towards random goal cells (uniform over the free cells),
-    re-drawn each time the point reaches one — coverage of the whole maze;
-  * ``noisy``: the same with i.i.d. Gaussian action noise (``noise_std``), clipped to [-1, 1];
-  * ``random``: uniform random actions in [-1, 1];
-  * ``expert``: 1/160 of the transitions (whole episodes, at least one) from the expert.
-
-  ``coverage`` takes what the fixed fractions leave (about 0.49).
-
-Both are built as :class:`~doi_torchrl.data.OfflineDataset` (validated) and written with
-:func:`~doi_torchrl.data.to_minari` (the env spec included, so ``recover_environment`` gives
-the maze). Keys follow :func:`~doi_torchrl.data.from_minari`'s naming: ``obs_observation``
-``(x, y, vx, vy)`` (the policy's observation), ``achieved_goal`` ``(x, y)`` (the projection
-read by both discriminators), ``desired_goal``, and ``observation`` their concatenation.
-Everything is fixed by ``seed`` (numpy generators and per-episode env seeds drawn from it).
+A waypoint planner plus :class:`~doi_torchrl.envs.pointmaze.PDController` drives the point from
+the start; an episode ends at the goal (``terminated``), the time limit or its source's budget
+(``truncated``). D_E (states only): the scripted expert on one route drawn per episode
+(``route``). D_O (card order = ``source`` ids): ``coverage`` (towards uniformly drawn free cells,
+re-drawn on arrival; the rest after the fixed fractions), ``noisy`` (plus Gaussian action noise),
+``random`` (uniform actions) and ``expert`` (1/160, whole episodes). Keys: ``obs_observation``
+``(x, y, vx, vy)`` (the policy's), ``achieved_goal`` ``(x, y)`` (the discriminators'),
+``desired_goal`` and ``observation``, their concatenation. ``seed`` fixes everything.
 """
 
 from __future__ import annotations
@@ -50,22 +34,15 @@ from doi_torchrl.envs.pointmaze import (
     run_episode,
 )
 
-__all__ = [
-    "OFFLINE_SOURCES",
-    "POINTMAZE_PRESETS",
-    "POLICY_OBSERVATION_KEY",
-    "PROJECTION_KEY",
-    "PointMazeCollection",
-    "PointMazePreset",
-    "collect_pointmaze",
-    "dataset_ids",
-]
+__all__ = ["POLICY_OBSERVATION_KEY", "PROJECTION_KEY", "collect_pointmaze", "dataset_ids"]
 
 #: The policy observes ``(x, y, vx, vy)``; both discriminators read ``(x, y)``.
 POLICY_OBSERVATION_KEY = "obs_observation"
 PROJECTION_KEY = "achieved_goal"
+#: The order from_minari gives PointMaze's Dict space (its sorted entry names).
+_FEATURE_KEYS = ("achieved_goal", "desired_goal", POLICY_OBSERVATION_KEY)
 #: D_O's sources in card order: name -> (fraction or None for the remainder, params).
-OFFLINE_SOURCES: dict[str, tuple[float | None, dict[str, float]]] = {
+_OFFLINE_SOURCES: dict[str, tuple[float | None, dict[str, float]]] = {
     "coverage": (None, {}),
     "noisy": (0.25, {"noise_std": 0.5}),
     "random": (0.25, {"low": -1.0, "high": 1.0}),
@@ -102,17 +79,14 @@ class PointMazeCollection:
     seconds: dict[str, float]
 
 
-def dataset_ids(preset: str, seed: int, namespace: str = "doi_torchrl") -> tuple[str, str]:
-    """``(expert_id, offline_id)``: ``<namespace>/pointmaze/<preset>-seed<seed>-<kind>-v0``."""
-    base = f"{namespace}/pointmaze/{preset}-seed{seed}"
+def dataset_ids(preset: str, seed: int) -> tuple[str, str]:
+    """``(expert_id, offline_id)``: ``doi_torchrl/pointmaze/<preset>-seed<seed>-<kind>-v0``."""
+    base = f"doi_torchrl/pointmaze/{preset}-seed{seed}"
     return f"{base}-expert-v0", f"{base}-offline-v0"
 
 
 def _coverage_policy(
-    maze: RouteMaze,
-    rng: np.random.Generator,
-    controller: PDController,
-    noise_std: float = 0.0,
+    maze: RouteMaze, rng: np.random.Generator, controller: PDController, noise_std: float = 0.0
 ) -> Callable[[dict[str, np.ndarray], int], np.ndarray]:
     free = maze.free_cells
     tables = {c: maze.distances_to(c) for c in free}
@@ -139,27 +113,25 @@ def _random_policy(rng: np.random.Generator, low: float, high: float) -> Callabl
 
 def _episode_td(ep: dict[str, Any], *, source: int, route: int, with_actions: bool) -> TensorDict:
     steps = len(ep["actions"])
-    obs = ep["observations"]
-    names = {"achieved_goal": "achieved_goal", "desired_goal": "desired_goal"}
-    names["observation"] = POLICY_OBSERVATION_KEY
-    data: dict[Any, Any] = {}
-    for entry, key in names.items():
-        value = torch.as_tensor(obs[entry], dtype=torch.float32)
-        data[key] = value[:-1]
-        data[("next", key)] = value[1:]
+    td = TensorDict({}, batch_size=[steps])
+    for entry, key in (
+        ("achieved_goal", "achieved_goal"),
+        ("desired_goal", "desired_goal"),
+        ("observation", POLICY_OBSERVATION_KEY),
+    ):
+        value = torch.as_tensor(ep["observations"][entry], dtype=torch.float32)
+        td.set(key, value[:-1])
+        td.set(("next", key), value[1:])
     if with_actions:
-        data["action"] = torch.as_tensor(ep["actions"], dtype=torch.float32)
-    data[("next", "reward")] = torch.as_tensor(ep["rewards"], dtype=torch.float32).reshape(-1, 1)
-    data[("next", "terminated")] = torch.as_tensor(ep["terminations"]).reshape(-1, 1)
-    data[("next", "truncated")] = torch.as_tensor(ep["truncations"]).reshape(-1, 1)
-    data["source"] = torch.full((steps,), source, dtype=torch.int64)
-    data["route"] = torch.full((steps,), route, dtype=torch.int64)
+        td.set("action", torch.as_tensor(ep["actions"], dtype=torch.float32))
+    td.set(("next", "reward"), torch.as_tensor(ep["rewards"], dtype=torch.float32).reshape(-1, 1))
+    td.set(("next", "terminated"), torch.as_tensor(ep["terminations"]).reshape(-1, 1))
+    td.set(("next", "truncated"), torch.as_tensor(ep["truncations"]).reshape(-1, 1))
+    td.set("source", torch.full((steps,), source, dtype=torch.int64))
+    td.set("route", torch.full((steps,), route, dtype=torch.int64))
     is_init = torch.zeros(steps, 1, dtype=torch.bool)
     is_init[0] = True
-    data["is_init"] = is_init
-    td = TensorDict({}, batch_size=[steps])
-    for key, value in data.items():
-        td.set(key, value)
+    td.set("is_init", is_init)
     return td
 
 
@@ -169,25 +141,13 @@ def _finish(parts: list[TensorDict]) -> TensorDict:
     return td
 
 
-def _feature_keys() -> list[str]:
-    # the order from_minari gives PointMaze's Dict space (its sorted entry names)
-    return ["achieved_goal", "desired_goal", POLICY_OBSERVATION_KEY]
-
-
 def collect_pointmaze(
-    preset: str | PointMazePreset = "tiny",
-    seed: int = 0,
-    *,
-    maze: RouteMaze | None = None,
-    namespace: str = "doi_torchrl",
-    overwrite: bool = False,
+    preset: str | PointMazePreset = "tiny", seed: int = 0, *, overwrite: bool = False
 ) -> PointMazeCollection:
-    """Collect D_E and D_O on ``maze`` (default :func:`route_maze`) into the local Minari store.
-
-    Returns the two dataset ids (:func:`dataset_ids`), sizes, the expert's success rate and
-    route shares in D_E, and the collection times. ``overwrite`` replaces datasets of the same
-    ids that this function wrote before.
-    """
+    """Collect D_E and D_O on :func:`~doi_torchrl.envs.pointmaze.route_maze` into the local
+    Minari store (ids :func:`dataset_ids`); ``overwrite`` replaces datasets of the same ids
+    written before. Returns the ids, sizes, the expert's success rate and route shares in D_E
+    and the times."""
     name = preset if isinstance(preset, str) else "custom"
     if isinstance(preset, str):
         if preset not in POINTMAZE_PRESETS:
@@ -195,11 +155,11 @@ def collect_pointmaze(
                 f"unknown PointMaze preset {preset!r}; known presets: {sorted(POINTMAZE_PRESETS)}"
             )
         preset = POINTMAZE_PRESETS[preset]
-    maze = maze or route_maze()
+    maze = route_maze()
     env = make_pointmaze_env(maze, max_episode_steps=preset.episode_steps)
     controller = PDController()
     ss_expert, ss_offline = np.random.SeedSequence(int(seed)).spawn(2)
-    expert_id, offline_id = dataset_ids(name, seed, namespace)
+    expert_id, offline_id = dataset_ids(name, seed)
     extra = {
         "maze_map": maze.as_map(),
         "routes": [list(map(list, r)) for r in maze.routes],
@@ -210,99 +170,86 @@ def collect_pointmaze(
         # reaching the goal on the time limit's last step is a real termination
         TERMINAL_AT_LIMIT: True,
     }
+    names = list(_OFFLINE_SOURCES)
+
+    def expert_episode(rng: np.random.Generator, source: int, with_actions: bool):
+        route = int(rng.integers(maze.num_routes))
+        policy = expert_policy(maze, route, controller)
+        ep = run_episode(env, policy, seed=int(rng.integers(2**31)))
+        return ep, _episode_td(ep, source=source, route=route, with_actions=with_actions), route
+
+    def dataset(parts: list[TensorDict], sources: list, **kwargs: Any) -> OfflineDataset:
+        return OfflineDataset.from_tensordict(
+            _finish(parts),
+            observation_keys=list(_FEATURE_KEYS),
+            sources=sources,
+            episode_length=preset.episode_steps,
+            seed=int(seed),
+            extra=extra,
+            **kwargs,
+        )
+
     seconds: dict[str, float] = {}
     try:
-        # ---------------------------------------------------------------- D_E
         rng = np.random.default_rng(ss_expert)
         start = time.perf_counter()
         parts, successes, routes = [], [], []
         for _ in range(preset.expert_episodes):
-            route = int(rng.integers(maze.num_routes))
-            ep = run_episode(
-                env, expert_policy(maze, route, controller), seed=int(rng.integers(2**31))
-            )
-            parts.append(_episode_td(ep, source=0, route=route, with_actions=False))
+            ep, td, route = expert_episode(rng, 0, False)
+            parts.append(td)
             successes.append(ep["success"])
             routes.append(route)
         seconds["expert"] = time.perf_counter() - start
-        expert = OfflineDataset.from_tensordict(
-            _finish(parts),
-            expert=True,
-            observation_keys=_feature_keys(),
-            sources=[{"name": "expert", "params": {"routes": "uniform per episode"}}],
-            episode_length=preset.episode_steps,
-            seed=int(seed),
-            extra=extra,
-        )
-        # ---------------------------------------------------------------- D_O
+        expert_source = {"name": "expert", "params": {"routes": "uniform per episode"}}
+        expert = dataset(parts, [expert_source], expert=True)
+
         rng = np.random.default_rng(ss_offline)
         total = preset.offline_transitions
-        names = list(OFFLINE_SOURCES)
-        budgets = {n: round(f * total) for n, (f, _) in OFFLINE_SOURCES.items() if f is not None}
+        budgets = {n: round(f * total) for n, (f, _) in _OFFLINE_SOURCES.items() if f is not None}
         start = time.perf_counter()
-        parts, counts = [], {}
         # the expert's share first: whole episodes until it holds at least its budget
         expert_parts, n_expert = [], 0
         while n_expert < max(1, budgets["expert"]):
-            route = int(rng.integers(maze.num_routes))
-            ep = run_episode(
-                env, expert_policy(maze, route, controller), seed=int(rng.integers(2**31))
-            )
-            expert_parts.append(
-                _episode_td(ep, source=names.index("expert"), route=route, with_actions=True)
-            )
+            ep, td, _ = expert_episode(rng, names.index("expert"), True)
+            expert_parts.append(td)
             n_expert += len(ep["actions"])
         budgets["expert"] = n_expert
         budgets["coverage"] = total - sum(budgets.values())
         if budgets["coverage"] < 1:
             raise ValueError(f"{total} offline transitions are too few for the composition")
+        parts = []
         for index, source in enumerate(names):
             if source == "expert":
                 parts += expert_parts
-                counts[source] = n_expert
                 continue
-            params = OFFLINE_SOURCES[source][1]
+            params = _OFFLINE_SOURCES[source][1]
             left = budgets[source]
             while left > 0:
                 if source == "random":
                     policy = _random_policy(rng, params["low"], params["high"])
                 else:
-                    policy = _coverage_policy(
-                        maze, rng, controller, noise_std=params.get("noise_std", 0.0)
-                    )
+                    policy = _coverage_policy(maze, rng, controller, params.get("noise_std", 0.0))
                 ep = run_episode(env, policy, seed=int(rng.integers(2**31)), max_steps=left)
                 parts.append(_episode_td(ep, source=index, route=-1, with_actions=True))
                 left -= len(ep["actions"])
-            counts[source] = budgets[source]
         seconds["offline"] = time.perf_counter() - start
-        offline = OfflineDataset.from_tensordict(
-            _finish(parts),
-            observation_keys=_feature_keys(),
-            sources=[
-                Source(n, dict(OFFLINE_SOURCES[n][1]), fraction=counts[n] / total) for n in names
-            ],
-            episode_length=preset.episode_steps,
-            seed=int(seed),
-            extra=extra,
+        offline = dataset(
+            parts,
+            [Source(n, dict(_OFFLINE_SOURCES[n][1]), fraction=budgets[n] / total) for n in names],
         )
         start = time.perf_counter()
-        info_keys = ["source", "episode", "route"]
-        to_minari(
-            expert,
-            expert_id,
-            env=env,
-            info_keys=info_keys,
-            overwrite=overwrite,
-            algorithm_name="scripted expert: waypoint planner + PD controller",
-        )
-        to_minari(
-            offline,
-            offline_id,
-            env=env,
-            info_keys=info_keys,
-            overwrite=overwrite,
-            algorithm_name="coverage/noisy/random/expert waypoint controllers",
-        )
+        for ds, dataset_id, algorithm in (
+            (expert, expert_id, "scripted expert: waypoint planner + PD controller"),
+            (offline, offline_id, "coverage/noisy/random/expert waypoint controllers"),
+        ):
+            to_minari(
+                ds,
+                dataset_id,
+                env=env,
+                info_keys=["source", "episode", "route"],
+                overwrite=overwrite,
+                algorithm_name=algorithm,
+            )
         seconds["write"] = time.perf_counter() - start
     finally:
         env.close()

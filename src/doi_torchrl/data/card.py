@@ -1,23 +1,13 @@
-"""The dataset card: ``metadata.json`` saved beside the memory-mapped data
-(docs/algorithm.md, "Data layout").
+"""The dataset card (``metadata.json`` beside the memory-mapped data) and :class:`DatasetError`.
 
-Fields (``format_version`` 1):
-
-- ``kind``: ``"offline"`` (transitions with actions) or ``"expert"`` (states only, no ``action``).
-- ``num_transitions``, ``num_episodes``: must match the data (checked on load).
-- ``episode_length``: the time limit (``None`` if there is none); a transition at that step must
-  be ``truncated``, never ``terminated``.
-- ``observation_keys``: the named feature keys, in the order in which they are concatenated
-  into ``"observation"`` (empty if ``"observation"`` is the only state key).
-- ``sources``: one :class:`Source` per data-collection policy; the per-transition ``source``
-  key (int64) indexes this list.
-- ``seed``, ``versions`` (package versions at creation), ``normalization`` (per observation key
-  ``{"mean": [...], "std": [...]}`` over the root states, std floored), ``extra`` (free-form).
-- ``entries`` (optional): per data key (nested keys joined with ``"/"``) its ``dtype`` and its
-  feature ``shape`` (all but the batch dimension), recorded at creation; the loader refuses
-  data whose dtype or shape differs. ``action_dim`` (optional): the width of ``action``.
-
-Every field is type-checked when a card is read; a wrong type names the field and the file.
+Fields (``format_version`` 1): ``kind`` (``"offline"``, or ``"expert"``: states only);
+``num_transitions`` and ``num_episodes`` (checked against the data); ``episode_length`` (the time
+limit or ``None``); ``observation_keys`` (the feature keys concatenated into ``"observation"``,
+in order); ``sources`` (one :class:`Source` per collection policy, indexed by the ``"source"``
+key); ``seed``; ``versions``; ``normalization`` (per observation key ``{"mean", "std"}`` over the
+root states); ``extra`` (free-form); ``action_dim`` and ``entries`` (per data key, nested keys
+joined by ``"/"``, its dtype and feature shape), both checked against the data. Every field is
+type-checked when a card is read; a wrong type names the field and the file.
 """
 
 from __future__ import annotations
@@ -32,22 +22,37 @@ from typing import Any
 
 from doi_torchrl.io import atomic_write_text
 
-from .errors import DatasetError
-
-__all__ = ["FORMAT_VERSION", "METADATA_FILE", "DatasetCard", "Source", "package_versions"]
+__all__ = ["DatasetCard", "DatasetError", "Source"]
 
 FORMAT_VERSION = 1
 METADATA_FILE = "metadata.json"
 KINDS = ("offline", "expert")
 
 
+class DatasetError(ValueError):
+    """Data that does not have the layout of docs/algorithm.md, "Data layout".
+
+    The message names the key, what was expected, what was found and the dataset's path
+    (``"<in-memory>"`` for one not saved); the same pieces are attributes.
+    """
+
+    def __init__(
+        self, problem: str, *, key: Any = None, expected: Any = None, found: Any = None, path=None
+    ) -> None:
+        self.problem, self.key, self.expected, self.found = problem, key, expected, found
+        self.path = "<in-memory>" if path is None else str(path)
+        parts = [problem]
+        if key is not None:
+            parts.append(f"key {key!r}")
+        if expected is not None or found is not None:
+            parts.append(f"expected {expected}, found {found}")
+        parts.append(f"dataset: {self.path}")
+        super().__init__("; ".join(parts))
+
+
 @dataclass
 class Source:
-    """One data-collection policy of a dataset.
-
-    ``params`` holds its parameters (e.g. gait height, noise scale), ``fraction`` its share of
-    the transitions and ``transitions`` its transition count.
-    """
+    """One collection policy: its ``params``, its share ``fraction`` and ``transitions`` count."""
 
     name: str
     params: dict[str, Any] = field(default_factory=dict)
@@ -57,7 +62,7 @@ class Source:
 
 @dataclass
 class DatasetCard:
-    """The metadata of one dataset (see the module docstring for the fields)."""
+    """The metadata of one dataset (the fields: the module docstring)."""
 
     num_transitions: int
     num_episodes: int
@@ -82,10 +87,8 @@ class DatasetCard:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, path: Any = None) -> DatasetCard:
-        """Parse a card, refusing unknown format versions and missing or ill-typed fields.
-
-        ``path`` is the card's file (or the dataset directory), named in every refusal.
-        """
+        """Parse a card, refusing unknown format versions, missing or ill-typed fields (each
+        refusal names ``path``)."""
         if not isinstance(data, dict):
             raise DatasetError(
                 f"{METADATA_FILE} does not hold a JSON object",
@@ -150,7 +153,7 @@ class DatasetCard:
         return cls(**kwargs, sources=sources)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write ``metadata.json`` into directory ``path`` atomically (temp file, then replace)."""
+        """Write ``<path>/metadata.json`` atomically."""
         atomic_write_text(json.dumps(self.to_dict(), indent=2), Path(path) / METADATA_FILE)
 
     @classmethod
@@ -160,15 +163,13 @@ class DatasetCard:
         if not target.is_file():
             raise DatasetError(f"no {METADATA_FILE} found", path=path)
         try:
-            text = target.read_bytes().decode("utf-8")
+            data = json.loads(target.read_bytes().decode("utf-8"))
         except UnicodeDecodeError as err:
             raise DatasetError(
                 f"{METADATA_FILE} is not UTF-8 text (byte {err.start}: {err.reason})", path=target
             ) from err
         except OSError as err:
             raise DatasetError(f"{METADATA_FILE} cannot be read ({err})", path=target) from err
-        try:
-            data = json.loads(text)
         except json.JSONDecodeError as err:
             raise DatasetError(f"{METADATA_FILE} is not valid JSON ({err})", path=target) from err
         return cls.from_dict(data, path=target)
@@ -187,7 +188,6 @@ def _is_list(x: Any, item: Any) -> bool:
 
 
 def _is_number_array(x: Any) -> bool:
-    """A number or a (nested) list of numbers."""
     return _is_number(x) or (isinstance(x, list) and all(_is_number_array(v) for v in x))
 
 
@@ -199,23 +199,31 @@ def _dict_of(check: Any) -> Any:
     return lambda x: isinstance(x, dict) and all(check(v) for v in x.values())
 
 
+def _is_str(x: Any) -> bool:
+    return isinstance(x, str)
+
+
+def _is_dict(x: Any) -> bool:
+    return isinstance(x, dict)
+
+
 _FIELD_TYPES = (
     ("num_transitions", _is_int, "int"),
     ("num_episodes", _is_int, "int"),
-    ("kind", lambda x: isinstance(x, str), "str"),
+    ("kind", _is_str, "str"),
     ("episode_length", _optional(_is_int), "int or null"),
-    ("observation_keys", lambda x: _is_list(x, lambda v: isinstance(v, str)), "list of str"),
+    ("observation_keys", lambda x: _is_list(x, _is_str), "list of str"),
     ("sources", lambda x: isinstance(x, list), "list of objects"),
     ("seed", _optional(_is_int), "int or null"),
-    ("versions", _dict_of(lambda v: isinstance(v, str)), "object of str"),
-    ("normalization", _dict_of(lambda v: isinstance(v, dict)), "object of {mean, std}"),
-    ("extra", lambda x: isinstance(x, dict), "object"),
+    ("versions", _dict_of(_is_str), "object of str"),
+    ("normalization", _dict_of(_is_dict), "object of {mean, std}"),
+    ("extra", _is_dict, "object"),
     ("action_dim", _optional(_is_int), "int or null"),
-    ("entries", _dict_of(lambda v: isinstance(v, dict)), "object of {dtype, shape}"),
+    ("entries", _dict_of(_is_dict), "object of {dtype, shape}"),
 )
 _SOURCE_TYPES = (
-    ("name", lambda x: isinstance(x, str), "str"),
-    ("params", lambda x: isinstance(x, dict), "object"),
+    ("name", _is_str, "str"),
+    ("params", _is_dict, "object"),
     ("fraction", _optional(_is_number), "number or null"),
     ("transitions", _optional(_is_int), "int or null"),
 )

@@ -1,85 +1,65 @@
-"""Sampling transitions (plus an ``"initial"`` sub-batch) straight from a dataset's TensorDict.
-
-:class:`TransitionSampler` wraps the dataset's (memory-mapped) TensorDict in TorchRL's
-``TensorStorage`` without copying it and draws batches with a ``TensorDictReplayBuffer``; a
-second buffer over the same data uses :class:`SubsetSampler` to draw episode-start rows
-(``is_init``) for the ``"initial"`` sub-batch (s0 ~ μ0 of the dual objectives, eq. 11).
-Only the sampled rows are read from disk. Both buffers share one ``torch.Generator``, so a seed
-fixes the whole sequence of batches.
-"""
+"""The samplers of every stage, drawn straight from a dataset's (memory-mapped) TensorDict:
+transitions with an ``"initial"`` sub-batch of episode starts (s0 ~ μ0 of the dual objectives,
+eq. 11; :class:`TransitionSampler`), expert/offline pairs for the state discriminator
+(:class:`PairedSampler`), and ``(transition, skill)`` pairs drawn ∝ η_z for weighted BC
+(:class:`SkillWeightedSampler`)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import (
-    RandomSampler,
-    SamplerWithoutReplacement,
-    TensorDictReplayBuffer,
-    TensorStorage,
-)
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
-from torchrl.data.replay_buffers.storages import Storage
 
 from doi_torchrl.device import resolve_device
 
-__all__ = ["SubsetSampler", "TransitionSampler"]
+__all__ = ["PairedSampler", "SkillWeightedSampler", "TransitionSampler"]
 
 
-class SubsetSampler(Sampler):
-    """A TorchRL sampler drawing uniformly, with replacement, from a fixed set of row indices."""
+class _SubsetSampler(Sampler):
+    """A TorchRL sampler drawing uniformly, with replacement, from fixed row indices."""
 
     def __init__(self, indices: torch.Tensor) -> None:
         super().__init__()
-        indices = torch.as_tensor(indices, dtype=torch.int64).reshape(-1)
-        if indices.numel() == 0:
-            raise ValueError("SubsetSampler needs at least one index")
-        self.indices = indices
+        self.indices = torch.as_tensor(indices, dtype=torch.int64).reshape(-1)
 
-    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+    def sample(self, storage: Any, batch_size: int) -> tuple[torch.Tensor, dict]:
         pick = torch.randint(self.indices.numel(), (batch_size,), generator=self._rng)
         return self.indices[pick], {}
 
-    def _empty(self) -> None:
-        pass
+    def _empty(self) -> None: ...
 
-    def dumps(self, path: Any) -> None:  # stateless apart from the indices
-        ...
+    def dumps(self, path: Any) -> None: ...
 
     def loads(self, path: Any) -> None: ...
 
     def state_dict(self) -> dict[str, Any]:
         return {}
 
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        return
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None: ...
 
 
 class TransitionSampler:
-    """Batches ``[B]`` of transitions with an independently sampled ``"initial"`` sub-batch ``[B]``.
+    """Batches ``[B]`` of uniformly drawn transitions, with an independently drawn ``"initial"``
+    sub-batch ``[B]`` of episode-start rows.
 
     Args:
-        td: the dataset's TensorDict (batch ``[N]``), typically memory-mapped; never copied.
+        td: the dataset's TensorDict (batch ``[N]``), wrapped in TorchRL's ``TensorStorage``
+            without a copy: only the sampled rows are read.
         batch_size: B.
-        initial_indices: row indices of episode starts (``is_init``).
-        initial_keys: the keys copied into ``"initial"`` (the observation keys).
-        device: where batches are moved (default: ``"cuda"`` if available, else ``"cpu"``).
-        seed: seeds the sampler's ``torch.Generator`` (default: drawn from torch's global RNG,
-            so ``torch.manual_seed`` makes it reproducible too).
-        keys: the keys to sample (default: all); fewer keys read less from disk.
+        initial_indices: row indices of the episode starts (``is_init``).
+        initial_keys: the keys copied into ``"initial"``.
+        device: where batches go (:func:`~doi_torchrl.device.resolve_device`).
+        seed: seeds the one ``torch.Generator`` both draws share (default: drawn from torch's
+            global RNG).
+        keys: the keys to sample (default: all; fixed when the sampler is built).
         with_initial: add the ``"initial"`` sub-batch.
-        replacement: sample with replacement (default) or epoch-wise without replacement.
 
-    Each batch also holds ``"index"`` (the sampled row numbers, TorchRL's replay-buffer
-    convention), useful to look rows up in the dataset. ``sample()`` returns one batch;
-    iterating yields batches forever (use ``itertools.islice``). The sampler fixes the set of
-    keys when it is built: create it after adding entries such as ``expert_log_weight``.
-    Rows are read from the memory map on demand (the first touches of a cold file cost page
-    faults; once the pages are cached, sampling runs as fast as from an in-memory TensorDict).
+    A batch also holds ``"index"``, the sampled rows.
     """
 
     def __init__(
@@ -93,7 +73,6 @@ class TransitionSampler:
         seed: int | None = None,
         keys: Sequence[NestedKey] | None = None,
         with_initial: bool = True,
-        replacement: bool = True,
     ) -> None:
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
@@ -102,12 +81,10 @@ class TransitionSampler:
         if seed is None:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
         self.generator = torch.Generator().manual_seed(seed)
-        data = td if keys is None else td.select(*keys, strict=True)
-        self.storage_td = data
-        sampler = RandomSampler() if replacement else SamplerWithoutReplacement(drop_last=False)
+        self.storage_td = td if keys is None else td.select(*keys, strict=True)
         self._buffer = TensorDictReplayBuffer(
-            storage=TensorStorage(data),
-            sampler=sampler,
+            storage=TensorStorage(self.storage_td),
+            sampler=RandomSampler(),
             batch_size=batch_size,
             generator=self.generator,
         )
@@ -117,20 +94,100 @@ class TransitionSampler:
                 raise ValueError("with_initial=True needs episode-start rows (is_init)")
             self._initial = TensorDictReplayBuffer(
                 storage=TensorStorage(td.select(*initial_keys, strict=True)),
-                sampler=SubsetSampler(initial_indices),
+                sampler=_SubsetSampler(initial_indices),
                 batch_size=batch_size,
                 generator=self.generator,
             )
 
     def sample(self) -> TensorDictBase:
-        """One batch ``[B]`` on ``self.device`` (``"initial"`` included if requested)."""
+        """One batch ``[B]`` on ``self.device``."""
         batch = self._buffer.sample()
         if self._initial is not None:
-            initial = self._initial.sample()
-            initial = initial.exclude("index")
-            batch.set("initial", initial)
+            batch.set("initial", self._initial.sample().exclude("index"))
         return batch.to(self.device, non_blocking=True)
 
-    def __iter__(self) -> Iterator[TensorDictBase]:
-        while True:
-            yield self.sample()
+
+class PairedSampler:
+    """``{"expert": [B], "offline": [B]}`` batches for :class:`StateDiscriminatorLoss`."""
+
+    def __init__(self, expert: TransitionSampler, offline: TransitionSampler) -> None:
+        self.expert, self.offline = expert, offline
+
+    def sample(self) -> TensorDict:
+        e = self.expert.sample().exclude("index")
+        o = self.offline.sample().exclude("index")
+        return TensorDict({"expert": e, "offline": o}, batch_size=e.batch_size, device=e.device)
+
+
+class SkillWeightedSampler:
+    """Batches of ``(transition, skill)`` pairs for weighted BC, B/|Z| rows per skill drawn ∝ η_z.
+
+    A batch is skill-major: |Z| blocks of B/|Z| rows, skill 0 first, with a one-hot ``"skill"``
+    ``[B, Z]`` and a ``"weight"`` of ones (the weights are in the sampling).
+
+    Args:
+        td: the offline data (batch ``[N]``; only ``keys`` are read).
+        log_weights: ``[N, Z]`` log η_z over the whole dataset (any normalisation).
+        batch_size: B (rounded down to a multiple of Z).
+        keys: the keys the actor needs (observation keys and ``"action"``).
+        temperature: τ in ``η_z^τ``.
+        device: where batches go.
+        seed: the sampler's ``torch.Generator`` seed.
+    """
+
+    def __init__(
+        self,
+        td: TensorDictBase,
+        log_weights: torch.Tensor,
+        batch_size: int,
+        *,
+        keys: Sequence[NestedKey],
+        temperature: float = 1.0,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        if log_weights.ndim != 2 or log_weights.shape[0] != td.shape[0]:
+            raise ValueError(
+                f"SkillWeightedSampler: log_weights must be [N={td.shape[0]}, Z], got "
+                f"{tuple(log_weights.shape)}"
+            )
+        if not 0.0 < temperature <= 1.0:
+            raise ValueError("SkillWeightedSampler: temperature must lie in (0, 1]")
+        if not torch.isfinite(log_weights).any(0).all():
+            raise ValueError("SkillWeightedSampler: a skill has no finite weight")
+        self.data = td.select(*keys, strict=True)
+        self.num_skills = log_weights.shape[1]
+        self.per_skill = batch_size // self.num_skills
+        if self.per_skill < 1:
+            raise ValueError(
+                f"SkillWeightedSampler: batch_size {batch_size} < num_skills {self.num_skills}"
+            )
+        self.device = resolve_device(device)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        log_w = temperature * log_weights.float().cpu()
+        # η_z normalised to mean 1 per column (softmax · N), computed in log space
+        self.weights = torch.softmax(log_w, dim=0) * log_w.shape[0]
+        cdf = torch.cumsum(self.weights.T.double(), dim=1)  # [Z, N], computed once
+        self.cdf = (cdf / cdf[:, -1:]).contiguous()
+
+    def sample(self) -> TensorDictBase:
+        """A batch ``[B]`` with the actor's keys, a one-hot ``"skill"`` ``[B, Z]`` and a
+        ``"weight"`` ``[B, 1]``."""
+        z_count, per_skill = self.num_skills, self.per_skill
+        u = torch.rand(z_count, per_skill, generator=self.generator, dtype=torch.float64)
+        # inverse CDF: the first row whose CDF exceeds u, so rows of weight 0 are never drawn
+        rows = torch.searchsorted(self.cdf, u, right=True).clamp_max(self.cdf.shape[1] - 1)
+        rows = rows.reshape(-1)
+        skills = torch.arange(z_count).repeat_interleave(per_skill)
+        batch = self.data[rows].clone()
+        batch.set("skill", torch.nn.functional.one_hot(skills, z_count).float())
+        batch.set("weight", torch.ones(rows.shape[0], 1))
+        return batch.to(self.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The generator's state (what a resumed run needs to draw the same batches)."""
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.generator.set_state(state["generator"])

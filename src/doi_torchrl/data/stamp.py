@@ -1,12 +1,7 @@
-"""Content stamps of datasets on disk: what a run records of the data it read, so that a changed
-dataset is never mixed with results computed from the old one.
-
-A stamp is ``{relative path: [size in bytes, sha256 prefix]}`` over every file of a dataset's
-folder (a dataset saved by :class:`~doi_torchrl.data.OfflineDataset`, or a Minari dataset of
-the local store), hidden files aside. Reading is all it does: the dataset is never written.
-Hashing reads the files once per process and state (sizes and modification times); about
-0.1 s for the quick preset's 46 MB on this project's 2-core machine.
-"""
+"""Content stamps of datasets on disk, ``{relative path: [size in bytes, sha256 prefix]}`` over
+every file of a dataset's folder (hidden names aside): what a run records of the data it read,
+so that a changed dataset is never mixed with results computed from the old one. Each file is
+hashed once per process and state (size, modification time)."""
 
 from __future__ import annotations
 
@@ -17,25 +12,20 @@ from typing import Any
 
 from doi_torchrl.data.minari import minari_dataset_path
 
-__all__ = ["dataset_files", "dataset_root", "dataset_stamp", "stamp_changes"]
-
 _DIGEST = 16  # hex characters of sha256 kept per file
 _memo: dict[tuple, dict[str, list]] = {}
 
 
 def dataset_root(ref: str | os.PathLike) -> Path:
-    """The folder of a dataset: ``ref`` itself if it is a folder, else the local Minari store's
-    folder of the dataset id ``ref``."""
+    """The folder of a dataset: ``ref`` if it is a folder, else the local Minari store's folder
+    of the dataset id ``ref``."""
     path = Path(ref)
-    if path.is_dir():
-        return path
-    return minari_dataset_path(str(ref))
+    return path if path.is_dir() else minari_dataset_path(str(ref))
 
 
 def dataset_files(root: str | os.PathLike) -> list[Path]:
-    """The files of the dataset folder ``root``: every file below it, hidden names (a writer's
-    staging files, a lock) and hidden folders left out, symbolic links to folders not
-    followed."""
+    """Every file below ``root``, hidden names (staging files, a lock) and hidden folders left
+    out, links to folders not followed."""
     out = []
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
@@ -44,8 +34,7 @@ def dataset_files(root: str | os.PathLike) -> list[Path]:
 
 
 def dataset_stamp(ref: str | os.PathLike) -> dict[str, list]:
-    """``{relative path: [size, sha256 prefix]}`` of every file of the dataset ``ref`` (a
-    folder or a Minari id; :func:`dataset_root`). ``{}`` if the folder does not exist."""
+    """The stamp of the dataset ``ref`` (a folder or a Minari id); ``{}`` if there is none."""
     root = dataset_root(ref)
     if not root.is_dir():
         return {}
@@ -62,9 +51,9 @@ def dataset_stamp(ref: str | os.PathLike) -> dict[str, list]:
 
 
 def stamp_changes(old: dict[str, Any], new: dict[str, Any], limit: int = 4) -> list[str]:
-    """What differs between two stamps, file by file (at most ``limit`` lines, then a count):
-    ``"data/main_data.hdf5: 41,216 -> 20,608 bytes"``, ``"… content differs (same size)"``,
-    ``"x: added"``, ``"y: removed"``."""
+    """What differs between two stamps, a line per file (``"x: 41,216 -> 20,608 bytes"``,
+    ``"x: content differs (same size)"``, ``"x: added"``, ``"x: removed"``), at most ``limit``
+    lines and then a count."""
     lines = []
     for name in sorted(set(old) | set(new)):
         if name not in new:

@@ -1,52 +1,22 @@
-"""Options of the SOLO12 walking task, shared by the dm_control, TorchRL and gymnasium envs.
-
-Every option is a keyword of :class:`Solo12Config`; ``solo12.load("walk", **options)``,
-``Solo12Env(num_envs, **options)`` and ``gymnasium.make("doi_torchrl/Solo12Walk-v0", **options)``
-all accept the same keywords.
-
-Defaults follow the SOLO12 facts measured in MuJoCo (docs/algorithm.md, "SOLO12 facts"):
-200 Hz physics, 50 Hz control (decimation 4), 250-step episodes (5 s), forward command 1 m/s,
-position actuators with
-``kp=20, kd=0.5`` and joint armature ``1e-3`` (stiff enough for the scripted trot to reach 1 m/s),
-actions as offsets of ``action_scale = 1.5`` rad around the default stance (so that low and high
-gaits are expressible). :data:`HARDWARE_OPTIONS` gives the real robot's gains instead.
+"""Options of the SOLO12 walking task: the keywords of :class:`Solo12Config`, accepted alike by
+``solo12.load("walk", **options)``, ``Solo12Env(num_envs, **options)`` and
+``gymnasium.make("doi_torchrl/Solo12Walk-v0", **options)`` (docs/algorithm.md, "SOLO12 facts").
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
-__all__ = [
-    "HARDWARE_OPTIONS",
-    "JOINT_NAMES",
-    "LEG_NAMES",
-    "REFERENCE_GAIT_FREQUENCY",
-    "SUPP_C_RANDOMIZATION",
-    "Solo12Config",
-]
+__all__ = ["HARDWARE_OPTIONS", "SUPP_C_RANDOMIZATION", "Solo12Config"]
 
 LEG_NAMES: tuple[str, ...] = ("FL", "FR", "HL", "HR")
 #: Actuated joints in action / ``joint_pos`` order: legs FL, FR, HL, HR x (HAA, HFE, KFE).
-JOINT_NAMES: tuple[str, ...] = tuple(
-    f"{leg}_{j}" for leg in LEG_NAMES for j in ("HAA", "HFE", "KFE")
-)
-
-#: Step frequency (Hz) of the reference trot (:class:`~doi_torchrl.envs.gaits.TrotGait` default);
-#: also the default frequency of the optional phase-clock observation.
+JOINT_NAMES = tuple(f"{leg}_{j}" for leg in LEG_NAMES for j in ("HAA", "HFE", "KFE"))
+#: Step frequency (Hz) of the reference trot, the default of the phase-clock observation.
 REFERENCE_GAIT_FREQUENCY: float = 3.5
-
-#: The real robot's / the lab's policies' actuator settings (docs/algorithm.md, "SOLO12 facts"):
-#: softer PD gains, 2.5 N·m torque limit and 0.25 rad action offsets. The scripted trot does not
-#: reach 1 m/s with them.
-HARDWARE_OPTIONS: dict[str, Any] = {
-    "kp": 5.0,
-    "kd": 0.1,
-    "torque_limit": 2.5,
-    "action_scale": 0.25,
-}
-
+#: The real robot's actuator settings (the scripted trot does not reach 1 m/s with them).
+HARDWARE_OPTIONS: dict[str, Any] = {"kp": 5.0, "kd": 0.1, "torque_limit": 2.5, "action_scale": 0.25}
 #: Supplement C's domain randomisation, for ``Solo12Env(**SUPP_C_RANDOMIZATION)``.
 SUPP_C_RANDOMIZATION: dict[str, Any] = {
     "friction_range": (0.5, 1.5),
@@ -60,36 +30,20 @@ SUPP_C_RANDOMIZATION: dict[str, Any] = {
 class Solo12Config:
     """All options of the SOLO12 walk task (keywords of every SOLO12 env constructor).
 
-    Actuation:
-        kp, kd: PD gains of the 12 position actuators (N·m/rad, N·m·s/rad).
-        torque_limit: actuator torque clip (N·m).
-        armature: joint armature (kg·m²); at 200 Hz a small armature stops the PD loop chattering.
-        joint_damping: passive joint damping (N·m·s/rad).
-        action_scale: ``target = stance + action_scale * clip(action, -1, 1)`` (rad).
-        stance_angle: q of the default stance, front HFE = +q, KFE = -2q, hind HFE = -q,
-            KFE = +2q (q = 0.8 stands at about 0.23 m).
-    Timing:
-        sim_dt: physics step (s); control_dt: control period (s), a multiple of ``sim_dt``.
-        episode_length: control steps per episode (time limit -> ``truncated``).
-    Task:
-        command_vx: forward velocity command (m/s, base frame).
-        sigma_vx, sigma_vy, sigma_wz: widths of the reward kernels exp(-(err/sigma)^2).
-        fall_height: base height (m) below which the episode ends as ``terminated``.
-        fall_tilt_deg: body tilt (deg, angle between body z and world z) past which it ends.
-    Initial state (episodes start randomised):
-        init_joint_noise: half-width (rad) of the uniform noise on the stance joint angles.
-        init_linvel_noise, init_angvel_noise: std of Gaussian base linear (m/s) and angular
-            (rad/s) velocity at reset.
-        init_yaw_noise: half-width (rad) of the uniform initial heading noise (0: facing +x).
-    Domain randomisation (Supplement C; all off by default, see :data:`SUPP_C_RANDOMIZATION`):
-        friction_range: (lo, hi) multiplier of the floor/feet sliding friction, per episode.
-        added_mass_range: (lo, hi) kg added to the base, per episode.
-        obs_noise_std: std of Gaussian noise on every observation feature (not ``base_pos``).
-        actuator_lag: delay (s) before a new action reaches the actuators, rounded to physics
-            steps, below ``control_dt``; until then the previous target is held.
-    Observation:
-        phase_clock: add ``"phase"`` = (sin, cos)(2π f t), t = step_count * control_dt.
-        phase_frequency: f of the clock (Hz); None -> :data:`REFERENCE_GAIT_FREQUENCY`.
+    Actuation: ``kp``, ``kd`` (PD gains, N·m/rad, N·m·s/rad), ``torque_limit`` (N·m),
+    ``armature`` (kg·m²; stops the 200 Hz PD loop chattering), ``joint_damping``,
+    ``action_scale`` (``target = stance + action_scale * clip(action, -1, 1)``, rad),
+    ``stance_angle`` q (front HFE = +q, KFE = -2q, hind HFE = -q, KFE = +2q; 0.8 stands at
+    about 0.23 m). Timing: ``sim_dt``, ``control_dt`` (a multiple of it), ``episode_length``
+    (control steps; then ``truncated``). Task: ``command_vx`` (m/s, base frame), ``sigma_vx``,
+    ``sigma_vy``, ``sigma_wz`` (reward kernels exp(-(err/sigma)²)), ``fall_height`` (m) and
+    ``fall_tilt_deg`` (``terminated`` below / past them). Initial state: ``init_joint_noise``
+    (uniform half-width, rad), ``init_linvel_noise``, ``init_angvel_noise`` (Gaussian std),
+    ``init_yaw_noise`` (uniform half-width, rad). Domain randomisation (off by default):
+    ``friction_range`` and ``added_mass_range`` (kg on the base; per episode), ``obs_noise_std``
+    (all features but ``base_pos``), ``actuator_lag`` (s, below ``control_dt``: the previous
+    target holds that long). Observation: ``phase_clock`` adds ``"phase"`` = (sin, cos)(2π f t),
+    t = step_count * control_dt, f = ``phase_frequency`` (None: the reference gait's 3.5 Hz).
     """
 
     kp: float = 20.0
@@ -142,15 +96,8 @@ class Solo12Config:
             )
         if self.obs_noise_std < 0:
             raise ValueError(f"obs_noise_std must be >= 0, got {self.obs_noise_std}")
-        for name in (
-            "kp",
-            "kd",
-            "torque_limit",
-            "action_scale",
-            "sigma_vx",
-            "sigma_vy",
-            "sigma_wz",
-        ):
+        positive = ("kp", "kd", "torque_limit", "action_scale", "sigma_vx", "sigma_vy", "sigma_wz")
+        for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
@@ -172,12 +119,3 @@ class Solo12Config:
     def lag_substeps(self) -> int:
         """Physics steps of each control step that still use the previous target."""
         return min(round(self.actuator_lag / self.sim_dt), self.n_substeps - 1)
-
-    @property
-    def clock_frequency(self) -> float:
-        """Frequency (Hz) of the phase clock observation."""
-        return REFERENCE_GAIT_FREQUENCY if self.phase_frequency is None else self.phase_frequency
-
-    @property
-    def cos_fall_tilt(self) -> float:
-        return math.cos(math.radians(self.fall_tilt_deg))

@@ -1,16 +1,8 @@
-"""Build the SOLO12 MuJoCo model at run time from the URDF of the ``example-robot-data`` package.
-
-No robot file is vendored or downloaded: the URDF and its STL meshes are found in the installed
-``example-robot-data`` wheel (a cmeel wheel without an importable module; its files sit under
-``site-packages/cmeel.prefix/share/example-robot-data/``) through :mod:`importlib.metadata`.
-The URDF's ``package://`` paths are rewritten to absolute paths, its mesh collisions dropped, and
-a dummy ``world`` link with a floating joint added (without it MuJoCo welds the base to the
-world). On top of the imported bodies the builder adds (docs/algorithm.md, "SOLO12 facts"):
-
-- primitive collisions: a box for the base, spheres at the knees and feet (r = 0.016), 1.6-2.6x
-  faster than the mesh collisions with similar gait behaviour; meshes stay as visuals;
-- 12 PD position actuators (``kp``, ``kd``, torque limit), joint armature and damping;
-- a floor, lights and a tracking camera named ``"track"``; a ``"stance"`` keyframe.
+"""The SOLO12 MuJoCo model, built at run time from the URDF of the installed
+``example-robot-data`` wheel (found through :mod:`importlib.metadata`; docs/algorithm.md, "SOLO12
+facts"): absolute mesh paths, mesh collisions dropped, a floating base; then primitive
+collisions (a base box, knee and foot spheres), 12 PD position actuators, a floor, a light, the
+tracking camera ``"track"`` and a ``"stance"`` keyframe.
 """
 
 from __future__ import annotations
@@ -26,15 +18,7 @@ import numpy as np
 
 from ._config import JOINT_NAMES, LEG_NAMES, Solo12Config
 
-__all__ = [
-    "FOOT_RADIUS",
-    "THIGH_LENGTH",
-    "SHANK_LENGTH",
-    "build_model",
-    "build_spec",
-    "solo12_urdf_path",
-    "stance_qpos",
-]
+__all__ = ["build_model", "stance_qpos"]
 
 FOOT_RADIUS = 0.016
 KNEE_RADIUS = 0.018
@@ -46,8 +30,7 @@ _URDF_SUFFIX = "example-robot-data/robots/solo_description/robots/solo12.urdf"
 
 
 @functools.cache
-def solo12_urdf_path() -> pathlib.Path:
-    """Path of ``solo12.urdf`` inside the installed ``example-robot-data`` distribution."""
+def _urdf_path() -> pathlib.Path:
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as err:
@@ -68,7 +51,7 @@ def solo12_urdf_path() -> pathlib.Path:
 
 def _urdf_text() -> str:
     """The SOLO12 URDF with absolute mesh paths, visuals only and a floating base."""
-    path = solo12_urdf_path()
+    path = _urdf_path()
     share = str(path)[: -len(_URDF_SUFFIX)]  # .../share/
     text = path.read_text()
     text = text.replace("package://", share)
@@ -93,23 +76,18 @@ def stance_joint_angles(stance_angle: float) -> np.ndarray:
     return np.array(front + front + hind + hind, dtype=np.float64)
 
 
-def stance_height(stance_angle: float) -> float:
-    """Base height (m) of the stance with the feet spheres touching the floor."""
-    return (THIGH_LENGTH + SHANK_LENGTH) * float(np.cos(stance_angle)) + FOOT_RADIUS
-
-
 def stance_qpos(stance_angle: float) -> np.ndarray:
-    """Full qpos [19] of the stance: base at the stance height, identity orientation."""
+    """Full qpos [19] of the stance: the feet spheres on the floor, identity orientation."""
     qpos = np.zeros(19)
-    qpos[2] = stance_height(stance_angle)
+    qpos[2] = (THIGH_LENGTH + SHANK_LENGTH) * float(np.cos(stance_angle)) + FOOT_RADIUS
     qpos[3] = 1.0
     qpos[7:] = stance_joint_angles(stance_angle)
     return qpos
 
 
-def build_spec(config: Solo12Config | None = None) -> mujoco.MjSpec:
-    """The SOLO12 :class:`mujoco.MjSpec` with floor, collisions, actuators and camera."""
-    config = config or Solo12Config()
+@functools.lru_cache(maxsize=16)
+def _compiled(config: Solo12Config) -> mujoco.MjModel:
+    """The compiled model: floor, collisions, actuators and camera."""
     spec = mujoco.MjSpec.from_string(_urdf_text())
     spec.modelname = "solo12"
     spec.option.timestep = config.sim_dt
@@ -208,21 +186,9 @@ def build_spec(config: Solo12Config | None = None) -> mujoco.MjSpec:
 
     qpos = stance_qpos(config.stance_angle)
     spec.add_key(name="stance", qpos=qpos.tolist(), ctrl=qpos[7:].tolist())
-    return spec
-
-
-@functools.lru_cache(maxsize=16)
-def _compiled(config: Solo12Config) -> mujoco.MjModel:
-    return build_spec(config).compile()
+    return spec.compile()
 
 
 def build_model(config: Solo12Config | None = None) -> mujoco.MjModel:
     """A fresh compiled :class:`mujoco.MjModel` (a copy of a cached compile per config)."""
     return copy.copy(_compiled(config or Solo12Config()))
-
-
-def model_xml(config: Solo12Config | None = None) -> str:
-    """MJCF text of the model (absolute mesh paths), e.g. for ``Physics.from_xml_string``."""
-    spec = build_spec(config)
-    spec.compile()
-    return spec.to_xml()

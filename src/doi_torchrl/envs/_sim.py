@@ -1,26 +1,124 @@
-"""Numpy core of the batched SOLO12 walk task: N simulations of one model in one process.
-
-The N simulations are rows of a :class:`mujoco.batch.Batch` (one ``MjModel``; each row holds a
-simulation's state, stepped in C). :class:`BatchedSolo12` knows nothing of torch; the TorchRL
-env (:class:`~doi_torchrl.envs.Solo12Env`) and the gymnasium env wrap it.
-"""
+"""Numpy core of the SOLO12 walk task, shared by the three envs: the observation features,
+reward and fall test of N states ``qpos [N, 19]``, ``qvel [N, 18]`` (free joint first: position,
+quaternion w-x-y-z, world-frame linear and body-frame angular velocity; then the 12 joints), the
+initial states, and :class:`BatchedSolo12`, N simulations of one model stepped in C by
+:class:`mujoco.batch.Batch`."""
 
 from __future__ import annotations
+
+import math
 
 import mujoco
 import mujoco.batch
 import numpy as np
 
-from . import _features as F
-from ._config import Solo12Config
+from ._config import LEG_NAMES, REFERENCE_GAIT_FREQUENCY, Solo12Config
 from ._model import build_model, stance_joint_angles
 from .render import OffscreenRenderer
 
-__all__ = ["BatchedSolo12", "sample_initial_states"]
-
-_CONTACT_GEOMS = tuple(
-    f"{leg}_{part}" for leg in ("FL", "FR", "HL", "HR") for part in ("foot", "knee")
+#: Observation keys, in the order of their concatenation into ``"observation"``.
+#: ``"phase"`` (2) is appended when ``phase_clock=True``.
+OBSERVATION_KEYS: tuple[str, ...] = (
+    "base_height",  # [1] base z (m), world frame
+    "gravity",  # [3] unit gravity vector in the base frame (0, 0, -1 when level)
+    "base_linvel",  # [3] base linear velocity (m/s), base frame: (v_x, v_y, v_z)
+    "base_angvel",  # [3] base angular velocity (rad/s), base frame: (w_x, w_y, w_z)
+    "joint_pos",  # [12] joint angles (rad), JOINT_NAMES order
+    "joint_vel",  # [12] joint velocities (rad/s)
+    "heading",  # [2] (cos yaw, sin yaw) of the base's x axis in the world xy plane
+    "last_action",  # [12] the previous action (in [-1, 1]; zeros after a reset)
 )
+#: Sizes of the observation keys, of ``"phase"`` and of ``"base_pos"`` (world position, m).
+FEATURE_SIZES: dict[str, int] = dict(
+    zip((*OBSERVATION_KEYS, "phase", "base_pos"), (1, 3, 3, 3, 12, 12, 2, 12, 2, 3), strict=True)
+)
+#: Physical features (the ones observation noise applies to).
+NOISY_KEYS: tuple[str, ...] = OBSERVATION_KEYS[:6]
+
+
+def column_slices(keys: tuple[str, ...]) -> dict[str, slice]:
+    """The columns of each key in the concatenation of ``keys``."""
+    slices, start = {}, 0
+    for key in keys:
+        slices[key] = slice(start, start + FEATURE_SIZES[key])
+        start += FEATURE_SIZES[key]
+    return slices
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def write_features(
+    qpos: np.ndarray, qvel: np.ndarray, out: np.ndarray, slices: dict[str, slice]
+) -> None:
+    """Write the physical features (all observations but ``last_action`` / ``phase``, and
+    ``base_pos`` if in ``slices``) of N states into the columns ``slices[key]`` of ``out``."""
+    w = qpos[:, 3]
+    x, y, z = qpos[:, 4], qpos[:, 5], qpos[:, 6]
+    out[:, slices["base_height"]] = qpos[:, 2:3]
+    g = out[:, slices["gravity"]]  # -R^T e_z = minus the world-z row of R
+    g[:, 0] = 2.0 * (w * y - x * z)
+    g[:, 1] = -2.0 * (y * z + w * x)
+    g[:, 2] = 2.0 * (x * x + y * y) - 1.0
+    # world -> base: v' = v - w t + u x t with t = 2 u x v (rotation by the inverse quaternion)
+    u = qpos[:, 4:7]
+    v = qvel[:, 0:3]
+    t = 2.0 * _cross(u, v)
+    out[:, slices["base_linvel"]] = v - w[:, None] * t + _cross(u, t)
+    out[:, slices["base_angvel"]] = qvel[:, 3:6]
+    out[:, slices["joint_pos"]] = qpos[:, 7:19]
+    out[:, slices["joint_vel"]] = qvel[:, 6:18]
+    hx = 1.0 - 2.0 * (y * y + z * z)  # R[0, 0], R[1, 0]: the body x axis in the world
+    hy = 2.0 * (x * y + w * z)
+    norm = np.sqrt(hx * hx + hy * hy)
+    ok = norm > 1e-9
+    h = out[:, slices["heading"]]
+    h[:, 0] = np.where(ok, hx / np.where(ok, norm, 1.0), 1.0)
+    h[:, 1] = np.where(ok, hy / np.where(ok, norm, 1.0), 0.0)
+    if "base_pos" in slices:
+        out[:, slices["base_pos"]] = qpos[:, 0:3]
+
+
+def features(qpos: np.ndarray, qvel: np.ndarray) -> dict[str, np.ndarray]:
+    """The physical features of N states as ``[N, d]`` float64 arrays."""
+    slices = column_slices(NOISY_KEYS + ("heading", "base_pos"))
+    out = np.empty((qpos.shape[0], slices["base_pos"].stop))
+    write_features(qpos, qvel, out, slices)
+    return {key: out[:, sl] for key, sl in slices.items()}
+
+
+def phase_clock(step_count: np.ndarray, config: Solo12Config) -> np.ndarray:
+    """(sin, cos)(2π f t) [N, 2] with t = step_count * control_dt (restarts with each episode)."""
+    f = config.phase_frequency
+    f = REFERENCE_GAIT_FREQUENCY if f is None else f
+    angle = 2.0 * np.pi * f * config.control_dt * step_count.reshape(-1, 1)
+    return np.concatenate([np.sin(angle), np.cos(angle)], axis=1)
+
+
+def tracking_reward(
+    base_linvel: np.ndarray, base_angvel: np.ndarray, config: Solo12Config
+) -> np.ndarray:
+    """Velocity-tracking reward [N]: the product of Gaussian kernels exp(-(err/σ)²) on
+    v_x - command (σ_vx), v_y (σ_vy) and ω_z (σ_wz), all in the base frame; in (0, 1]."""
+    ex = (base_linvel[:, 0] - config.command_vx) / config.sigma_vx
+    ey = base_linvel[:, 1] / config.sigma_vy
+    ez = base_angvel[:, 2] / config.sigma_wz
+    return np.exp(-(ex * ex + ey * ey + ez * ez))
+
+
+def fallen(base_height: np.ndarray, gravity: np.ndarray, config: Solo12Config) -> np.ndarray:
+    """Fall test [N] bool: base below ``fall_height`` or tilted past ``fall_tilt_deg``
+    (cos tilt = -gravity_z in the base frame)."""
+    cos_tilt = math.cos(math.radians(config.fall_tilt_deg))
+    return (base_height[:, 0] < config.fall_height) | (-gravity[:, 2] < cos_tilt)
+
+
+_CONTACT_GEOMS = tuple(f"{leg}_{part}" for leg in LEG_NAMES for part in ("foot", "knee"))
 
 
 def sample_initial_states(
@@ -30,13 +128,8 @@ def sample_initial_states(
     n: int,
     scratch: mujoco.MjData | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Randomised initial states ``qpos [n, nq], qvel [n, nv]``.
-
-    Stance joint angles plus uniform noise (±``init_joint_noise``), Gaussian base linear and
-    angular velocity (``init_linvel_noise``, ``init_angvel_noise``), heading noise
-    (±``init_yaw_noise``); the base is then lifted so that the lowest foot or knee sphere just
-    touches the floor (forward kinematics per state).
-    """
+    """Randomised initial states ``qpos [n, nq], qvel [n, nv]`` (the ``init_*`` noise options),
+    the base lifted so that the lowest foot or knee sphere just touches the floor."""
     scratch = scratch if scratch is not None else mujoco.MjData(model)
     qpos = np.zeros((n, model.nq))
     qvel = np.zeros((n, model.nv))
@@ -48,8 +141,7 @@ def sample_initial_states(
     qpos[:, 6] = np.sin(yaw / 2)
     qvel[:, 0:3] = rng.normal(0.0, config.init_linvel_noise, size=(n, 3))
     qvel[:, 3:6] = rng.normal(0.0, config.init_angvel_noise, size=(n, 3))
-    geoms = [model.geom(name) for name in _CONTACT_GEOMS]
-    ids = np.array([g.id for g in geoms])
+    ids = np.array([model.geom(name).id for name in _CONTACT_GEOMS])
     radii = model.geom_size[ids, 0]
     for i in range(n):
         scratch.qpos[:] = qpos[i]
@@ -60,15 +152,8 @@ def sample_initial_states(
 
 
 class BatchedSolo12:
-    """N SOLO12 walk simulations stepped together (numpy in, numpy out).
-
-    Args:
-        num_envs: N.
-        config: task options.
-        seed: seed of the numpy generator driving resets, randomisation and noise.
-        num_threads: threads of the MuJoCo batch (1: the caller's only; results are identical
-            at any thread count).
-    """
+    """N SOLO12 walk simulations stepped together (numpy in, numpy out); ``seed`` drives resets,
+    randomisation and noise; results are identical at any ``num_threads``."""
 
     def __init__(
         self, num_envs: int, config: Solo12Config, seed: int | None = None, num_threads: int = 1
@@ -88,10 +173,14 @@ class BatchedSolo12:
         self.step_count = np.zeros(num_envs, dtype=np.int64)
         self.last_action = np.zeros((num_envs, 12))
         self.target = np.tile(self.stance, (num_envs, 1))
-        self.observation_keys: tuple[str, ...] = F.OBSERVATION_KEYS + (
+        self.observation_keys: tuple[str, ...] = OBSERVATION_KEYS + (
             ("phase",) if config.phase_clock else ()
         )
-        self.obs_dim = sum(F.FEATURE_SIZES[k] for k in self.observation_keys)
+        #: Columns of each key (and of ``"observation"``) in :meth:`observe`'s array.
+        self.slices = column_slices(self.observation_keys + ("base_pos",))
+        self.obs_dim = self.slices["base_pos"].start
+        self.slices["observation"] = slice(0, self.obs_dim)
+        self._n_noisy = sum(FEATURE_SIZES[k] for k in NOISY_KEYS)
         # randomisation: per-simulation model fields, nominal values kept
         self._base_body = self.model.body("base_link").id
         if config.friction_range is not None:
@@ -105,10 +194,8 @@ class BatchedSolo12:
         self._render_data: mujoco.MjData | None = None
 
     def seed(self, seed: int | None) -> None:
-        """Reseed the generator of resets, randomisation and observation noise."""
         self.rng = np.random.default_rng(seed)
 
-    # ------------------------------------------------------------------ reset / step
     def reset(self, ids: np.ndarray | None = None) -> None:
         """Reset the simulations ``ids`` (all when None) to fresh randomised initial states."""
         ids = np.arange(self.num_envs) if ids is None else np.asarray(ids, dtype=np.int64)
@@ -150,31 +237,25 @@ class BatchedSolo12:
         self.last_action = action
         self.step_count += 1
 
-    # ------------------------------------------------------------------ observations
     def observe(self) -> tuple[np.ndarray, dict[str, slice], np.ndarray]:
-        """Features of the current states.
-
-        Returns:
-            ``(values, slices, fell)``: ``values [N, obs_dim + 3]`` float32 (a new array) holding
-            the observation keys in order (their concatenation is ``values[:, :obs_dim]``) then
-            ``base_pos``; ``slices`` maps each key (and ``"observation"``) to its columns;
-            ``fell [N]`` bool, the fall test on the noise-free state (non-finite states count
-            as falls). The noise-free tracking reward is kept for :meth:`reward`.
-        """
+        """``(values, slices, fell)``: a new float32 ``[N, obs_dim + 3]`` array of the
+        observation keys in order then ``base_pos``, the :attr:`slices`, and the fall test of the
+        noise-free state (non-finite states count as falls). Keeps the noise-free reward for
+        :meth:`reward`."""
         cfg = self.config
         slices = self.slices
         out = np.empty((self.num_envs, self.obs_dim + 3), dtype=np.float32)
-        F.write_features(self.qpos, self.qvel, out, slices)
+        write_features(self.qpos, self.qvel, out, slices)
         out[:, slices["last_action"]] = self.last_action
         if cfg.phase_clock:
-            out[:, slices["phase"]] = F.phase_clock(self.step_count, cfg)
-        fell = F.fallen(out[:, slices["base_height"]], out[:, slices["gravity"]], cfg)
+            out[:, slices["phase"]] = phase_clock(self.step_count, cfg)
+        fell = fallen(out[:, slices["base_height"]], out[:, slices["gravity"]], cfg)
         fell |= self._diverged
         finite = np.isfinite(out).all(axis=1)
         if not finite.all():  # pragma: no cover - diverged physics
             out[~finite] = 0.0
             fell |= ~finite
-        self._reward = F.tracking_reward(
+        self._reward = tracking_reward(
             out[:, slices["base_linvel"]], out[:, slices["base_angvel"]], cfg
         )
         if cfg.obs_noise_std > 0:
@@ -184,24 +265,10 @@ class BatchedSolo12:
             ).astype(np.float32)
         return out, slices, fell
 
-    @property
-    def slices(self) -> dict[str, slice]:
-        """Columns of each key in :meth:`observe`'s array."""
-        if not hasattr(self, "_slices"):
-            slices, start = {}, 0
-            for key in self.observation_keys + ("base_pos",):
-                slices[key] = slice(start, start + F.FEATURE_SIZES[key])
-                start += F.FEATURE_SIZES[key]
-            slices["observation"] = slice(0, self.obs_dim)
-            self._slices = slices
-            self._n_noisy = sum(F.FEATURE_SIZES[k] for k in F.NOISY_KEYS)
-        return self._slices
-
     def reward(self) -> np.ndarray:
         """Tracking reward [N] of the state of the last :meth:`observe` (noise-free)."""
         return self._reward
 
-    # ------------------------------------------------------------------ rendering
     def render(
         self, index: int = 0, camera: str | int = "track", width: int = 320, height: int = 240
     ) -> np.ndarray:

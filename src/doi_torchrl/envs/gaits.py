@@ -1,18 +1,12 @@
 """Scripted SOLO12 gaits as TensorDict policies.
 
 :class:`TrotGait` is an open-loop diagonal trot (docs/algorithm.md, "SOLO12 facts"): FL+HR and
-FR+HL alternate, duty factor 0.5; each foot follows, relative to its hip in the sagittal plane,
-a straight stance stroke of length ``stride`` backwards at depth ``base_height - foot_radius``
-and a cycloid swing forward that lifts ``swing_height``; joint targets come from the two-link
-inverse kinematics (thigh and shank 0.16 m, front knees bent backward, hind knees forward, as the
-stance). The trot's nominal speed is ``stride / (duty / frequency)`` = 2·stride·frequency.
-
-A small closed-loop term keeps it straight: the left and right strides are scaled by
-``1 ± clip(yaw_gain·yaw + yaw_rate_gain·ω_z, ±max_correction)`` (yaw from ``"heading"``,
-ω_z from ``"base_angvel"``), which turns the robot back towards +x.
-
-The policy is a pure function of the tensordict: the phase is ``frequency · step_count ·
-control_dt``, so it restarts on every (partial) reset.
+FR+HL alternate; each foot follows, relative to its hip, a straight stance stroke of ``stride``
+at depth ``base_height - foot_radius`` and a cycloid swing lifting ``swing_height``; the joint
+targets come from two-link inverse kinematics. Nominal speed: ``stride / (duty / frequency)``.
+The left and right strides are scaled by ``1 ± clip(yaw_gain·yaw + yaw_rate_gain·ω_z,
+±max_correction)``, which turns the robot back towards +x. The phase is ``frequency ·
+step_count · control_dt``, so it restarts on every (partial) reset.
 """
 
 from __future__ import annotations
@@ -26,7 +20,6 @@ from tensordict.nn import TensorDictModuleBase
 
 from ._config import REFERENCE_GAIT_FREQUENCY, Solo12Config
 from ._model import FOOT_RADIUS, SHANK_LENGTH, THIGH_LENGTH, stance_joint_angles
-from .solo12_env import Solo12Env
 
 __all__ = ["GAIT_FAMILY", "TrotGait"]
 
@@ -37,9 +30,7 @@ _LEG_SIDE = (1.0, -1.0, 1.0, -1.0)
 #: Knee bend sign of the IK solution: front knees KFE < 0, hind knees KFE > 0.
 _KNEE_SIGN = (-1.0, -1.0, 1.0, 1.0)
 
-#: A family of good trots with different base heights (the diversity of the datasets):
-#: ``TrotGait(**params)`` for each entry, all at 3.5 Hz (``python -m doi_torchrl.envs.gaits``
-#: prints their speeds).
+#: A family of good trots with different base heights: ``TrotGait(**params)`` each, all 3.5 Hz.
 GAIT_FAMILY: tuple[dict[str, float], ...] = (
     {"base_height": 0.16, "swing_height": 0.06},
     {"base_height": 0.20, "stride": 0.19, "swing_height": 0.06},
@@ -49,27 +40,29 @@ GAIT_FAMILY: tuple[dict[str, float], ...] = (
 )
 
 _Param = float | Sequence[float] | torch.Tensor
+#: The gait parameters that may differ per env (tensor buffers), besides ``action_noise``.
+GAIT_PARAMS = (
+    "base_height",
+    "frequency",
+    "stride",
+    "swing_height",
+    "duty",
+    "yaw_gain",
+    "yaw_rate_gain",
+)
 
 
 class TrotGait(TensorDictModuleBase):
     """Scripted diagonal trot reading ``"step_count"`` (and ``"heading"``, ``"base_angvel"``)
     and writing ``"action"`` in [-1, 1]^12 for :class:`~doi_torchrl.envs.Solo12Env`.
 
-    Every gait parameter may be a scalar or a tensor broadcastable to the batch (e.g. ``[N]``
-    for one gait per env of a batched env).
-
-    Args:
-        base_height: hip height above the floor during stance (m); 0.16-0.30 walk.
-        frequency: gait cycles per second (Hz).
-        stride: stance stroke length (m); nominal speed 2·stride·frequency.
-        swing_height: foot lift of the cycloid swing (m).
-        duty: fraction of the cycle a foot is on the ground.
-        yaw_gain, yaw_rate_gain, max_correction: the left/right stride correction.
-        action_noise: std of Gaussian noise added to the action (then clipped to [-1, 1]).
-        seed: seed of the noise generator (a ``torch.Generator`` is made from it);
-            ``generator`` overrides it.
-        control_dt, action_scale, stance_angle: must match the env's options (defaults match
-            ``Solo12Env()``); :meth:`for_env` reads them from an env.
+    Each gait parameter is a scalar or a tensor broadcastable to the batch (``[N]``: one gait
+    per env): ``base_height`` (hip height in stance, m; 0.16-0.30 walk), ``frequency`` (Hz),
+    ``stride`` (m), ``swing_height`` (m), ``duty`` (stance share of the cycle), ``yaw_gain``,
+    ``yaw_rate_gain`` (the stride correction, clipped to ``max_correction``) and
+    ``action_noise`` (std of Gaussian action noise, drawn from a generator seeded with
+    ``seed``). ``control_dt``, ``action_scale``, ``stance_angle`` must match the env's
+    (defaults: ``Solo12Env()``'s; :meth:`for_env` reads them from an env).
     """
 
     def __init__(
@@ -85,7 +78,6 @@ class TrotGait(TensorDictModuleBase):
         max_correction: float = 0.3,
         action_noise: _Param = 0.0,
         seed: int | None = None,
-        generator: torch.Generator | None = None,
         control_dt: float | None = None,
         action_scale: float | None = None,
         stance_angle: float | None = None,
@@ -98,16 +90,9 @@ class TrotGait(TensorDictModuleBase):
         self.action_scale = defaults.action_scale if action_scale is None else float(action_scale)
         stance_angle = defaults.stance_angle if stance_angle is None else float(stance_angle)
         self.max_correction = float(max_correction)
-        for name, value in (
-            ("base_height", base_height),
-            ("frequency", frequency),
-            ("stride", stride),
-            ("swing_height", swing_height),
-            ("duty", duty),
-            ("yaw_gain", yaw_gain),
-            ("yaw_rate_gain", yaw_rate_gain),
-            ("action_noise", action_noise),
-        ):
+        values = (base_height, frequency, stride, swing_height, duty, yaw_gain, yaw_rate_gain)
+        values += (action_noise,)
+        for name, value in zip((*GAIT_PARAMS, "action_noise"), values, strict=True):
             self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32).clone())
         if not ((self.duty > 0) & (self.duty < 1)).all():
             raise ValueError(f"TrotGait: duty must be in (0, 1), got {self.duty}")
@@ -119,9 +104,7 @@ class TrotGait(TensorDictModuleBase):
         self.register_buffer("leg_phase", torch.tensor(_LEG_PHASE))
         self.register_buffer("leg_side", torch.tensor(_LEG_SIDE))
         self.register_buffer("knee_sign", torch.tensor(_KNEE_SIGN))
-        if generator is None and seed is not None:
-            generator = torch.Generator().manual_seed(int(seed))
-        self.generator = generator
+        self.generator = None if seed is None else torch.Generator().manual_seed(int(seed))
 
     @classmethod
     def for_env(cls, env, **params) -> TrotGait:
@@ -133,11 +116,6 @@ class TrotGait(TensorDictModuleBase):
             stance_angle=cfg.stance_angle,
             **params,
         )
-
-    @property
-    def nominal_speed(self) -> torch.Tensor:
-        """Speed (m/s) of the feet's stance stroke: stride / (duty / frequency)."""
-        return self.stride * self.frequency / self.duty
 
     def joint_targets(
         self,
@@ -196,63 +174,3 @@ class TrotGait(TensorDictModuleBase):
             action = action + noise * self.action_noise[..., None]
         tensordict.set("action", action.clamp(-1.0, 1.0))
         return tensordict
-
-
-def gait_table(
-    gaits: Sequence[dict[str, float]] = GAIT_FAMILY,
-    num_envs: int = 20,
-    steps: int | None = None,
-    seed: int = 0,
-    **env_options,
-) -> list[dict[str, float]]:
-    """Roll each gait out in ``num_envs`` envs (one batched env per gait, seeds differ by env)
-    and return per gait: its parameters, mean body-frame v_x, mean base height, mean world-frame
-    x progress per second and the number of envs that fell."""
-    rows = []
-    for params in gaits:
-        env = Solo12Env(num_envs=num_envs, device="cpu", seed=seed, **env_options)
-        gait = TrotGait.for_env(env, **params)
-        n = env.config.episode_length if steps is None else steps
-        with torch.no_grad():
-            ro = env.rollout(n, gait, break_when_any_done=False)
-        nxt = ro["next"]
-        fell = nxt["terminated"].any(dim=1).squeeze(-1)
-        x = nxt["base_pos"][..., 0]
-        rows.append(
-            {
-                "base_height": float(gait.base_height),
-                "frequency": float(gait.frequency),
-                "stride": float(gait.stride),
-                "swing_height": float(gait.swing_height),
-                "mean_vx": float(nxt["base_linvel"][..., 0].mean()),
-                "mean_height": float(nxt["base_height"].mean()),
-                "world_vx": float((x[:, -1] - x[:, 0]).mean() / ((n - 1) * env.config.control_dt)),
-                "mean_reward": float(nxt["reward"].mean()),
-                "falls": int(fell.sum()),
-                "num_envs": num_envs,
-            }
-        )
-        env.close()
-    return rows
-
-
-if __name__ == "__main__":  # python -m doi_torchrl.envs.gaits: the gait table
-    import argparse
-
-    parser = argparse.ArgumentParser(description="Measure the TrotGait family on Solo12Env.")
-    parser.add_argument("--num-envs", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    family = [dict(g) for g in GAIT_FAMILY]
-    family += [
-        {"base_height": 0.24, "frequency": 3.0, "stride": 0.19},
-        {"base_height": 0.24, "frequency": 2.5, "stride": 0.22},
-    ]
-    print("base_height frequency stride swing | mean_vx world_vx mean_height reward | falls/envs")
-    for r in gait_table(family, num_envs=args.num_envs, seed=args.seed):
-        print(
-            f"{r['base_height']:.2f} {r['frequency']:.1f} {r['stride']:.2f} "
-            f"{r['swing_height']:.2f} | "
-            f"{r['mean_vx']:.3f} {r['world_vx']:.3f} {r['mean_height']:.3f} "
-            f"{r['mean_reward']:.3f} | {r['falls']}/{r['num_envs']}"
-        )

@@ -1,63 +1,31 @@
 """PointMaze with several routes of equal length (gymnasium-robotics, MuJoCo).
 
-The domain in one module:
+:func:`route_maze` builds a :class:`RouteMaze` whose start ``"r"`` (top left) and goal ``"g"``
+(bottom right) are joined by ``num_routes`` corridors and a left and a right column; every route
+moves only right or down, so all have the same length. The default::
 
-- :func:`route_maze` builds a :class:`RouteMaze`: a custom ``maze_map`` whose start (``"r"``,
-  the top-left free cell) and goal (``"g"``, the bottom-right free cell) are joined by
-  ``num_routes`` horizontal corridors separated by wall blocks. A left column joins the start
-  to every corridor and a right column joins every corridor to the goal; every route moves only
-  right or down, so all routes have the same length in cells: ``corridor_length + 2`` moves
-  right plus ``(num_routes - 1) * (wall_thickness + 1)`` moves down (:attr:`RouteMaze.routes`).
-  With the default ``num_routes=2`` this is a loop around one central wall block::
+    1 1 1 1 1 1 1
+    1 r 0 0 0 0 1      route 0: right along the top corridor, then down
+    1 0 1 1 1 0 1
+    1 0 0 0 0 g 1      route 1: down the left column, then right along the bottom corridor
+    1 1 1 1 1 1 1
 
-      1 1 1 1 1 1 1
-      1 r 0 0 0 0 1      route 0: right along the top corridor, then down
-      1 0 1 1 1 0 1
-      1 0 0 0 0 g 1      route 1: down the left column, then right along the bottom corridor
-      1 1 1 1 1 1 1
-
-- the maze-cell graph (:attr:`RouteMaze.neighbours`), BFS distances over cells
-  (:meth:`RouteMaze.distances_to`) and a waypoint planner (:meth:`RouteMaze.next_waypoint`):
-  towards any target cell along a shortest cell path, or along one fixed route's cells;
-- :class:`PDController`: the D4RL waypoint controller, ``clip(10 (waypoint - xy) - 1 v, -1, 1)``;
-- :meth:`RouteMaze.classify_route`: which route an ``(x, y)`` path took (the corridor whose row
-  it occupied while between the left and right columns);
-- :func:`make_pointmaze_env`: ``gym.make("PointMaze_UMaze-v3", maze_map=..., continuing_task=
-  False, max_episode_steps=...)``; the episode terminates when the point is within
-  :data:`SUCCESS_DISTANCE` of the goal (the env's ``info["success"]``);
-- :func:`run_episode`: one episode of a policy, returning the arrays a Minari episode holds.
-
-Cell ``(i, j)`` is row ``i`` (top to bottom) and column ``j``; its centre in the simulation is
-``x = j + 0.5 - width / 2``, ``y = height / 2 - (i + 0.5)`` (the env's own convention at
-``maze_size_scaling = 1``). The env adds uniform noise in ``[-0.25, 0.25]`` to the start and
-goal positions at every reset.
+Cell ``(i, j)`` (row from the top, column) has its centre at ``x = j + 0.5 - width / 2``,
+``y = height / 2 - (i + 0.5)``; the env adds uniform noise in ``[-0.25, 0.25]`` to the start and
+goal at every reset and terminates within 0.45 of the goal (``info["success"]``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "ENV_ID",
-    "SUCCESS_DISTANCE",
-    "PDController",
-    "RouteMaze",
-    "make_pointmaze_env",
-    "measure_steps_per_second",
-    "route_maze",
-    "run_episode",
-]
+__all__ = ["RouteMaze", "make_pointmaze_env", "route_maze"]
 
-#: The gymnasium-robotics id our custom maps are passed to.
-ENV_ID = "PointMaze_UMaze-v3"
-#: Distance to the goal below which the env reports success and terminates the episode.
-SUCCESS_DISTANCE = 0.45
 #: Default time limit (the expert needs about 110 steps on the default maze).
 DEFAULT_EPISODE_STEPS = 300
 
@@ -66,16 +34,9 @@ Cell = tuple[int, int]
 
 @dataclasses.dataclass(frozen=True)
 class RouteMaze:
-    """A maze map with its start, goal, routes and cell graph (see the module docstring).
-
-    Attributes:
-        maze_map: rows of ``1`` (wall), ``0`` (free), ``"r"`` (start), ``"g"`` (goal).
-        start, goal: the start and goal cells.
-        routes: per route, its cells from ``start`` to ``goal`` (both included).
-        route_rows: per route, the corridor row that identifies it.
-        inner_columns: ``(first, last)`` columns strictly between the left and right columns
-            (where the routes are apart).
-    """
+    """A maze map (rows of ``1`` wall, ``0`` free, ``"r"`` start, ``"g"`` goal), its ``start``
+    and ``goal`` cells, per route its cells from start to goal and its corridor row, and the
+    ``inner_columns`` ``(first, last)`` between the left and right columns (the routes apart)."""
 
     maze_map: tuple[tuple[Any, ...], ...]
     start: Cell
@@ -84,7 +45,6 @@ class RouteMaze:
     route_rows: tuple[int, ...]
     inner_columns: tuple[int, int]
 
-    # ------------------------------------------------------------------ geometry
     @property
     def height(self) -> int:
         return len(self.maze_map)
@@ -135,7 +95,6 @@ class RouteMaze:
         centres = np.stack([self.cell_to_xy(c) for c in free])
         return free[int(np.argmin(((centres - np.asarray(xy)[:2]) ** 2).sum(-1)))]
 
-    # ------------------------------------------------------------------ planning
     def distances_to(self, target: Cell) -> dict[Cell, int]:
         """BFS distance (in cell moves) from every reachable free cell to ``target``."""
         graph = self.neighbours
@@ -157,13 +116,9 @@ class RouteMaze:
         route: int | None = None,
         distances: dict[Cell, int] | None = None,
     ) -> Cell:
-        """The next cell to head for from position ``xy``.
-
-        With ``route``: the cell after the current one on that route (the goal cell once there;
-        off the route, the nearest route cell by BFS distance). Otherwise: the neighbour one BFS
-        step closer to ``target`` (``distances`` = ``distances_to(target)``, computed if not
-        given); ``target`` itself once there.
-        """
+        """The next cell to head for from ``xy``: with ``route``, the cell after the current one
+        on it (off the route, the nearest route cell); otherwise the neighbour one BFS step
+        closer to ``target`` (``distances``: ``distances_to(target)``), or ``target`` there."""
         cell = self.nearest_free_cell(xy)
         if route is not None:
             cells = self.routes[route]
@@ -177,18 +132,9 @@ class RouteMaze:
         dist = distances if distances is not None else self.distances_to(target)
         return min(self.neighbours[cell], key=lambda c: dist.get(c, 10**9))
 
-    def route_length(self, route: int) -> int:
-        """Moves (cells minus one) of a route."""
-        return len(self.routes[route]) - 1
-
-    # ------------------------------------------------------------------ routes
     def classify_route(self, xy: np.ndarray) -> int:
-        """Which route an ``[T, 2+]`` path of ``(x, y)`` positions took, or ``-1`` for none.
-
-        The route is the corridor whose row holds most of the path's positions that lie
-        between the left and right columns (where the routes are apart); a path that never
-        goes there took none.
-        """
+        """Which route an ``[T, 2+]`` path of ``(x, y)`` took: the corridor whose row holds most
+        of its positions between the left and right columns; ``-1`` if it never went there."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, np.asarray(xy).shape[-1])[:, :2]
         j = np.floor(xy[:, 0] + self.width / 2)
         inner = (j >= self.inner_columns[0]) & (j <= self.inner_columns[1])
@@ -204,14 +150,8 @@ class RouteMaze:
 
 
 def route_maze(num_routes: int = 2, corridor_length: int = 3, wall_thickness: int = 1) -> RouteMaze:
-    """The maze of ``num_routes`` equal-length routes (see the module docstring).
-
-    Args:
-        num_routes: corridors (routes), at least 2.
-        corridor_length: free cells of each corridor strictly between the left and right
-            columns (also the width of the wall blocks between corridors).
-        wall_thickness: wall rows between two neighbouring corridors.
-    """
+    """The maze of ``num_routes`` equal-length routes: corridors of ``corridor_length`` cells
+    between the left and right columns, ``wall_thickness`` wall rows apart."""
     if num_routes < 2 or corridor_length < 1 or wall_thickness < 1:
         raise ValueError(
             f"route_maze needs num_routes >= 2, corridor_length >= 1 and wall_thickness >= 1; "
@@ -267,21 +207,17 @@ def make_pointmaze_env(
     render_mode: str | None = None,
     **kwargs: Any,
 ) -> Any:
-    """``gym.make("PointMaze_UMaze-v3", maze_map=maze, continuing_task=False, ...)``.
-
-    The observation is a dict: ``observation`` ``(x, y, vx, vy)``, ``achieved_goal`` ``(x, y)``
-    and ``desired_goal``; the action ``[2]`` in ``[-1, 1]``; the sparse reward is 1 within
-    :data:`SUCCESS_DISTANCE` of the goal, where the episode terminates. ``kwargs`` go to
-    ``gym.make``. For a batch, wrap it: ``gym.vector.SyncVectorEnv([lambda: make_pointmaze_env(
-    maze)] * n)``.
-    """
+    """``gym.make("PointMaze_UMaze-v3", maze_map=maze, continuing_task=False, ...)``: dict
+    observations ``observation`` ``(x, y, vx, vy)``, ``achieved_goal`` ``(x, y)``,
+    ``desired_goal``; actions ``[2]`` in ``[-1, 1]``; reward 1 at the goal, where the episode
+    terminates. ``kwargs`` go to ``gym.make``."""
     import gymnasium as gym
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
     maze = maze if maze is not None else route_maze()
     return gym.make(
-        ENV_ID,
+        "PointMaze_UMaze-v3",
         maze_map=maze.as_map(),
         continuing_task=False,
         max_episode_steps=max_episode_steps,
@@ -297,13 +233,9 @@ def run_episode(
     seed: int | None = None,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
-    """Run ``policy(obs, t) -> action`` for one episode; return its arrays.
-
-    Returns ``observations`` (dict of ``[T+1, ...]`` float64 arrays), ``actions`` ``[T, 2]``
-    float32, ``rewards``, ``terminations``, ``truncations`` (``[T]``), ``success`` (the goal
-    was reached) and ``seed``. ``max_steps`` cuts the episode earlier than the env's time
-    limit (the last step is then marked truncated).
-    """
+    """Run ``policy(obs, t) -> action`` for one episode (``max_steps``: cut earlier, the last
+    step truncated); returns ``observations`` (``[T+1, ...]`` arrays), ``actions`` ``[T, 2]``
+    float32, ``rewards``, ``terminations``, ``truncations`` ``[T]`` and ``success``."""
     obs, _ = env.reset(seed=seed)
     observations = {k: [np.asarray(v)] for k, v in obs.items()}
     actions, rewards, terms, truncs = [], [], [], []
@@ -331,7 +263,6 @@ def run_episode(
         "terminations": np.asarray(terms, dtype=bool),
         "truncations": np.asarray(truncs, dtype=bool),
         "success": success,
-        "seed": seed,
     }
 
 
@@ -348,20 +279,3 @@ def expert_policy(
         return controller(obs["observation"], target)
 
     return policy
-
-
-def measure_steps_per_second(
-    maze: RouteMaze | None = None, steps: int = 2000, seed: int = 0
-) -> float:
-    """Env steps per second of one env under random actions (resets included)."""
-    env = make_pointmaze_env(maze)
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    start = time.perf_counter()
-    for _ in range(steps):
-        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
-        if terminated or truncated:
-            env.reset()
-    seconds = time.perf_counter() - start
-    env.close()
-    return steps / seconds

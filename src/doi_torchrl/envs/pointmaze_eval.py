@@ -1,27 +1,13 @@
 """Evaluation of skill policies on the PointMaze with several routes.
 
 :func:`evaluate_pointmaze_skills` rolls every skill of a TorchRL actor out from the maze's start
-(deterministic actions), and the scripted expert (:func:`~doi_torchrl.envs.pointmaze.
-expert_policy`) the same way: episode ``e`` of every skill and of the expert resets its env with
-the same seed (``seed + e``), so all of them start from the same initial state. Per skill it
-reports
-
-- ``success_rate``: the share of episodes that reached the goal (the env's ``info["success"]``);
-- ``route_share``: ``{route_name: fraction}`` over *all* episodes, each counted by the route its
-  path took (:meth:`~doi_torchrl.envs.pointmaze.RouteMaze.classify_route`, including an episode
-  that did not reach the goal, by the corridor it occupied most), or ``"none"`` where the path
-  never entered a corridor; route ``k`` is named ``"route_k"`` (:func:`route_name`);
-- ``return`` (mean episode return) and ``return_pct_expert`` (``100 * return / expert return``;
-  with the env's sparse reward, 1 on reaching the goal, this is the success rate relative to the
-  expert's).
-
-The expert's episode ``e`` follows route ``e % num_routes`` (an exactly balanced version of "one
-route drawn uniformly per episode"), giving ``expert_success_rate`` and ``expert_route_share``.
-Episodes run batched: one gymnasium env per concurrent episode, the actor called once per step
-on all of them.
-
-:func:`plot_trajectories` draws the trajectories over the maze walls; :func:`write_pointmaze_
-videos` writes one MuJoCo-rendered video per skill.
+(deterministic actions), and the scripted expert the same way, episode ``e`` of each from a
+reset with seed ``seed + e`` (the same initial state). The expert's episode ``e`` follows route
+``e % num_routes``. Per skill: ``success_rate`` (episodes reaching the goal), ``route_share``
+(``{"route_k": fraction}`` over all episodes by the route each path took,
+:meth:`~doi_torchrl.envs.pointmaze.RouteMaze.classify_route`, or ``"none"``), ``return`` and
+``return_pct_expert`` (with the sparse reward, the success rate relative to the expert's).
+Episodes run batched: one gymnasium env per running episode, the actor called once per step.
 """
 
 from __future__ import annotations
@@ -44,78 +30,24 @@ from doi_torchrl.envs.pointmaze import (
     make_pointmaze_env,
     route_maze,
 )
-from doi_torchrl.envs.render import ensure_gl, write_video
+from doi_torchrl.envs.render import write_video
 from doi_torchrl.plotting import pyplot, save_figure
 
-__all__ = [
-    "NO_ROUTE",
-    "evaluate_pointmaze_skills",
-    "json_metrics",
-    "plot_trajectories",
-    "route_name",
-    "route_mass",
-    "route_shares",
-    "rollout_batch",
-    "transition_routes",
-    "write_pointmaze_videos",
-]
+__all__ = ["evaluate_pointmaze_skills", "plot_trajectories", "write_pointmaze_videos"]
 
-#: Route name of a path that never entered a corridor.
-NO_ROUTE = "none"
-
-#: ``policy(obs, jobs) -> actions``: ``obs`` maps the env's observation entries to ``[B, ...]``
-#: arrays of the running episodes, ``jobs`` their ``(skill, episode)``; returns ``[B, 2]``.
+#: ``policy(obs, jobs) -> actions [B, 2]`` for the running episodes' ``(skill, episode)`` jobs.
 BatchPolicy = Callable[[dict[str, np.ndarray], list[tuple[int, int]]], np.ndarray]
 
 
-def route_name(route: int) -> str:
-    """``"route_<k>"``, or :data:`NO_ROUTE` for ``-1``."""
-    return NO_ROUTE if route < 0 else f"route_{route}"
-
-
 def route_shares(routes: Sequence[int], num_routes: int) -> dict[str, float]:
-    """``{route_name: fraction}`` over ``routes`` (every route named, ``"none"`` last)."""
+    """``{"route_k": fraction}`` over ``routes`` (every route named, ``"none"`` for -1 last)."""
     n = max(len(routes), 1)
-    share = {route_name(k): sum(r == k for r in routes) / n for k in range(num_routes)}
-    share[NO_ROUTE] = sum(r < 0 for r in routes) / n
+    share = {f"route_{k}": sum(r == k for r in routes) / n for k in range(num_routes)}
+    share["none"] = sum(r < 0 for r in routes) / n
     return share
 
 
-def transition_routes(maze: RouteMaze, xy: torch.Tensor | np.ndarray) -> torch.Tensor:
-    """Per position ``[N, 2+]``: the route whose corridor cell (between the left and right
-    columns, where the routes are apart) holds it, else ``-1``; ``[N]`` int64."""
-    xy = torch.as_tensor(np.asarray(xy), dtype=torch.float64)[..., :2].reshape(-1, 2)
-    j = torch.floor(xy[:, 0] + maze.width / 2)
-    i = torch.floor(maze.height / 2 - xy[:, 1])
-    inner = (j >= maze.inner_columns[0]) & (j <= maze.inner_columns[1])
-    routes = torch.full((xy.shape[0],), -1, dtype=torch.int64)
-    for k, row in enumerate(maze.route_rows):
-        routes[inner & (i == row)] = k
-    return routes
-
-
-def route_mass(weights: torch.Tensor, routes: torch.Tensor, num_routes: int) -> list[dict]:
-    """Per column of ``weights`` ``[N, K]`` (e.g. η_z over D_O): ``{route_name: share of the
-    column's total weight on that route's corridor cells}`` (``routes`` from
-    :func:`transition_routes`; the shares of the shared cells make up the rest, ``"none"``)."""
-    weights = torch.as_tensor(weights, dtype=torch.float64)
-    if weights.ndim != 2 or weights.shape[0] != routes.shape[0]:
-        raise ValueError(
-            f"route_mass: weights must be [N={routes.shape[0]}, K], got {tuple(weights.shape)}"
-        )
-    total = weights.sum(0).clamp_min(1e-300)
-    out = []
-    for c in range(weights.shape[1]):
-        share = {
-            route_name(k): float(weights[routes == k, c].sum() / total[c])
-            for k in range(num_routes)
-        }
-        share[NO_ROUTE] = float(weights[routes < 0, c].sum() / total[c])
-        out.append(share)
-    return out
-
-
-def rollout_batch(
+def _rollout_batch(
     policy: BatchPolicy,
     jobs: Sequence[tuple[int, int]],
     *,
@@ -124,9 +56,8 @@ def rollout_batch(
     max_episode_steps: int = DEFAULT_EPISODE_STEPS,
     num_envs: int = 64,
 ) -> list[dict[str, Any]]:
-    """Run one episode per job ``(skill, episode)``, the env of episode ``e`` reset with seed
-    ``seed + e``, ``num_envs`` of them at a time; per job: ``xy`` ``[T+1, 2]``, ``return``,
-    ``success`` and ``steps`` (in the order of ``jobs``)."""
+    """One episode per job ``(skill, episode)`` (reset with seed ``seed + episode``),
+    ``num_envs`` at a time; per job: ``xy`` ``[T+1, 2]``, ``return``, ``success``, ``steps``."""
     if num_envs < 1:
         raise ValueError(f"rollout_batch needs num_envs >= 1, got {num_envs}")
     envs = [
@@ -182,23 +113,16 @@ def rollout_batch(
     return results  # type: ignore[return-value]
 
 
-def _actor_policy(
-    actor: Any,
-    num_skills: int,
-    observation_keys: Sequence[str],
-    device: torch.device,
-    exploration: str = "deterministic",
-) -> BatchPolicy:
-    mode = ExplorationType.from_str(exploration)
+def _actor_policy(actor: Any, num_skills: int, keys: Sequence[str], device) -> BatchPolicy:
 
     def policy(obs: dict[str, np.ndarray], jobs: list[tuple[int, int]]) -> np.ndarray:
-        x = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in observation_keys], -1)
+        x = np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in keys], -1)
         skill = torch.zeros(len(jobs), num_skills)
         skill[torch.arange(len(jobs)), torch.tensor([z for z, _ in jobs])] = 1.0
         td = TensorDict(
             {"observation": torch.as_tensor(x), "skill": skill}, batch_size=[len(jobs)]
         ).to(device)
-        with torch.no_grad(), set_exploration_type(mode):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             out = actor(td)
         return out["action"].detach().cpu().numpy().astype(np.float64)
 
@@ -223,7 +147,6 @@ def _summary(episodes: list[dict[str, Any]], maze: RouteMaze) -> dict[str, Any]:
         "route_share": route_shares(routes, maze.num_routes),
         "return": float(np.mean([ep["return"] for ep in episodes])),
         "episode_steps": float(np.mean([ep["steps"] for ep in episodes])),
-        "routes": routes,
     }
 
 
@@ -238,33 +161,17 @@ def evaluate_pointmaze_skills(
     observation_keys: Sequence[str] = ("observation",),
     device: torch.device | str = "cpu",
     num_envs: int = 64,
-    exploration: str = "deterministic",
 ) -> dict[str, Any]:
     """Evaluate every skill of ``actor`` and the scripted expert on ``maze`` (module docstring).
 
-    Args:
-        actor: a TorchRL actor reading ``"observation"`` ``[B, obs_dim]`` and ``"skill"``
-            (one-hot ``[B, num_skills]``) and writing ``"action"`` ``[B, 2]`` (e.g.
-            :func:`doi_torchrl.models.make_actor`); run in its deterministic mode unless
-            ``exploration`` says otherwise.
-        num_skills: skills to evaluate (``0 .. num_skills - 1``).
-        episodes: episodes per skill (and of the expert).
-        seed: episode ``e`` resets its env with ``seed + e``.
-        maze: the maze (default :func:`~doi_torchrl.envs.pointmaze.route_maze`).
-        observation_keys: the env's observation entries concatenated into the actor's
-            ``"observation"`` (default ``("observation",)``: ``(x, y, vx, vy)``).
-        device: where the actor runs.
-        num_envs: episodes run at the same time.
-        exploration: the actor's interaction type (``"deterministic"``; ``"random"`` samples
-            its actions).
-
-    Returns:
-        ``success_rate`` and ``return_pct_expert`` (means over skills), ``expert_success_rate``,
-        ``expert_route_share``, ``expert_return``, ``per_skill`` (per skill: ``success_rate``,
-        ``route_share``, ``return``, ``return_pct_expert``, ``episode_steps``), ``episodes``,
-        ``seed``, ``route_names`` and ``trajectories`` (``{"skills": [[xy [T+1, 2]] per skill],
-        "expert": [xy], "expert_routes": [route followed]}``: numpy arrays, dropped by
-        :func:`json_metrics`).
+    ``actor`` reads ``"observation"`` (the env's ``observation_keys`` concatenated; default
+    ``(x, y, vx, vy)``) and the one-hot ``"skill"`` and writes ``"action"`` ``[B, 2]``
+    (:func:`doi_torchrl.models.make_actor`); ``num_envs`` episodes run at the same time.
+    Returns ``success_rate`` and ``return_pct_expert`` (means over skills),
+    ``expert_success_rate``, ``expert_route_share``, ``expert_return``, ``per_skill``
+    (``success_rate``, ``route_share``, ``return``, ``return_pct_expert``, ``episode_steps``),
+    ``episodes``, ``seed``, ``route_names`` and ``trajectories`` (``{"skills": [[xy [T+1, 2]]
+    per skill], "expert": [xy], "expert_routes": [...]}``, dropped by :func:`json_metrics`).
     """
     if num_skills < 1 or episodes < 1:
         raise ValueError(
@@ -276,18 +183,20 @@ def evaluate_pointmaze_skills(
     kwargs = dict(maze=maze, seed=seed, max_episode_steps=max_episode_steps, num_envs=num_envs)
 
     expert_jobs = [(e % maze.num_routes, e) for e in range(episodes)]
-    expert_eps = rollout_batch(_expert_batch_policy(maze), expert_jobs, **kwargs)
+    expert_eps = _rollout_batch(_expert_batch_policy(maze), expert_jobs, **kwargs)
     expert = _summary(expert_eps, maze)
 
     jobs = [(z, e) for z in range(num_skills) for e in range(episodes)]
-    policy = _actor_policy(actor, num_skills, observation_keys, device, exploration)
-    skill_eps = rollout_batch(policy, jobs, **kwargs)
+    policy = _actor_policy(actor, num_skills, observation_keys, device)
+    skill_eps = _rollout_batch(policy, jobs, **kwargs)
     per_skill, trajectories = [], []
     for z in range(num_skills):
         eps = skill_eps[z * episodes : (z + 1) * episodes]
         summary = _summary(eps, maze)
-        summary.pop("routes")
-        summary["return_pct_expert"] = _pct(summary["return"], expert["return"])
+        reference = expert["return"]
+        summary["return_pct_expert"] = (
+            float(100.0 * summary["return"] / reference) if reference > 0 else float("nan")
+        )
         per_skill.append(summary)
         trajectories.append([ep["xy"] for ep in eps])
     return {
@@ -299,7 +208,7 @@ def evaluate_pointmaze_skills(
         "per_skill": per_skill,
         "episodes": episodes,
         "seed": int(seed),
-        "route_names": [route_name(k) for k in range(maze.num_routes)],
+        "route_names": [f"route_{k}" for k in range(maze.num_routes)],
         "trajectories": {
             "skills": trajectories,
             "expert": [ep["xy"] for ep in expert_eps],
@@ -308,21 +217,19 @@ def evaluate_pointmaze_skills(
     }
 
 
-def _pct(value: float, reference: float) -> float:
-    return float(100.0 * value / reference) if reference > 0 else float("nan")
-
-
 def json_metrics(result: dict[str, Any]) -> dict[str, Any]:
     """``result`` without its ``trajectories`` (what ``metrics.json`` can hold)."""
     return {k: v for k, v in result.items() if k != "trajectories"}
 
 
 def _draw_walls(ax: Any, maze: RouteMaze) -> None:
+    from matplotlib.patches import Rectangle
+
     for i in range(maze.height):
         for j in range(maze.width):
             if not maze.is_free((i, j)):
                 x, y = maze.cell_to_xy((i, j))
-                ax.add_patch(_rectangle((x - 0.5, y - 0.5), 1.0, 1.0, color="0.35", linewidth=0))
+                ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1.0, 1.0, color="0.35", linewidth=0))
     for cell, label in ((maze.start, "start"), (maze.goal, "goal")):
         x, y = maze.cell_to_xy(cell)
         ax.annotate(label, (x, y), ha="center", va="center", fontsize=8, color="0.2")
@@ -331,12 +238,6 @@ def _draw_walls(ax: Any, maze: RouteMaze) -> None:
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-
-
-def _rectangle(*args: Any, **kwargs: Any) -> Any:
-    from matplotlib.patches import Rectangle
-
-    return Rectangle(*args, **kwargs)
 
 
 def plot_trajectories(
@@ -383,14 +284,10 @@ def write_pointmaze_videos(
     observation_keys: Sequence[str] = ("observation",),
     device: torch.device | str = "cpu",
     every: int = 2,
-    width: int = 240,
-    height: int = 240,
-    fps: float = 25.0,
 ) -> list[Path]:
     """One episode per skill from the start (env reset with ``seed``), rendered offscreen by
     MuJoCo every ``every`` steps, written as ``out_dir/skill_<z>.mp4`` (GIF where ffmpeg is
     missing, :func:`~doi_torchrl.envs.render.write_video`); returns the paths written."""
-    ensure_gl()
     maze = maze if maze is not None else route_maze()
     device = resolve_device(device) if isinstance(device, str) else device
     policy = _actor_policy(actor, num_skills, observation_keys, device)
@@ -402,8 +299,8 @@ def write_pointmaze_videos(
             maze,
             max_episode_steps=max_episode_steps,
             render_mode="rgb_array",
-            width=width,
-            height=height,
+            width=240,
+            height=240,
         )
         try:
             obs, _ = env.reset(seed=int(seed))
@@ -417,5 +314,5 @@ def write_pointmaze_videos(
                     break
         finally:
             env.close()
-        paths.append(write_video(np.stack(frames), out_dir / f"skill_{z}.mp4", fps=fps))
+        paths.append(write_video(np.stack(frames), out_dir / f"skill_{z}.mp4", fps=25.0))
     return paths

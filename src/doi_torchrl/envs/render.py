@@ -1,9 +1,5 @@
-"""Headless rendering helpers: MP4 (or GIF) videos of SOLO12 rollouts.
-
-MuJoCo renders offscreen through EGL here (Mesa software rendering works without a GPU);
-:func:`ensure_gl` sets ``MUJOCO_GL=egl`` unless the user chose a backend, and must run before
-MuJoCo's rendering module is first imported (``doi_torchrl.envs`` calls it on import).
-"""
+"""Headless rendering (EGL; Mesa's software renderer works without a GPU) and MP4 (or GIF)
+videos of SOLO12 rollouts."""
 
 from __future__ import annotations
 
@@ -20,11 +16,11 @@ from torchrl.envs.utils import step_mdp
 
 from doi_torchrl.io import atomic_write
 
-__all__ = ["OffscreenRenderer", "ensure_gl", "render_rollout", "write_video"]
+__all__ = ["render_rollout", "write_video"]
 
 
 def ensure_gl() -> None:
-    """Select a headless OpenGL backend (EGL) unless ``MUJOCO_GL`` is already set."""
+    """Select EGL unless ``MUJOCO_GL`` is set (before MuJoCo's rendering is first imported)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
@@ -43,15 +39,11 @@ def _gl_context_class():
 
 
 class OffscreenRenderer:
-    """Minimal offscreen MuJoCo renderer (RGB frames from a named camera), headless-safe.
+    """Minimal offscreen MuJoCo renderer (RGB frames from a named camera), headless-safe, with
+    no multisampling (a SOLO12 frame in 12 ms instead of 29 ms with Mesa's software rasteriser;
+    the model is not changed)."""
 
-    ``samples``: multisampling of the offscreen buffer (MuJoCo's ``offsamples``, 4 in a model
-    that does not set it). Without a GPU, Mesa's software rasteriser resolves a multisampled
-    buffer on every read: 0 (the default here) renders a 320x240 SOLO12 frame in 12 ms instead
-    of 29 ms, with edges a pixel sharper. The model itself is not changed.
-    """
-
-    def __init__(self, model: Any, width: int, height: int, *, samples: int = 0) -> None:
+    def __init__(self, model: Any, width: int, height: int) -> None:
         import mujoco
 
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
@@ -62,9 +54,9 @@ class OffscreenRenderer:
         self.width, self.height = width, height
         self._ctx = _gl_context_class()(width, height)
         self._ctx.make_current()
-        if samples != model.vis.quality.offsamples:
+        if model.vis.quality.offsamples != 0:
             model = copy.copy(model)  # the GL buffers are made from this copy only
-            model.vis.quality.offsamples = samples
+            model.vis.quality.offsamples = 0
         self._mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr)
         self._scene = mujoco.MjvScene(model, maxgeom=1000)
@@ -103,12 +95,8 @@ class OffscreenRenderer:
 def write_video(
     frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLike, fps: float = 50.0
 ) -> pathlib.Path:
-    """Write RGB frames ``[T, H, W, 3]`` uint8 to ``path`` and return the path written.
-
-    ``.mp4`` uses imageio's ffmpeg plugin (H.264); if ffmpeg is unavailable the frames are
-    written as a GIF next to it (same stem, ``.gif``) instead. A ``.gif`` path writes a GIF.
-    The file is written to a temporary name first and renamed into place (atomic).
-    """
+    """Write RGB frames ``[T, H, W, 3]`` uint8 to ``path`` atomically; return the path written:
+    ``.mp4`` is H.264 (imageio's ffmpeg), or a GIF of the same stem where ffmpeg is missing."""
     import imageio.v2 as imageio
 
     frames = np.asarray(frames)
@@ -137,34 +125,29 @@ def render_rollout(
     *,
     max_steps: int | None = None,
     index: int = 0,
-    camera: str = "track",
     width: int = 320,
     height: int = 240,
-    fps: float | None = None,
     every: int = 1,
 ) -> np.ndarray:
-    """Roll ``policy`` out in ``env`` (a :class:`~doi_torchrl.envs.Solo12Env`), render env
+    """Roll ``policy`` out in ``env`` (a :class:`~doi_torchrl.envs.Solo12Env`) from a reset
+    until env ``index``'s episode ends or ``max_steps`` (default: the episode length), render env
     ``index`` every ``every`` steps and return the frames ``[T, H, W, 3]`` uint8; with ``path``,
-    also write them as a video (:func:`write_video`, at the real-time frame rate by default).
-
-    The episode of env ``index`` runs from a reset until it ends or ``max_steps`` (default: the
-    episode length) steps have run.
-    """
+    also write them (:func:`write_video`, at the real-time frame rate)."""
     cfg = env.config
     max_steps = cfg.episode_length if max_steps is None else max_steps
     frames = []
     with torch.no_grad():
         td = env.reset()
-        frames.append(env.render(index=index, camera=camera, width=width, height=height))
+        frames.append(env.render(index=index, width=width, height=height))
         for t in range(max_steps):
             td = policy(td)
             td = env.step(td)
             if (t + 1) % every == 0:
-                frames.append(env.render(index=index, camera=camera, width=width, height=height))
+                frames.append(env.render(index=index, width=width, height=height))
             if bool(td["next", "done"][index]):
                 break
             td = step_mdp(td)
     frames = np.stack(frames)
     if path is not None:
-        write_video(frames, path, fps=fps if fps is not None else 1.0 / (cfg.control_dt * every))
+        write_video(frames, path, fps=1.0 / (cfg.control_dt * every))
     return frames

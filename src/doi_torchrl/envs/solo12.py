@@ -1,12 +1,10 @@
 """SOLO12 quadruped domain for dm_control, shaped like ``dm_control.suite.quadruped``.
 
-``load("walk", **options)`` returns a :class:`dm_control.rl.control.Environment` whose physics is
-the SOLO12 model built at run time from the ``example-robot-data`` URDF (see
-``doi_torchrl.envs._model``) and whose task is :class:`Walk`: track a forward velocity command
-of 1 m/s. Observations are the named keys of ``OBSERVATION_KEYS`` (plus ``"phase"`` with
-``phase_clock=True``), ``"base_pos"`` and ``"step_count"``; the reward and the fall test are the
-same functions the batched TorchRL env uses. A fall ends the episode with discount 0
-(terminated); the time limit with discount 1 (truncated).
+``load("walk", **options)`` returns a :class:`dm_control.rl.control.Environment` on the SOLO12
+model (``doi_torchrl.envs._model``) whose task, :class:`Walk`, tracks a 1 m/s forward command.
+Observations: the keys of ``OBSERVATION_KEYS`` (plus ``"phase"`` with ``phase_clock=True``),
+``"base_pos"`` and ``"step_count"``; reward and fall test are the batched env's functions. A fall
+ends the episode with discount 0 (terminated), the time limit with discount 1 (truncated).
 """
 
 from __future__ import annotations
@@ -21,65 +19,21 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_env import specs
 
-from . import _features as F
-from ._config import JOINT_NAMES, Solo12Config
+from . import _sim as F
+from ._config import Solo12Config
 from ._model import build_model, stance_joint_angles
-from ._sim import sample_initial_states
 
-__all__ = ["SUITE_TASKS", "Physics", "Walk", "load"]
-
-SUITE_TASKS = ("walk",)
+__all__ = ["load"]
 
 
-class Physics(mujoco.Physics):
-    """SOLO12 physics with named feature accessors (the task's observation pieces)."""
-
-    def _features(self) -> dict[str, np.ndarray]:
-        feats = F.features(self.data.qpos[None], self.data.qvel[None])
-        return {k: v[0] for k, v in feats.items()}
-
-    def base_height(self) -> float:
-        """Height of the base above the floor (m)."""
-        return float(self.data.qpos[2])
-
-    def base_pos(self) -> np.ndarray:
-        """World position of the base (m)."""
-        return self.data.qpos[0:3].copy()
-
-    def base_linvel(self) -> np.ndarray:
-        """Base linear velocity in the base frame (m/s)."""
-        return self._features()["base_linvel"]
-
-    def base_angvel(self) -> np.ndarray:
-        """Base angular velocity in the base frame (rad/s)."""
-        return self.data.qvel[3:6].copy()
-
-    def gravity(self) -> np.ndarray:
-        """Unit gravity vector in the base frame."""
-        return self._features()["gravity"]
-
-    def heading(self) -> np.ndarray:
-        """(cos yaw, sin yaw) of the base."""
-        return self._features()["heading"]
-
-    def joint_pos(self) -> np.ndarray:
-        """Joint angles (rad) in ``JOINT_NAMES`` order."""
-        return self.named.data.qpos[list(JOINT_NAMES)].copy()
-
-    def joint_vel(self) -> np.ndarray:
-        """Joint velocities (rad/s) in ``JOINT_NAMES`` order."""
-        return self.named.data.qvel[list(JOINT_NAMES)].copy()
-
-    def torso_upright(self) -> float:
-        """Cosine of the body's tilt (1 when level)."""
-        return float(-self.gravity()[2])
+def _features(physics: mujoco.Physics) -> dict[str, np.ndarray]:
+    feats = F.features(physics.data.qpos[None], physics.data.qvel[None])
+    return {k: v[0] for k, v in feats.items()}
 
 
 class Walk(base.Task):
-    """Walk forward at ``config.command_vx`` (m/s) on flat ground.
-
-    Actions in [-1, 1]^12 set the position targets ``stance + action_scale * action``.
-    """
+    """Walk forward at ``config.command_vx`` (m/s) on flat ground; actions in [-1, 1]^12 set
+    the position targets ``stance + action_scale * action``."""
 
     def __init__(self, config: Solo12Config | None = None, random: Any = None) -> None:
         super().__init__(random=random)
@@ -89,10 +43,10 @@ class Walk(base.Task):
         self._target = self._stance.copy()
         self._nominal: dict[str, np.ndarray] | None = None
 
-    def action_spec(self, physics: Physics) -> specs.BoundedArray:
+    def action_spec(self, physics: mujoco.Physics) -> specs.BoundedArray:
         return specs.BoundedArray((12,), np.float64, -1.0, 1.0, name="action")
 
-    def initialize_episode(self, physics: Physics) -> None:
+    def initialize_episode(self, physics: mujoco.Physics) -> None:
         cfg, model = self.config, physics.model
         if self._nominal is None:
             self._nominal = {
@@ -108,7 +62,7 @@ class Walk(base.Task):
             model.body_mass[base_id] = self._nominal["mass"][base_id] + self.random.uniform(
                 *cfg.added_mass_range
             )
-        qpos, qvel = sample_initial_states(model.ptr, cfg, self.random, 1)
+        qpos, qvel = F.sample_initial_states(model.ptr, cfg, self.random, 1)
         with physics.reset_context():
             physics.data.qpos[:] = qpos[0]
             physics.data.qvel[:] = qvel[0]
@@ -117,7 +71,7 @@ class Walk(base.Task):
         self._target = self._stance.copy()
         super().initialize_episode(physics)
 
-    def before_step(self, action: np.ndarray, physics: Physics) -> None:
+    def before_step(self, action: np.ndarray, physics: mujoco.Physics) -> None:
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         target = self._stance + self.config.action_scale * action
         lag = self.config.lag_substeps
@@ -128,12 +82,9 @@ class Walk(base.Task):
         self._target = target
         self._last_action = action
 
-    def step_count(self, physics: Physics) -> int:
-        return int(round(physics.time() / self.config.control_dt))
-
-    def get_observation(self, physics: Physics) -> collections.OrderedDict:
+    def get_observation(self, physics: mujoco.Physics) -> collections.OrderedDict:
         cfg = self.config
-        feats = physics._features()
+        feats = _features(physics)
         obs = collections.OrderedDict()
         for key in F.OBSERVATION_KEYS:
             value = self._last_action if key == "last_action" else feats[key]
@@ -141,23 +92,20 @@ class Walk(base.Task):
         if cfg.obs_noise_std > 0:
             for key in F.NOISY_KEYS:
                 obs[key] = obs[key] + self.random.normal(0.0, cfg.obs_noise_std, obs[key].shape)
-        count = self.step_count(physics)
+        count = int(round(physics.time() / cfg.control_dt))
         if cfg.phase_clock:
             obs["phase"] = F.phase_clock(np.array([count]), cfg)[0]
         obs["base_pos"] = feats["base_pos"].copy()
         obs["step_count"] = np.array([count], dtype=np.int64)
         return obs
 
-    def get_reward(self, physics: Physics) -> float:
-        feats = physics._features()
-        return float(
-            F.tracking_reward(feats["base_linvel"][None], feats["base_angvel"][None], self.config)[
-                0
-            ]
-        )
+    def get_reward(self, physics: mujoco.Physics) -> float:
+        f = _features(physics)
+        reward = F.tracking_reward(f["base_linvel"][None], f["base_angvel"][None], self.config)
+        return float(reward[0])
 
-    def get_termination(self, physics: Physics) -> float | None:
-        feats = physics._features()
+    def get_termination(self, physics: mujoco.Physics) -> float | None:
+        feats = _features(physics)
         fell = F.fallen(feats["base_height"][None], feats["gravity"][None], self.config)[0]
         return 0.0 if fell or not np.isfinite(physics.data.qpos).all() else None
 
@@ -169,18 +117,13 @@ def load(
     environment_kwargs: dict[str, Any] | None = None,
     **options: Any,
 ) -> control.Environment:
-    """The SOLO12 dm_control environment.
-
-    Args:
-        task: ``"walk"`` (the only task).
-        random: seed or ``np.random.RandomState`` of the task (initial states, randomisation).
-        environment_kwargs: extra keywords of :class:`dm_control.rl.control.Environment`.
-        **options: task options, the fields of :class:`~doi_torchrl.envs.Solo12Config`.
-    """
-    if task not in SUITE_TASKS:
-        raise ValueError(f"unknown SOLO12 task {task!r}; available: {SUITE_TASKS}")
+    """The SOLO12 dm_control environment of ``task`` (``"walk"``, the only one): ``random`` is
+    the task's seed or ``np.random.RandomState``, ``environment_kwargs`` go to
+    :class:`dm_control.rl.control.Environment`, ``options`` are :class:`Solo12Config` fields."""
+    if task != "walk":
+        raise ValueError(f"unknown SOLO12 task {task!r}; available: ('walk',)")
     config = Solo12Config.from_options(**options)
-    physics = Physics.from_model(wrapper.MjModel(build_model(config)))
+    physics = mujoco.Physics.from_model(wrapper.MjModel(build_model(config)))
     n_sub = config.n_substeps - config.lag_substeps
     kwargs = dict(environment_kwargs or {})
     kwargs.setdefault("n_sub_steps", n_sub)

@@ -1,65 +1,51 @@
-"""Batched TorchRL env of the SOLO12 walk task: N MuJoCo simulations in one process.
-
-One ``MjModel`` and N simulation states stepped in C by :class:`mujoco.batch.Batch` (no
-``ParallelEnv``, no subprocesses); observations are computed for all N at once with numpy and
-handed to torch without copies, so the per-step Python/TensorDict overhead stays small
-(``benchmarks/env_throughput.py`` measures it against a raw ``mj_step`` loop).
-"""
+"""The SOLO12 walk task as a batched TorchRL env, :class:`Solo12Env` (one process, observations
+handed to torch without copies), and as the gymnasium env :data:`GYM_ID`: a ``spaces.Dict`` of the
+named keys, ``"base_pos"`` and ``"step_count"`` (int64, (1,)), or with ``flat_observation=True``
+the Box (D,) of ``"observation"`` (the named keys in ``info``); falls are ``terminated``, the
+time limit ``truncated``."""
 
 from __future__ import annotations
 
 from typing import Any
 
+import gymnasium
 import numpy as np
 import torch
+from gymnasium import spaces
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from doi_torchrl.device import resolve_device
 
-from . import _features as F
-from ._config import JOINT_NAMES, Solo12Config
-from ._sim import BatchedSolo12
+from . import _sim as F
+from ._config import Solo12Config
 
-__all__ = ["Solo12Env"]
+__all__ = ["GYM_ID", "Solo12Env"]
 
 
 class Solo12Env(EnvBase):
     """SOLO12 walking at a 1 m/s forward command, as a batched TorchRL env (batch size [N]).
 
-    Args:
-        num_envs: N, the number of simulations stepped together.
-        device: where the tensordicts live (default: ``"cuda"`` if available, else ``"cpu"``);
-            physics runs on the CPU.
-        seed: seed of the resets, domain randomisation and observation noise
-            (:meth:`set_seed` reseeds).
-        num_threads: threads of the MuJoCo batch (results are identical at any count).
-        **options: task options, the fields of :class:`~doi_torchrl.envs.Solo12Config`
-            (``kp``, ``kd``, ``torque_limit``, ``action_scale``, ``episode_length``,
-            ``friction_range``, ``phase_clock``, ...).
+    ``num_envs`` simulations; ``device`` of the tensordicts (default ``"cuda"`` if available;
+    physics runs on the CPU); ``seed`` of the resets, randomisation and observation noise;
+    ``num_threads`` of the MuJoCo batch (results identical at any count); ``options``: the
+    fields of :class:`~doi_torchrl.envs.Solo12Config`. Entries (leading dim N):
 
-    Tensordict entries (all with leading batch dim N):
+    - ``"action"`` [N, 12] in [-1, 1] (clipped): joint targets ``stance + action_scale *
+      action``, legs FL, FR, HL, HR x (HAA, HFE, KFE); a wrong shape or a non-finite value
+      raises ``ValueError``.
+    - the float32 :attr:`observation_keys` (``OBSERVATION_KEYS`` gives units and frames), their
+      concatenation ``"observation"`` [N, D] (D = 48, 50 with the phase clock), ``"base_pos"``
+      [N, 3] (world position) and ``"step_count"`` [N, 1] int64 (steps since the reset).
+    - ``("next", "reward")`` [N, 1] in (0, 1]; ``"terminated"``: a fall; ``"truncated"``: the
+      time limit (``episode_length`` steps, never ``terminated``); ``"done"``: either.
 
-    - ``"action"`` [N, 12] in [-1, 1]: joint targets ``stance + action_scale * action``
-      (JOINT_NAMES order: FL, FR, HL, HR x HAA, HFE, KFE). Out-of-range actions are clipped;
-      a wrong shape or a non-finite value raises ``ValueError``.
-    - observations: the keys of :attr:`observation_keys` (float32; see
-      ``doi_torchrl.envs._features.OBSERVATION_KEYS`` for units and frames), their
-      concatenation ``"observation"`` [N, D] in that order (D = 48, 50 with the phase clock),
-      ``"base_pos"`` [N, 3] (world position, not in ``"observation"``) and ``"step_count"``
-      [N, 1] int64 (control steps since the episode's reset).
-    - ``("next", "reward")`` [N, 1]: velocity tracking reward in (0, 1].
-    - ``("next", "terminated")`` [N, 1] bool: a fall; ``("next", "truncated")``: the time
-      limit (``episode_length`` steps; never ``terminated``); ``"done"`` = either.
-
-    Partial resets follow TorchRL: ``env.reset(td)`` with a ``"_reset"`` [N, 1] mask resets
-    only the masked envs (``step_count`` restarts at 0 there); the others keep their state.
+    ``env.reset(td)`` with a ``"_reset"`` [N, 1] mask resets only the masked envs.
     """
 
-    #: Observation keys concatenated into ``"observation"`` (without the phase clock).
+    #: Shadows EnvBase's property: the keys concatenated into ``"observation"``.
     observation_keys: tuple[str, ...] = F.OBSERVATION_KEYS
-    joint_names: tuple[str, ...] = JOINT_NAMES
     batch_locked = True
 
     def __init__(
@@ -76,22 +62,15 @@ class Solo12Env(EnvBase):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config = config
         self.num_envs = int(num_envs)
-        self.sim = BatchedSolo12(self.num_envs, config, seed=seed, num_threads=num_threads)
+        self.sim = F.BatchedSolo12(self.num_envs, config, seed=seed, num_threads=num_threads)
         self.observation_keys = self.sim.observation_keys
         self._cpu = torch.device(self.device).type == "cpu"
         self._split_keys = self.observation_keys + ("base_pos",)
         self._split_sizes = [F.FEATURE_SIZES[k] for k in self._split_keys]
-        self._make_specs()
-        if seed is not None:
-            self.set_seed(seed)
-        self.sim.reset()
-
-    # ------------------------------------------------------------------ specs
-    def _make_specs(self) -> None:
         n, dev = self.num_envs, self.device
         obs = {
             key: Unbounded(shape=(n, F.FEATURE_SIZES[key]), dtype=torch.float32, device=dev)
-            for key in self.observation_keys + ("base_pos",)
+            for key in self._split_keys
         }
         obs["observation"] = Unbounded(shape=(n, self.sim.obs_dim), dtype=torch.float32, device=dev)
         obs["step_count"] = Unbounded(shape=(n, 1), dtype=torch.int64, device=dev)
@@ -108,8 +87,10 @@ class Solo12Env(EnvBase):
             shape=(n,),
             device=dev,
         )
+        if seed is not None:
+            self.set_seed(seed)
+        self.sim.reset()
 
-    # ------------------------------------------------------------------ core
     def _observation_dict(self) -> tuple[dict[str, torch.Tensor], np.ndarray]:
         values, _, fell = self.sim.observe()
         flat = torch.from_numpy(values)
@@ -125,9 +106,7 @@ class Solo12Env(EnvBase):
         return td if self._cpu else td.to(self.device, non_blocking=True)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        mask = None
-        if tensordict is not None:
-            mask = tensordict.get("_reset", None)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
         if mask is None:
             self.sim.reset()
         else:
@@ -174,7 +153,6 @@ class Solo12Env(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self.sim.seed(seed)
 
-    # ------------------------------------------------------------------ extras
     def render(
         self, index: int = 0, camera: str | int = "track", width: int = 320, height: int = 240
     ) -> np.ndarray:
@@ -187,3 +165,84 @@ class Solo12Env(EnvBase):
             super().close(raise_if_closed=raise_if_closed)
         except TypeError:  # pragma: no cover - older signature
             super().close()
+
+
+GYM_ID = "doi_torchrl/Solo12Walk-v0"
+
+
+class Solo12GymEnv(gymnasium.Env):
+    """SOLO12 walking as a single gymnasium env (options: :class:`Solo12Config`)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        flat_observation: bool = False,
+        width: int = 320,
+        height: int = 240,
+        **options: Any,
+    ) -> None:
+        self.config = Solo12Config.from_options(**options)
+        self.sim = F.BatchedSolo12(1, self.config)
+        self.flat_observation = flat_observation
+        self.render_mode = render_mode
+        self._size = (width, height)
+        self.metadata = dict(self.metadata, render_fps=round(1.0 / self.config.control_dt))
+        self.observation_keys = self.sim.observation_keys
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(12,), dtype=np.float32)
+        if flat_observation:
+            self.observation_space = spaces.Box(
+                -np.inf, np.inf, shape=(self.sim.obs_dim,), dtype=np.float32
+            )
+        else:
+            obs = {
+                k: spaces.Box(-np.inf, np.inf, shape=(F.FEATURE_SIZES[k],), dtype=np.float32)
+                for k in self.observation_keys + ("base_pos",)
+            }
+            obs["step_count"] = spaces.Box(0, np.iinfo(np.int64).max, shape=(1,), dtype=np.int64)
+            self.observation_space = spaces.Dict(obs)
+
+    def _obs(self) -> tuple[Any, dict[str, Any], bool]:
+        values, slices, fell = self.sim.observe()
+        named = {k: values[0, sl] for k, sl in slices.items() if k != "observation"}
+        named["step_count"] = self.sim.step_count[:1].copy()
+        if self.flat_observation:
+            return values[0, slices["observation"]], named, bool(fell[0])
+        return named, {}, bool(fell[0])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.sim.seed(seed)
+        self.sim.reset()
+        obs, info, _ = self._obs()
+        return obs, info
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (12,):
+            raise ValueError(
+                f"Solo12GymEnv.step: 'action' must have shape (12,), got {action.shape}"
+            )
+        if not np.isfinite(action).all():
+            raise ValueError("Solo12GymEnv.step: 'action' has non-finite values (NaN/inf)")
+        self.sim.step(action[None])
+        obs, info, fell = self._obs()
+        reward = float(self.sim.reward()[0])
+        truncated = bool(self.sim.step_count[0] >= self.config.episode_length) and not fell
+        return obs, reward, fell, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        width, height = self._size
+        return self.sim.render(0, "track", width=width, height=height)
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+def register_gymnasium() -> None:
+    if GYM_ID not in gymnasium.registry:
+        gymnasium.register(id=GYM_ID, entry_point="doi_torchrl.envs.solo12_env:Solo12GymEnv")

@@ -1,15 +1,10 @@
 """Input checks shared by the losses: hyper-parameters at construction, batches at each call.
 
-Every loss refuses a non-finite hyper-parameter (or one outside its range) in its constructor
-with a ``ValueError`` naming the argument and the value, and, unless it was built with
-``check_finite=False`` (or its ``check_finite`` attribute was set to ``False``), refuses a batch
-whose floating-point entries are not finite::
+A bad hyper-parameter raises a ``ValueError`` naming the argument and the value; unless
+``check_finite`` is ``False``, a batch with a non-finite floating-point entry in a key the loss
+reads is refused (one ``isfinite`` per key, one device synchronisation per call)::
 
     DOILoss: batch key ('next', 'observation') has 3 non-finite rows of 512 (NaN/inf)
-
-The batch check costs one ``isfinite`` per key the loss reads and one device synchronisation per
-call; a tuned loop whose data is known to be clean can switch it off (docs/algorithm.md,
-"Loss API").
 """
 
 from __future__ import annotations
@@ -22,15 +17,6 @@ from collections.abc import Iterable, Sequence
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-
-__all__ = [
-    "CachedKeys",
-    "check_finite_batch",
-    "finite_float",
-    "per_skill_values",
-    "positive_int",
-    "warn_epsilon_beyond_batch",
-]
 
 
 def _is_number(value) -> bool:
@@ -68,8 +54,7 @@ def finite_float(
 
 
 def positive_int(who: str, name: str, value) -> int:
-    """``int(value)`` if it is an integer ≥ 1 (an integral float such as ``3.0`` is accepted;
-    ``True``/``False`` are not); otherwise a ``ValueError`` naming the argument."""
+    """``int(value)`` if it is an integer ≥ 1 (``3.0`` is, ``True`` is not); else ``ValueError``."""
     ok = _is_number(value) and math.isfinite(float(value)) and float(value) == int(value)
     if not ok or int(value) < 1:
         raise ValueError(f"{who}: {name} must be an integer >= 1, got {value!r}")
@@ -79,8 +64,8 @@ def positive_int(who: str, name: str, value) -> int:
 def per_skill_values(
     who: str, name: str, value, num_skills: int, *, low: float, high: float | None = None
 ) -> torch.Tensor:
-    """A float or ``[num_skills]`` values as a ``[num_skills]`` tensor (default dtype), each
-    finite and in ``[low, high]``; otherwise a ``ValueError`` naming the argument."""
+    """A float or ``[num_skills]`` values as a ``[num_skills]`` tensor, each finite and in
+    ``[low, high]``; otherwise a ``ValueError`` naming the argument."""
     try:
         t = torch.as_tensor(value, dtype=torch.get_default_dtype())
     except (TypeError, ValueError, RuntimeError) as err:
@@ -110,20 +95,17 @@ def check_finite_batch(
 ) -> None:
     """Raise a ``ValueError`` naming the first key of ``keys`` with a non-finite row.
 
-    Only floating-point tensors are checked (flags and indices are skipped); keys absent from
-    ``tensordict`` are skipped too (each loss reports a missing key with its own context). Keys
-    in ``log_keys`` hold log-weights, where ``-inf`` (weight 0) is allowed and only NaN/+inf are
-    refused. A row is a leading-dimension slice (``[B, ...]``; a 0-d tensor is one row). All
-    keys are read back together (one device synchronisation): first one flag per key (a finite
-    batch costs two small operations per key), then, only for a batch that fails, the counts.
+    Only floating-point tensors present in ``tensordict`` are checked. In ``log_keys``
+    (log-weights) ``-inf`` is allowed and only NaN/+inf are refused. A row is a leading-dimension
+    slice. One flag per key is read back; the counts only for a batch that fails.
     """
-    log_keys = {_as_tuple(k) for k in log_keys}
+    log_keys = {prefixed((), k) for k in log_keys}
     tensors = []
     for key in keys:
         x = tensordict.get(key, None)
         if not isinstance(x, torch.Tensor) or not x.is_floating_point() or x.numel() == 0:
             continue
-        tensors.append((key, x, _as_tuple(key) in log_keys))
+        tensors.append((key, x, prefixed((), key) in log_keys))
     if not tensors:
         return
     # x < inf is False for NaN and +inf and True for -inf (a log-weight of weight 0)
@@ -148,14 +130,8 @@ def check_finite_batch(
 
 
 def warn_epsilon_beyond_batch(who: str, epsilon: torch.Tensor, batch: int) -> None:
-    """Warn (``UserWarning``) when the KL budget ε exceeds ``log(batch)``.
-
-    With η_z self-normalised over N rows, ``p_z = η_z / N`` is a distribution on those rows and
-    the entropy part of the estimate, ``mean[η_z log η_z] = KL(p_z ‖ uniform) = log N − H(p_z)``,
-    is at most ``log N`` (all weight on one row). A budget above ``log N`` is only reached by a
-    skill that has collapsed onto a single row of the batch (or sits where η_Ẽ < 1), far beyond
-    what N samples can estimate: the constraint effectively never binds.
-    """
+    """Warn (``UserWarning``) when the KL budget ε exceeds ``log(batch)``, the most a KL estimate
+    over that many rows reaches (docs/algorithm.md, "Pitfalls")."""
     eps = float(epsilon.max())
     if batch >= 1 and eps > math.log(batch):
         warnings.warn(
@@ -167,27 +143,45 @@ def warn_epsilon_beyond_batch(who: str, epsilon: torch.Tensor, batch: int) -> No
         )
 
 
-def _as_tuple(key: NestedKey) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)
+def prefixed(prefix: NestedKey, key: NestedKey) -> tuple[str, ...]:
+    """``key`` under ``prefix`` as a tuple (``prefix=()`` only makes ``key`` a tuple)."""
+    head = (prefix,) if isinstance(prefix, str) else tuple(prefix)
+    return (*head, *((key,) if isinstance(key, str) else key))
+
+
+def require(who: str, td: TensorDictBase, key: NestedKey, what: str = "") -> torch.Tensor:
+    """``td[key]``, or a ``KeyError`` naming the key, ``what`` it holds and the keys present."""
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"{who}: batch is missing key {key!r}{what}; "
+            f"present: {sorted(map(str, td.keys(True, True)))}"
+        )
+    return value
+
+
+def column(who: str, td: TensorDictBase, key: NestedKey, what: str = "") -> torch.Tensor:
+    """``td[key]`` (see :func:`require`), refused unless it is ``[B, 1]``."""
+    x = require(who, td, key, what)
+    b = td.shape[0]
+    if x.shape != (b, 1):
+        raise ValueError(f"{who}: {key!r} must have shape [B, 1] = [{b}, 1], got {list(x.shape)}")
+    return x
 
 
 class CachedKeys:
-    """TorchRL's key idiom for a loss, written once: ``in_keys`` / ``out_keys`` are computed on
-    first use (``_set_in_keys()`` stores ``self._in_keys``; ``_default_out_keys()`` returns the
-    list), recomputed when ``set_keys`` remaps a key (TorchRL calls
-    ``_forward_value_estimator_keys``), and stored as given when assigned.
-
-    Put it first among the bases: ``class MyLoss(CachedKeys, LossModule)``.
+    """TorchRL's key idiom, written once: ``in_keys`` / ``out_keys`` computed on first use
+    (``_set_in_keys()`` stores ``self._in_keys``, ``_default_out_keys()`` returns the list),
+    recomputed on ``set_keys``, stored as given when assigned; :meth:`_check` applies
+    ``check_finite``. Put it first among the bases: ``class MyLoss(CachedKeys, LossModule)``.
     """
 
     _in_keys = None
     _out_keys = None
 
-    def _set_in_keys(self) -> None:  # pragma: no cover - every loss defines it
-        raise NotImplementedError
-
-    def _default_out_keys(self) -> list[str]:  # pragma: no cover - every loss defines it
-        raise NotImplementedError
+    def _check(self, td: TensorDictBase, keys, log_keys: Sequence[NestedKey] = ()) -> None:
+        if self.check_finite:
+            check_finite_batch(type(self).__name__, td, keys, log_keys=log_keys)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._set_in_keys()

@@ -1,40 +1,15 @@
 """Diverse Offline Imitation (DOI) loss: all phases of Algorithm 1 in one ``LossModule``.
 
-Per skill z (uniform prior over |Z| skills), with λ_z = σ(μ_z) and α = ``diversity_scale``:
+Per skill z, with λ_z = σ(μ_z) and α = ``diversity_scale``, the reward (eq. 14) is::
 
-* reward (eq. 14, with α and DISDAIN's bonus)::
+    R_z(s, a) = (1 − λ_z) · α · [log(|Z| q̄(z|s)) + c_IG · IG(s)] / |Z| + λ_z · log η_Ẽ(s, a)
 
-      R_z(s, a) = (1 − λ_z) · α · [log(|Z| q̄(z|s)) + c_IG · IG(s)] / |Z| + λ_z · log η_Ẽ(s, a)
-
-  q̄ is the ensemble-mean skill discriminator, IG its information gain (``info_gain_coef`` c_IG),
-  log η_Ẽ the SMODICE expert ratio (whole-dataset normalised, key ``"expert_log_weight"``).
-  **Bounds** (docs/algorithm.md, "Pitfalls"): ``log q̄`` is floored at ``log_q_floor``
-  (default :data:`~doi_torchrl.objectives.functional.LOG_Q_FLOOR` = ``log 1e-3``) so the
-  diversity reward cannot reach −∞ where q̄ → 0 (which makes the dual ill-conditioned and φ_z
-  jumpy once the skills separate), and ``log η_Ẽ`` is floored at ``expert_log_weight_floor``
-  (default :data:`~doi_torchrl.objectives.functional.EXPERT_LOG_WEIGHT_FLOOR` = −20; it also
-  enters φ_z clipped).
-* value (Phase 1, eq. 11): one network ``V(s) -> [B, Z]`` and the KL dual per skill column,
-  ``loss_value = Σ_z (1−γ) E_{μ0}[V_z(s0)] + log E_{D_O} exp(e_z)`` with
-  ``e_z = R_z + γ (1 − terminated) V_z(s') − V_z(s)``.
-* ratios (eq. 12): ``η_z = exp(e_z) / mean_B exp(e_z)`` (self-normalised over the batch).
-* skill discriminator (Phase 2, Lemma 3.3): :class:`SkillDiscriminatorLoss` with weights η_z.
-* KL estimate and multipliers (Phase 3, Lemma 3.4): ``φ_z = mean_B[η_z (log η_z − log η_Ẽ)]``
-  and :class:`KLConstraintLoss` ``Σ_z σ(μ_z)(ε − φ_z)``.
-* policy (Lemma 3.2): ``max E_{p(z)} E_{D_O}[η_z log π(a|s, z)]``.
-
-**Gradient isolation.** Each ``loss_*`` reaches only its own module: ``loss_value`` only V (q̄,
-IG, λ and log η_Ẽ are computed without gradient), ``loss_discriminator`` only q, ``loss_actor``
-only π and ``loss_multiplier`` only μ (η_z and φ_z are detached). Summing all ``loss_*`` for one
-optimiser step (simultaneous updates) and stepping phase by phase are therefore both valid.
-
-**Symmetric collapse.** With the paper's α = 1 the diversity reward is at most log|Z|/|Z| per
-unit of occupancy, small against the KL(d_z‖d_O) regulariser: on tabular MDPs whose expert has
-several equivalent modes the alternating scheme stays at the symmetric point (all η_z equal) for
-every ε (``tests/unit/test_doi_tabular.py`` checks this). α ≈ 10 separates the skills: there, with
-ε ≥ log|Z| each skill takes its own mode (φ_z ≈ log|Z| ≤ ε, λ → 0); with ε ≤ 0.5 they stay
-together (λ ≈ 0.75-0.85); in between φ_z overshoots ε and λ climbs slowly
-(``python tests/unit/test_doi_tabular.py`` prints the table).
+V(s) ``[B, Z]`` minimises the KL dual per column (Phase 1), ``η_z = exp(e_z) / mean_B exp(e_z)``
+(eq. 12) weight the skill discriminator (Phase 2) and the policy (Lemma 3.2), and
+``φ_z = mean_B[η_z (log η_z − log η_Ẽ)]`` drives the multipliers (Phase 3). Each ``loss_*``
+reaches only its own module, so one summed step and phase-by-phase steps are both valid.
+Execution order, floors and the symmetric collapse at α = 1: docs/algorithm.md, "Execution
+order" and "Pitfalls".
 """
 
 from __future__ import annotations
@@ -54,10 +29,11 @@ from torchrl.objectives import LossModule
 from doi_torchrl.metrics.weights import eta_l1_distance
 from doi_torchrl.objectives.checks import (
     CachedKeys,
-    check_finite_batch,
+    column,
     finite_float,
     per_skill_values,
     positive_int,
+    prefixed,
     warn_epsilon_beyond_batch,
 )
 from doi_torchrl.objectives.functional import (
@@ -71,16 +47,11 @@ from doi_torchrl.objectives.functional import (
 from doi_torchrl.objectives.kl_constraint import KLConstraintLoss
 from doi_torchrl.objectives.skill_discriminator import SkillDiscriminatorLoss
 
-__all__ = ["TERMS", "DOILoss"]
+__all__ = ["DOILoss"]
 
 _ACTOR_SKILL_MODES = ("sample", "all")
 #: The loss terms, in the order of Algorithm 1's phases (the actor only reads η_z).
 TERMS = ("value", "discriminator", "multiplier", "actor")
-
-
-def _prefixed(prefix: NestedKey, key: NestedKey) -> tuple[str, ...]:
-    head = (prefix,) if isinstance(prefix, str) else tuple(prefix)
-    return (*head, *((key,) if isinstance(key, str) else key))
 
 
 class DOILoss(CachedKeys, LossModule):
@@ -88,7 +59,7 @@ class DOILoss(CachedKeys, LossModule):
 
     Args:
         value_network: ``TensorDictModule`` writing ``"state_value"`` ``[B, Z]`` (one value per
-            skill, one forward pass for s, s' and s0 together).
+            skill; one forward pass for s, s' and s0 together).
         actor_network: ``None`` (ratios only) or a ``ProbabilisticActor`` reading its observation
             keys plus ``"skill"`` (one-hot float ``[B, Z]``, written by this loss).
         skill_discriminator: ``TensorDictModule`` (or a list of ``ensemble_size`` modules)
@@ -96,51 +67,32 @@ class DOILoss(CachedKeys, LossModule):
 
     Keyword Args:
         num_skills: |Z|, an integer ≥ 1.
-        epsilon: the KL budget ε (float or ``[Z]``), finite and ≥ 0. At the first forward a
-            ``UserWarning`` says so when ε > log B for the batch size B: with η_z
-            self-normalised over B rows, ``p_z = η_z / B`` is a distribution on them and
-            ``mean[η_z log η_z] = KL(p_z ‖ uniform) = log B − H(p_z) ≤ log B`` (all weight on
-            one row), so a larger budget is only reached by a skill collapsed onto one row and
-            the constraint effectively never binds.
+        epsilon: the KL budget ε (float or ``[Z]``), finite and ≥ 0; the first forward warns
+            when ε > log B (the constraint can then never bind).
         gamma: discount γ of the dual, in [0, 1).
-        diversity_scale: α ≥ 0 in the reward (1.0 = the paper; ≈10 breaks the symmetric
-            collapse).
-        ensemble_size: members (≥ 1) of the skill-discriminator ensemble (DISDAIN), each freshly
-            initialised.
-        info_gain_coef: weight c_IG (finite) of DISDAIN's information gain in the diversity
-            reward.
+        diversity_scale: α ≥ 0 (1.0 = the paper; ≈10 breaks the symmetric collapse).
+        ensemble_size: members (≥ 1) of the skill-discriminator ensemble (DISDAIN).
+        info_gain_coef: weight c_IG (finite) of DISDAIN's information gain in the reward.
         fixed_multiplier: λ itself (float or ``[Z]`` in [0, 1], Supplement D; 1.0 = SMODICE†).
-        log_q_floor: floor on ``log q̄(z|s)`` in the reward (default
-            :data:`~doi_torchrl.objectives.functional.LOG_Q_FLOOR`, ``log 1e-3``).
-        expert_log_weight_floor: floor on ``log η_Ẽ`` in the reward and in φ_z (default
-            :data:`~doi_torchrl.objectives.functional.EXPERT_LOG_WEIGHT_FLOOR`, −20).
-        actor_skills: ``"sample"`` (default) draws one skill per transition, cost independent of
-            |Z|; ``"all"`` evaluates π for every skill (exact, cost linear in |Z|). The sampled
-            estimator: with ``w̄ = mean_z η_z(s, a)`` and ``z̃ ~ p(z|s, a) = η_z / Σ_z' η_z'``,
-            ``E_z̃[w̄ · log π(a|s, z̃)] = (1/|Z|) Σ_z η_z log π(a|s, z)``, so
-            ``loss_actor = −mean_B w̄ · log π(a|s, z̃)`` is unbiased for Lemma 3.2's objective.
-            Draws use ``generator`` (a ``torch.Generator`` on the batch's device) or the global
-            RNG when ``None``.
-        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
-            ``ValueError`` naming the key and the number of rows; ``-inf`` is allowed in
-            ``expert_log_weight``, where the floor applies). On by default; ``False`` (or
-            setting the ``check_finite`` attribute) skips the check in a tuned loop.
+        log_q_floor: floor on ``log q̄(z|s)`` in the reward (default ``log 1e-3``).
+        expert_log_weight_floor: floor on ``log η_Ẽ`` in the reward and φ_z (default −20).
+        actor_skills: ``"sample"`` (default) draws one skill per transition,
+            ``z̃ ~ η_z / Σ_z' η_z'``, and weighs ``log π(a|s, z̃)`` by ``mean_z η_z`` (unbiased,
+            cost independent of |Z|); ``"all"`` evaluates π for every skill (exact). Draws use
+            ``generator`` (on the batch's device) or the global RNG.
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (``-inf`` is
+            allowed in ``expert_log_weight``); ``False`` skips the check.
 
-    Batch (1-D, size B; leaf names in :attr:`tensor_keys`, remap with :meth:`set_keys`): the
-    value network's in_keys at the root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0);
+    Batch (1-D, size B; leaf names in :attr:`tensor_keys`, :meth:`set_keys`): the value
+    network's in_keys at the root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0);
     ``("next", terminated)`` ``[B, 1]``; ``expert_log_weight`` ``[B, 1]``; the discriminator's
-    in_keys; with an actor its observation keys and ``action`` (Tanh-bounded policies need
-    actions clamped to ``|a| ≤ 1 − 1e-6``). On data with absorbing states
-    (:func:`doi_torchrl.data.add_absorbing_states`) nothing is terminated and the networks read
-    the flag ``"absorbing"`` through their in_keys (at the root, under ``"next"`` and under
-    ``"initial"`` for V). :meth:`log_weights`, :meth:`skill_weights` and
-    :meth:`kl_estimates` need no ``"initial"`` sub-batch (they only read s and s').
+    in_keys; with an actor its observation keys and ``action``. :meth:`log_weights`,
+    :meth:`skill_weights` and :meth:`kl_estimates` need no ``"initial"``.
 
     Out: ``loss_value``, ``loss_discriminator``, ``loss_multiplier``, ``loss_actor`` (with an
-    actor); metadata ``kl_estimate`` ``[Z]`` (φ_z from the current V, before any step),
-    ``multiplier`` ``[Z]`` (λ), ``eta_l1`` (mean pairwise ``E|η_zi − η_zj|`` on the batch),
-    ``diversity_reward``, ``value_initial``, ``discriminator_entropy`` and
-    ``discriminator_accuracy``.
+    actor); metadata ``kl_estimate`` ``[Z]`` (φ_z before any step), ``multiplier`` ``[Z]`` (λ),
+    ``eta_l1`` (mean pairwise ``E|η_zi − η_zj|``), ``diversity_reward``, ``value_initial``,
+    ``discriminator_entropy`` and ``discriminator_accuracy``.
 
     Examples:
         >>> import torch
@@ -152,45 +104,29 @@ class DOILoss(CachedKeys, LossModule):
         >>> value = TensorDictModule(torch.nn.Linear(d, z), ["observation"], ["state_value"])
         >>> disc = TensorDictModule(torch.nn.Linear(d, z), ["observation"], ["logits"])
         >>> loss = DOILoss(value, None, disc, num_skills=z, epsilon=1.0, gamma=0.9)
+        >>> obs, no_end = {"observation": torch.randn(b, d)}, torch.zeros(b, 1, dtype=torch.bool)
         >>> batch = TensorDict(
         ...     {
-        ...         "observation": torch.randn(b, d),
+        ...         **obs,
         ...         "expert_log_weight": torch.randn(b, 1),
-        ...         "next": {
-        ...             "observation": torch.randn(b, d),
-        ...             "terminated": torch.zeros(b, 1, dtype=torch.bool),
-        ...         },
+        ...         "next": {"observation": torch.randn(b, d), "terminated": no_end},
         ...         "initial": {"observation": torch.randn(b, d)},
         ...     },
         ...     [b],
         ... )
         >>> out = loss(batch)
-        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
-        ['loss_discriminator', 'loss_multiplier', 'loss_value']
-        >>> out["kl_estimate"].shape, out["multiplier"].shape  # one entry per skill
-        (torch.Size([3]), torch.Size([3]))
+        >>> sorted(k for k in out.keys() if k.startswith("loss_")), out["kl_estimate"].shape
+        (['loss_discriminator', 'loss_multiplier', 'loss_value'], torch.Size([3]))
         >>> eta = loss.skill_weights(batch.exclude("initial"))  # s, s' suffice
         >>> eta.shape, torch.allclose(eta.mean(0), torch.ones(z))
         (torch.Size([8, 3]), True)
-        >>> DOILoss(value, None, disc, num_skills=z, epsilon=float("nan"))
-        Traceback (most recent call last):
-        ...
-        ValueError: DOILoss: epsilon must be finite, got [nan, nan, nan]
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable keys (leaf names; ``terminated`` is read under ``"next"``).
-
-        Attributes:
-            value: the value network's output, ``[B, Z]``. Defaults to ``"state_value"``.
-            logits: the skill discriminator's output, ``[B, Z]``. Defaults to ``"logits"``.
-            skill: the one-hot skill written for the actor. Defaults to ``"skill"``.
-            action: the dataset action. Defaults to ``"action"``.
-            terminated: under ``"next"``, ``[B, 1]``. Defaults to ``"terminated"``.
-            expert_log_weight: log η_Ẽ, ``[B, 1]``. Defaults to ``"expert_log_weight"``.
-            initial: the sub-batch of initial states s0 ~ μ0. Defaults to ``"initial"``.
-        """
+        """Configurable keys (leaf names; ``terminated`` is read under ``"next"``): ``value``
+        and ``logits`` (``[B, Z]``), ``skill``, ``action``, ``terminated``,
+        ``expert_log_weight`` (``[B, 1]``) and the ``initial`` sub-batch."""
 
         value: NestedKey = "state_value"
         logits: NestedKey = "logits"
@@ -254,8 +190,6 @@ class DOILoss(CachedKeys, LossModule):
                 "gain of a single discriminator is 0)",
                 stacklevel=2,
             )
-        self._in_keys = None
-        self._out_keys = None
         super().__init__()
         self.num_skills = num_skills
         self.gamma = gamma
@@ -284,7 +218,6 @@ class DOILoss(CachedKeys, LossModule):
             num_skills, epsilon, fixed_multiplier=fixed_multiplier, check_finite=check_finite
         )
 
-    # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if "logits" in kwargs:
             self.discriminator_loss.set_keys(logits=self.tensor_keys.logits)
@@ -292,19 +225,20 @@ class DOILoss(CachedKeys, LossModule):
 
     def _ratio_keys(self, with_initial: bool) -> list[NestedKey]:
         """The keys V, q, log η_Ẽ and the residual read (without ``"initial"`` if asked)."""
-        v_keys = list(self.value_network.in_keys)
         subs = ["next", self.tensor_keys.initial] if with_initial else ["next"]
+        v_keys = list(self.value_network.in_keys)
         keys = [
             *v_keys,
-            *[_prefixed(sub, k) for sub in subs for k in v_keys],
-            _prefixed("next", self.tensor_keys.terminated),
+            *[prefixed(sub, k) for sub in subs for k in v_keys],
+            prefixed("next", self.tensor_keys.terminated),
             self.tensor_keys.expert_log_weight,
             *self.discriminator_loss.discriminator.in_keys,
         ]
         return list(dict.fromkeys(keys))
 
     def _actor_keys(self) -> list[NestedKey]:
-        return [*self._actor_obs_keys(), self.tensor_keys.action]
+        skill = self.tensor_keys.skill
+        return [*(k for k in self.actor_network.in_keys if k != skill), self.tensor_keys.action]
 
     def _set_in_keys(self) -> None:
         keys = self._ratio_keys(with_initial=True)
@@ -318,16 +252,9 @@ class DOILoss(CachedKeys, LossModule):
             keys.append("loss_actor")
         return keys + ["kl_estimate", "multiplier"]
 
-    def _actor_obs_keys(self) -> list[NestedKey]:
-        return [k for k in self.actor_network.in_keys if k != self.tensor_keys.skill]
-
     def _check_batch(self, td: TensorDictBase, keys: list[NestedKey]) -> None:
-        if self.check_finite:
-            check_finite_batch(
-                type(self).__name__, td, keys, log_keys=[self.tensor_keys.expert_log_weight]
-            )
+        self._check(td, keys, log_keys=[self.tensor_keys.expert_log_weight])
 
-    # ------------------------------------------------------------ properties
     @property
     def multiplier(self) -> torch.Tensor:
         """λ = σ(μ) ``[Z]`` (detached)."""
@@ -339,11 +266,8 @@ class DOILoss(CachedKeys, LossModule):
         return self.constraint_loss.epsilon
 
     def module_parameters(self) -> dict[str, list[nn.Parameter]]:
-        """Parameters per module (``value``, ``actor``, ``discriminator``, ``multiplier``).
-
-        Each ``loss_*`` term only has gradient for its own group, so one optimiser per group (or
-        one for all) is valid. Empty groups (no actor, fixed multiplier) are empty lists.
-        """
+        """Parameters per module (``value``, ``actor``, ``discriminator``, ``multiplier``; empty
+        lists without an actor or with a fixed λ): one optimiser per group, or one for all."""
         groups = {
             "value": list(self.value_network_params.values(True, True)),
             "actor": []
@@ -353,30 +277,6 @@ class DOILoss(CachedKeys, LossModule):
             "multiplier": [] if self.constraint_loss.mu is None else [self.constraint_loss.mu],
         }
         return {k: [p for p in v if isinstance(p, nn.Parameter)] for k, v in groups.items()}
-
-    # ---------------------------------------------------------------- pieces
-    def _require(self, td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise KeyError(
-                f"{type(self).__name__}: batch is missing key {key!r} ({what}); "
-                f"present: {sorted(map(str, td.keys(True, True)))}"
-            )
-        return value
-
-    def _check_column(self, value: torch.Tensor, key: NestedKey, batch: int) -> torch.Tensor:
-        if value.shape != (batch, 1):
-            raise ValueError(
-                f"{type(self).__name__}: key {key!r} has shape {tuple(value.shape)}, expected "
-                f"[{batch}, 1]"
-            )
-        return value
-
-    def _expert_log_weight(self, td: TensorDictBase) -> torch.Tensor:
-        key = self.tensor_keys.expert_log_weight
-        value = self._require(td, key, "log η_Ẽ, whole-dataset normalised SMODICE ratios")
-        value = self._check_column(value, key, td.batch_size[0])
-        return value.detach().clamp_min(self.expert_log_weight_floor)
 
     def _diversity_reward(self, member_log_probs: torch.Tensor) -> torch.Tensor:
         """``α [log(|Z| q̄) + c_IG IG] / |Z|`` ``[B, Z]`` with log q̄ floored (no gradient)."""
@@ -395,11 +295,8 @@ class DOILoss(CachedKeys, LossModule):
         with_initial: bool = True,
     ):
         """Bellman residuals e_z ``[B, Z]`` (grad to V only), V(s0) (``None`` without
-        ``with_initial``), log η_Ẽ and the reward."""
+        ``with_initial``), the floored log η_Ẽ and the reward."""
         who = type(self).__name__
-        if td.ndim != 1:
-            raise ValueError(f"{who} expects a 1-D batch, got batch_size {tuple(td.batch_size)}")
-        batch = td.batch_size[0]
         subs = ("next", self.tensor_keys.initial) if with_initial else ("next",)
         v, v_next, *v0 = state_values(
             self.value_network,
@@ -413,24 +310,27 @@ class DOILoss(CachedKeys, LossModule):
         if member_log_probs is None:
             with torch.no_grad():
                 member_log_probs = self.discriminator_loss.member_log_probs(td)
-        log_eta_e = self._expert_log_weight(td)
+        log_eta_e = column(
+            who, td, self.tensor_keys.expert_log_weight, " (log η_Ẽ, whole-dataset normalised)"
+        )
+        log_eta_e = log_eta_e.detach().clamp_min(self.expert_log_weight_floor)
         lam = self.constraint_loss.multiplier.detach()
         reward = (1.0 - lam) * self._diversity_reward(member_log_probs) + lam * log_eta_e
-        term_key = _prefixed("next", self.tensor_keys.terminated)
-        terminated = self._check_column(
-            self._require(td, term_key, "termination flags"), term_key, batch
-        )
+        term_key = prefixed("next", self.tensor_keys.terminated)
+        terminated = column(who, td, term_key, " (termination flags)")
         e = bellman_residual(reward, v, v_next, terminated, self.gamma)
         return e, (v0[0] if v0 else None), log_eta_e, reward
 
-    def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Unnormalised log η_z = e_z ``[B, Z]`` (no gradient); normalise over the dataset.
-
-        Reads s and s' only (no ``"initial"`` sub-batch needed).
-        """
-        self._check_batch(tensordict, self._ratio_keys(with_initial=False))
+    def _bare_residual(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(e, log η_Ẽ)`` from s and s' only, checked, without gradient."""
+        self._check_batch(td, self._ratio_keys(with_initial=False))
         with torch.no_grad():
-            return self._residual(tensordict, with_initial=False)[0]
+            e, _, log_eta_e, _ = self._residual(td, with_initial=False)
+        return e, log_eta_e
+
+    def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Unnormalised log η_z = e_z ``[B, Z]`` (no gradient; s and s' only)."""
+        return self._bare_residual(tensordict)[0]
 
     def skill_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
         """η_z ``[B, Z]``, each column self-normalised over ``tensordict`` (mean 1)."""
@@ -439,10 +339,8 @@ class DOILoss(CachedKeys, LossModule):
 
     def kl_estimates(self, tensordict: TensorDictBase) -> torch.Tensor:
         """φ_z = mean[η_z (log η_z − log η_Ẽ)] ``[Z]`` over ``tensordict`` (Lemma 3.4)."""
-        self._check_batch(tensordict, self._ratio_keys(with_initial=False))
         with torch.no_grad():
-            e, _, log_eta_e, _ = self._residual(tensordict, with_initial=False)
-            return self._kl_from_residual(e, log_eta_e)[2]
+            return self._kl_from_residual(*self._bare_residual(tensordict))[1]
 
     @staticmethod
     def _kl_from_residual(e: torch.Tensor, log_eta_e: torch.Tensor):
@@ -450,7 +348,7 @@ class DOILoss(CachedKeys, LossModule):
         log_eta = e - log_mean_exp(e, dim=0, keepdim=True)
         eta = log_eta.exp()
         phi = (eta * (log_eta - log_eta_e)).mean(0)
-        return log_eta, eta, phi
+        return eta, phi
 
     def _actor_log_prob(self, actor_td: TensorDictBase) -> torch.Tensor:
         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
@@ -486,27 +384,17 @@ class DOILoss(CachedKeys, LossModule):
         log_prob = self._actor_log_prob(expanded)
         return -(eta.transpose(0, 1) * log_prob).mean()
 
-    # --------------------------------------------------------------- forward
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """All ``loss_*`` terms and the metadata (see the class docstring)."""
         out = self.compute(tensordict)
-        self._clear_weakrefs(
-            tensordict,
-            out,
-            "value_network_params",
-            "actor_network_params",
-            self.discriminator_loss.discriminator_params,
-        )
+        params = ("value_network_params", "actor_network_params")
+        self._clear_weakrefs(tensordict, out, *params, self.discriminator_loss.discriminator_params)
         return out
 
     def compute(self, tensordict: TensorDictBase, terms: Sequence[str] = TERMS) -> TensorDictBase:
-        """Like ``forward`` but only the ``loss_<term>`` entries named in ``terms``.
-
-        ``terms`` ⊂ ``("value", "discriminator", "multiplier", "actor")``; the metadata is always
-        computed (it needs V and q, which every term needs). A phase-by-phase trainer uses this
-        to skip e.g. the actor's forward pass in the value phase.
-        """
+        """``forward`` with only the ``loss_<term>`` entries named in ``terms`` ⊂
+        ``("value", "discriminator", "multiplier", "actor")``, plus all the metadata."""
         unknown = set(terms) - set(TERMS)
         if unknown:
             raise ValueError(
@@ -525,7 +413,7 @@ class DOILoss(CachedKeys, LossModule):
             member_lp = self.discriminator_loss.member_log_probs(tensordict)
         with torch.set_grad_enabled(torch.is_grad_enabled() and "value" in terms):
             e, v0, log_eta_e, _ = self._residual(tensordict, member_lp)
-        log_eta, eta, phi = self._kl_from_residual(e, log_eta_e)
+        eta, phi = self._kl_from_residual(e, log_eta_e)
         out = {}
         if "value" in terms:
             out["loss_value"] = dual_loss(e, v0, self.gamma, "kl").sum()

@@ -1,15 +1,8 @@
-"""Stateless numerics shared by the DICE-family losses.
+"""Stateless numerics of the DICE-family losses (docs/algorithm.md, "Execution order").
 
-Every log-mean-exp goes through :func:`log_mean_exp` (a ``logsumexp``), never a raw ``exp``;
-importance weights are produced from log-weights by self-normalisation. :func:`state_values` is
-the one value pass of :class:`~doi_torchrl.objectives.SMODICELoss` and
-:class:`~doi_torchrl.objectives.DOILoss`; :data:`EXPERT_LOG_WEIGHT_FLOOR` and
-:data:`LOG_Q_FLOOR` are DOI's two reward floors (docs/algorithm.md, "Pitfalls").
-
-Notation (paper §3, eq. 11-12): for a transition (s, a, s') with reward R and a value function V,
-the Bellman residual is ``e = R + γ (1 - terminated) V(s') - V(s)``. The KL dual (eq. 11) is
-``(1-γ) E_{μ0}[V(s0)] + log E_{D_O}[exp(e)]`` and its primal ratios (eq. 12) are
-``η = softmax(e)`` over D_O, i.e. ``exp(e) / E_{D_O}[exp(e)]``.
+Bellman residual ``e = R + γ (1 - terminated) V(s') - V(s)``; KL dual (eq. 11)
+``(1-γ) E_{μ0}[V(s0)] + log E_{D_O}[exp(e)]``; ratios (eq. 12) ``η = exp(e) / E_{D_O}[exp(e)]``.
+Every log-mean-exp is a ``logsumexp``, never a raw ``exp``.
 """
 
 from __future__ import annotations
@@ -22,26 +15,12 @@ from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-__all__ = [
-    "DIVERGENCES",
-    "EXPERT_LOG_WEIGHT_FLOOR",
-    "LOG_Q_FLOOR",
-    "bellman_residual",
-    "chi2_conjugate",
-    "dual_loss",
-    "log_mean_exp",
-    "normalize_log_weights",
-    "self_normalized_weights",
-    "state_values",
-]
+__all__ = ["bellman_residual", "dual_loss", "log_mean_exp"]
 
 DIVERGENCES = ("kl", "chi2")
 
-#: Floor on log η_Ẽ (the SMODICE expert log-ratio) wherever DOI reads it: in the reward (eq. 14)
-#: and in φ_z. ``exp(-20) ≈ 2e-9``: rows the expert never visits stay finite.
+#: DOI's floors on log η_Ẽ (reward and φ_z) and on log q̄(z|s) (docs/algorithm.md, "Pitfalls").
 EXPERT_LOG_WEIGHT_FLOOR = -20.0
-#: Floor on log q̄(z|s) in DOI's diversity reward (``log 1e-3``): the reward cannot reach −∞ where
-#: the skill discriminator gives q̄ → 0 (docs/algorithm.md, "Pitfalls").
 LOG_Q_FLOOR = math.log(1e-3)
 
 
@@ -63,25 +42,10 @@ def bellman_residual(
     terminated: torch.Tensor,
     gamma: float,
 ) -> torch.Tensor:
-    """``e = R + γ (1 - terminated) V(s') - V(s)`` (the exponent of eq. 11 and 12).
-
-    ``terminated`` transitions bootstrap to value 0; on data passed through
-    :func:`doi_torchrl.data.add_absorbing_states` nothing is terminated (termination enters an
-    absorbing state with a value of its own, docs/algorithm.md, "Pitfalls"). All inputs
-    broadcast; with per-skill values ``[B, Z]`` and a per-transition reward ``[B, 1]`` the result
-    is ``[B, Z]``. The gradient flows through both ``V(s)`` and ``V(s')`` (the exact dual needs it).
-    """
+    """``e = R + γ (1 - terminated) V(s') - V(s)``; inputs broadcast (``[B, Z]`` values with a
+    ``[B, 1]`` reward give ``[B, Z]``); the gradient flows through V(s) and V(s')."""
     not_done = 1.0 - terminated.to(value.dtype)
     return reward + gamma * not_done * next_value - value
-
-
-def chi2_conjugate(y: torch.Tensor) -> torch.Tensor:
-    """Fenchel conjugate of ``f(x) = ½(x-1)²`` restricted to ``x ≥ 0``.
-
-    ``f*(y) = ½·relu(y + 1)² - ½``: ``½y² + y`` for ``y ≥ -1`` and ``-½`` below. Its derivative
-    ``relu(y + 1)`` is the primal ratio η.
-    """
-    return 0.5 * torch.relu(y + 1.0).pow(2) - 0.5
 
 
 def dual_loss(
@@ -90,39 +54,26 @@ def dual_loss(
     gamma: float,
     divergence: str = "kl",
 ) -> torch.Tensor:
-    """The SMODICE / DOI dual objective, averaged over the batch (dim 0).
-
-    KL (eq. 11): ``(1-γ) E[V(s0)] + log E[exp(e)]``.
-    χ²: ``(1-γ) E[V(s0)] + E[f*(e)]`` with :func:`chi2_conjugate`.
-
-    With a trailing skill dimension (``[B, Z]``) one scalar is returned per column, shape ``[Z]``;
-    sum them for one optimiser step (the columns are independent problems).
-    """
+    """The SMODICE / DOI dual averaged over dim 0: KL ``(1-γ) E[V(s0)] + log E[exp(e)]``, χ²
+    ``(1-γ) E[V(s0)] + E[f*(e)]`` with ``f*(y) = ½ relu(y + 1)² - ½``. ``[B, Z]`` inputs give one
+    scalar per column, ``[Z]`` (independent problems: sum them for one step)."""
     if divergence not in DIVERGENCES:
         raise ValueError(f"divergence must be one of {DIVERGENCES}, got {divergence!r}")
     init_term = (1.0 - gamma) * initial_value.mean(0)
     if divergence == "kl":
         return init_term + log_mean_exp(residual, dim=0)
-    return init_term + chi2_conjugate(residual).mean(0)
+    return init_term + (0.5 * torch.relu(residual + 1.0).pow(2) - 0.5).mean(0)
 
 
 def self_normalized_weights(log_weights: torch.Tensor, dim: int = 0) -> torch.Tensor:
-    """``exp(log_w) / mean(exp(log_w))`` along ``dim``: mean 1, computed in log space.
-
-    ``-inf`` entries give weight 0. If every entry is ``-inf`` the weights are all 0 (never NaN).
-    """
+    """``exp(log_w) / mean(exp(log_w))`` along ``dim`` (mean 1); all ``-inf`` gives 0, not NaN."""
     lme = log_mean_exp(log_weights, dim=dim, keepdim=True)
     lme = torch.where(torch.isfinite(lme), lme, torch.zeros_like(lme))
     return torch.exp(log_weights - lme)
 
 
 def normalize_log_weights(chunks: Iterable[torch.Tensor]) -> list[torch.Tensor]:
-    """Normalise log-weights over a whole dataset given in chunks, with one logsumexp.
-
-    Returns ``log η`` per chunk such that ``mean(exp(log η)) == 1`` over the concatenation of all
-    chunks (the self-normalised whole-dataset weights that DOI stores as ``expert_log_weight``).
-    The chunks are held as given (typically ``[N_i, 1]`` CPU tensors produced chunk by chunk).
-    """
+    """``log η`` per chunk with ``mean(exp(log η)) == 1`` over all chunks (one logsumexp)."""
     chunks = list(chunks)
     if not chunks:
         raise ValueError("normalize_log_weights got no chunks")
@@ -148,15 +99,10 @@ def state_values(
     num_values: int,
     who: str,
 ) -> tuple[torch.Tensor, ...]:
-    """V on the root of ``tensordict`` and on each named sub-batch, from ONE forward pass.
-
-    The value network's in_keys are selected at the root and under each of ``sub_batches``
-    (e.g. ``("next", "initial")`` for V(s), V(s'), V(s0)), concatenated to ``[(1 + K)·B]`` and
-    passed once through ``value_network`` with ``params`` (gradient flows to them); the user's
-    tensordict is not written to. Returns ``1 + K`` tensors ``[B, num_values]``. Raises naming
-    ``who`` and the key when the batch is not flat ``[B]``, a sub-batch or an in_key is missing,
-    a sub-batch has another batch size, or the network writes another shape at ``value_key``.
-    """
+    """V ``[B, num_values]`` at the root and under each of ``sub_batches``, from ONE forward
+    pass on their concatenation (gradient to ``params``; ``tensordict`` is not written to).
+    Refuses a batch that is not flat, a missing sub-batch or in_key, a sub-batch of another size
+    and a value of another shape, naming ``who`` and the key."""
     if tensordict.batch_dims != 1:
         raise ValueError(
             f"{who}: expected a flat batch [B], got batch size {list(tensordict.batch_size)}"

@@ -1,18 +1,7 @@
-"""Bounded Lagrange multipliers of DOI's KL constraint (paper Lemma 3.4, eq. 13-14, Phase 3).
+"""Bounded Lagrange multipliers λ_z = σ(μ_z) of DOI's KL constraint (Lemma 3.4, Phase 3).
 
-For each skill z the constraint is ``D_KL(d_z ‖ d_Ẽ) ≤ ε`` (eq. 5). Its off-policy estimate
-(Lemma 3.4) is ``φ_z = E_{D_O}[η_z (log η_z − log η_Ẽ)]`` (computed by :class:`DOILoss` and read
-here from ``"kl_estimate"`` ``[Z]``). The multipliers are bounded, ``λ_z = σ(μ_z)`` (Stooke et al.
-2020, paper §4), with μ initialised at 0 (λ = ½), and trained on
-
-    loss_multiplier = Σ_z σ(μ_z) (ε − φ_z)                            (Algorithm 1, Phase 3)
-
-with φ_z a constant: when the constraint is violated (φ_z > ε) gradient descent raises μ_z, so the
-reward (eq. 14) leans toward the expert term; when it is slack, μ_z falls and diversity wins.
-
-Supplement D's fixed mode: ``fixed_multiplier`` gives λ itself (a float or ``[Z]`` values in
-[0, 1]; 1.0 is the SMODICE† baseline: every skill imitates the expert and ignores diversity). The
-module then has no parameters and ``loss_multiplier`` is a constant 0 without gradient.
+φ_z (from :class:`DOILoss`) above ε raises μ_z under gradient descent, so the reward (eq. 14)
+leans toward the expert term; below ε diversity wins (docs/algorithm.md, "Execution order").
 """
 
 from __future__ import annotations
@@ -27,33 +16,25 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from doi_torchrl.objectives.checks import (
-    CachedKeys,
-    check_finite_batch,
-    per_skill_values,
-    positive_int,
-)
+from doi_torchrl.objectives.checks import CachedKeys, per_skill_values, positive_int, require
 
 __all__ = ["KLConstraintLoss"]
 
 
 class KLConstraintLoss(CachedKeys, LossModule):
-    """Multiplier loss ``Σ_z σ(μ_z)(ε − φ_z)`` of Lemma 3.4 with bounded multipliers λ = σ(μ).
+    """Multiplier loss ``Σ_z σ(μ_z)(ε − φ_z)`` (φ detached), μ initialised at 0 (λ = ½).
 
     Args:
         num_skills: |Z|, an integer ≥ 1.
         epsilon: the KL budget ε (a float, or one value per skill), finite and ≥ 0.
 
     Keyword Args:
-        fixed_multiplier: if given, λ itself (float or ``[Z]`` in [0, 1], Supplement D); no
-            parameter is created and ``loss_multiplier`` is 0 with no gradient.
-        check_finite: refuse a non-finite ``kl_estimate`` (a ``ValueError`` naming the key and
-            the number of entries). On by default; ``False`` (or the ``check_finite``
-            attribute) skips the check.
+        fixed_multiplier: if given, λ itself (float or ``[Z]`` in [0, 1], Supplement D; 1.0 is
+            SMODICE†); no parameter is created and ``loss_multiplier`` is 0 with no gradient.
+        check_finite: refuse a non-finite ``kl_estimate`` (``False`` skips the check).
 
-    Keys (``set_keys``): ``kl_estimate`` (φ, ``[Z]``; detached here).
-    Out: ``loss_multiplier``; metadata ``multiplier`` (λ, ``[Z]``) and ``constraint_violation``
-    (φ − ε, ``[Z]``).
+    Keys (``set_keys``): ``kl_estimate`` (φ, ``[Z]``). Out: ``loss_multiplier``; metadata
+    ``multiplier`` (λ, ``[Z]``) and ``constraint_violation`` (φ − ε, ``[Z]``).
 
     Examples:
         >>> import torch
@@ -73,11 +54,7 @@ class KLConstraintLoss(CachedKeys, LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable keys.
-
-        Attributes:
-            kl_estimate: the KL estimates φ_z, ``[Z]``. Defaults to ``"kl_estimate"``.
-        """
+        """Configurable keys: ``kl_estimate`` (φ_z, ``[Z]``)."""
 
         kl_estimate: NestedKey = "kl_estimate"
 
@@ -100,8 +77,6 @@ class KLConstraintLoss(CachedKeys, LossModule):
             lam = per_skill_values(
                 who, "fixed_multiplier", fixed_multiplier, num_skills, low=0.0, high=1.0
             )
-        self._in_keys = None
-        self._out_keys = None
         super().__init__()
         self.num_skills = num_skills
         self.check_finite = bool(check_finite)
@@ -125,14 +100,12 @@ class KLConstraintLoss(CachedKeys, LossModule):
             return self.fixed
         return torch.sigmoid(self.mu)
 
-    # ------------------------------------------------------------------ keys
     def _set_in_keys(self) -> None:
         self._in_keys = [self.tensor_keys.kl_estimate]
 
     def _default_out_keys(self) -> list[str]:
         return ["loss_multiplier", "multiplier", "constraint_violation"]
 
-    # ------------------------------------------------------------------ loss
     def multiplier_loss(self, kl_estimate: torch.Tensor) -> torch.Tensor:
         """``Σ_z σ(μ_z)(ε − φ_z)`` with φ detached; a constant 0 in fixed mode."""
         if kl_estimate.shape != (self.num_skills,):
@@ -148,14 +121,8 @@ class KLConstraintLoss(CachedKeys, LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         key = self.tensor_keys.kl_estimate
-        phi = tensordict.get(key, None)
-        if phi is None:
-            raise KeyError(
-                f"{type(self).__name__}: input is missing key {key!r} "
-                f"(φ_z, shape [{self.num_skills}])"
-            )
-        if self.check_finite:
-            check_finite_batch(type(self).__name__, tensordict, [key])
+        phi = require(type(self).__name__, tensordict, key, f" (φ_z, [{self.num_skills}])")
+        self._check(tensordict, [key])
         out = TensorDict(
             {
                 "loss_multiplier": self.multiplier_loss(phi),

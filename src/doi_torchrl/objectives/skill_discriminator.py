@@ -1,18 +1,9 @@
-"""Skill discriminator q(z|s) of DOI (paper Lemma 3.3, Phase 2 of Algorithm 1).
+"""Skill discriminator q(z|s) of DOI (Lemma 3.3, Phase 2 of Algorithm 1).
 
-The discriminator is trained off-policy by η_z-weighted cross-entropy on the offline data:
-
-    max_q  Σ_z E_{D_O}[η_z(s, a) log q(z|s)]                         (Lemma 3.3)
-
-where ``η_z = d_z / d_O`` are the skill ratios of eq. 12 (read from the key ``"skill_weights"``,
-shape ``[B, Z]``, treated as constants). Optionally an *ensemble* of ``K`` independently
-initialised discriminators is trained on the same objective (one vmapped call); the ensemble
-gives DISDAIN's information-gain bonus (Strouse et al. 2022; paper §6)
-
-    IG(s) = H(mean_i q_i(·|s)) − mean_i H(q_i(·|s))  ≥ 0,
-
-the disagreement of the members, which is 0 for a single member or for identical copies.
-Probabilities (not logits) are averaged over members: ``log q̄ = logsumexp_i log q_i − log K``.
+Trained by η_z-weighted cross-entropy ``max_q Σ_z E_{D_O}[η_z log q(z|s)]``, optionally as an
+ensemble of K independently initialised members (one vmapped call) whose disagreement gives
+DISDAIN's bonus ``IG(s) = H(mean_i q_i) − mean_i H(q_i) ≥ 0``; probabilities, not logits, are
+averaged over members (docs/algorithm.md, "Execution order").
 """
 
 from __future__ import annotations
@@ -29,21 +20,14 @@ from torch import nn
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _vmap_func
 
-from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch, positive_int
+from doi_torchrl.objectives.checks import CachedKeys, positive_int, require
 
-__all__ = ["SkillDiscriminatorLoss", "fresh_copies"]
+__all__ = ["SkillDiscriminatorLoss"]
 
 
-def fresh_copies(module: nn.Module, num: int) -> list[nn.Module]:
-    """``num`` independently initialised copies of ``module`` (the first is ``module`` itself).
-
-    Every copy after the first is a deep copy whose sub-modules are re-initialised with their own
-    ``reset_parameters()`` (a *fresh* init, not a perturbation of the first member's weights).
-    Raises if a parameter belongs to a sub-module without ``reset_parameters`` (pass a list of
-    modules instead), or if the module still has uninitialised (lazy) parameters.
-    """
-    if num < 1:
-        raise ValueError(f"fresh_copies: num must be >= 1, got {num}")
+def _fresh_copies(module: nn.Module, num: int) -> list[nn.Module]:
+    """``module`` and ``num - 1`` deep copies re-initialised by their sub-modules'
+    ``reset_parameters()``; refuses lazy parameters and sub-modules without that method."""
     for name, p in module.named_parameters():
         if isinstance(p, nn.parameter.UninitializedParameter):
             raise ValueError(
@@ -55,8 +39,7 @@ def fresh_copies(module: nn.Module, num: int) -> list[nn.Module]:
         member = copy.deepcopy(module)
         uncovered = []
         for mod_name, sub in member.named_modules():
-            own = list(sub.parameters(recurse=False))
-            if not own:
+            if not list(sub.parameters(recurse=False)):
                 continue
             reset = getattr(sub, "reset_parameters", None)
             if callable(reset):
@@ -73,35 +56,24 @@ def fresh_copies(module: nn.Module, num: int) -> list[nn.Module]:
 
 
 class SkillDiscriminatorLoss(CachedKeys, LossModule):
-    """η_z-weighted cross-entropy for the skill discriminator q(z|s) (Lemma 3.3).
-
-    Loss (per member i, then averaged over the ``K = ensemble_size`` members)::
-
-        loss_discriminator = − mean_i mean_B Σ_z w_z(s, a) · log q_i(z|s)
-
-    with ``w = td["skill_weights"]`` ``[B, Z]`` (the self-normalised η_z, detached here). The
-    uniform skill prior p(z) = 1/|Z| of Lemma 3.3 only rescales this objective and is left out.
+    """``loss_discriminator = − mean_i mean_B Σ_z w_z(s, a) · log q_i(z|s)`` over the K members,
+    with ``w = td["skill_weights"]`` ``[B, Z]`` (η_z, detached; the uniform prior is left out).
 
     Args:
         discriminator: a ``TensorDictModule`` writing ``"logits"`` ``[B, Z]`` from its own
-            ``in_keys`` (the projection Π of paper §4), or a list of ``ensemble_size`` such modules
-            (each keeps its own init).
+            ``in_keys`` (the projection Π), or a list of ``ensemble_size`` such modules.
 
     Keyword Args:
         num_skills: |Z|, an integer ≥ 1.
-        ensemble_size: number of members K ≥ 1. With a single module and ``K > 1`` the other
-            members are fresh re-initialisations (:func:`fresh_copies`), never copies of one init
-            (identical members would make the DISDAIN bonus 0). All members run in one vmapped
-            call with stacked parameters; with a list the parameters are new tensors (the
-            listed modules are not updated in place), with a single member they are the
-            module's own parameters.
-        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
-            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
-            the ``check_finite`` attribute) skips the check in a tuned loop.
+        ensemble_size: members K ≥ 1. With one module and ``K > 1`` the other members are fresh
+            re-initialisations (identical members would make the bonus 0). Listed modules are
+            not updated in place (the parameters are stacked into new tensors).
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (``False``
+            skips the check).
 
-    Keys (``set_keys``): ``logits`` (the discriminator's output), ``skill_weights`` (``[B, Z]``).
-    Out: ``loss_discriminator``; metadata ``discriminator_entropy`` (mean entropy of q̄) and
-    ``discriminator_accuracy`` (weighted share of rows whose argmax q̄ is the weighted skill).
+    Keys (``set_keys``): ``logits``, ``skill_weights`` (``[B, Z]``). Out: ``loss_discriminator``;
+    metadata ``discriminator_entropy`` (mean entropy of q̄) and ``discriminator_accuracy``
+    (weighted share of rows whose argmax q̄ is the weighted skill).
 
     Examples:
         >>> import torch
@@ -114,24 +86,15 @@ class SkillDiscriminatorLoss(CachedKeys, LossModule):
         >>> batch = TensorDict(
         ...     {"features": torch.randn(8, 4), "skill_weights": torch.rand(8, 3)}, [8]
         ... )
-        >>> out = loss(batch)
-        >>> sorted(out.keys())
+        >>> sorted(loss(batch).keys())
         ['discriminator_accuracy', 'discriminator_entropy', 'loss_discriminator']
-        >>> loss.member_log_probs(batch).shape  # [K, B, Z]
-        torch.Size([2, 8, 3])
-        >>> bool((loss.info_gain(batch) >= 0).all())
-        True
+        >>> loss.member_log_probs(batch).shape, bool((loss.info_gain(batch) >= 0).all())
+        (torch.Size([2, 8, 3]), True)
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable keys.
-
-        Attributes:
-            logits: the discriminator's output key, ``[B, Z]``. Defaults to ``"logits"``.
-            skill_weights: the per-skill weights η_z, ``[B, Z]``. Defaults to
-                ``"skill_weights"``.
-        """
+        """Configurable keys: the discriminator's ``logits`` and the ``skill_weights``."""
 
         logits: NestedKey = "logits"
         skill_weights: NestedKey = "skill_weights"
@@ -154,8 +117,6 @@ class SkillDiscriminatorLoss(CachedKeys, LossModule):
         who = type(self).__name__
         num_skills = positive_int(who, "num_skills", num_skills)
         ensemble_size = positive_int(who, "ensemble_size", ensemble_size)
-        self._in_keys = None
-        self._out_keys = None
         super().__init__()
         self.num_skills = num_skills
         self.ensemble_size = ensemble_size
@@ -167,16 +128,9 @@ class SkillDiscriminatorLoss(CachedKeys, LossModule):
                 )
             members = list(discriminator)
         else:
-            members = fresh_copies(discriminator, ensemble_size)
+            members = _fresh_copies(discriminator, ensemble_size)
         if ensemble_size == 1:
             self.convert_to_functional(members[0], "discriminator")
-        else:
-            self.convert_to_functional(members, "discriminator", expand_dim=ensemble_size)
-        self._make_vmap()
-
-    def _make_vmap(self) -> None:
-        vmapped = _vmap_func(self.discriminator, (None, 0), randomness=self.vmap_randomness)
-        if self.ensemble_size == 1:
             module = self.discriminator
 
             def call(td: TensorDictBase, params: TensorDictParams) -> TensorDictBase:
@@ -187,18 +141,16 @@ class SkillDiscriminatorLoss(CachedKeys, LossModule):
 
             self._vmap_discriminator = call
         else:
-            self._vmap_discriminator = vmapped
+            self.convert_to_functional(members, "discriminator", expand_dim=ensemble_size)
+            self._vmap_discriminator = _vmap_func(
+                self.discriminator, (None, 0), randomness=self.vmap_randomness
+            )
 
-    # ------------------------------------------------------------------ keys
     def _set_in_keys(self) -> None:
         self._in_keys = [*self.discriminator.in_keys, self.tensor_keys.skill_weights]
 
     def _default_out_keys(self) -> list[str]:
-        return [
-            "loss_discriminator",
-            "discriminator_entropy",
-            "discriminator_accuracy",
-        ]
+        return ["loss_discriminator", "discriminator_entropy", "discriminator_accuracy"]
 
     def member_log_probs(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log q_i(z|s)`` for every member, ``[K, B, Z]`` (one vmapped call, with gradient)."""
@@ -267,14 +219,13 @@ class SkillDiscriminatorLoss(CachedKeys, LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        weights = tensordict.get(self.tensor_keys.skill_weights, None)
-        if weights is None:
-            raise KeyError(
-                f"{type(self).__name__}: batch is missing key "
-                f"{self.tensor_keys.skill_weights!r} ([B, {self.num_skills}] skill weights η_z)"
-            )
-        if self.check_finite:
-            check_finite_batch(type(self).__name__, tensordict, self.in_keys)
+        weights = require(
+            type(self).__name__,
+            tensordict,
+            self.tensor_keys.skill_weights,
+            f" ([B, {self.num_skills}] skill weights η_z)",
+        )
+        self._check(tensordict, self.in_keys)
         lp = self.member_log_probs(tensordict)
         loss = self.weighted_loss(lp, weights)
         out = TensorDict({"loss_discriminator": loss, **self.diagnostics(lp, weights)}, [])

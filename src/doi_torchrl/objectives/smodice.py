@@ -1,21 +1,14 @@
 """SMODICE expert ratios: the state-occupancy-matching dual (paper eq. 4, 11, 12).
 
-With the SMODICE reward ``R_E(s) = log d_E(s) / d_O(s)`` (the state discriminator's logit), the
-value function V_E minimises the dual
-
-    L(V) = (1-γ) E_{s0~μ0}[V(s0)] + log E_{D_O}[exp(e)]        (KL, eq. 11)
-    L(V) = (1-γ) E_{s0~μ0}[V(s0)] + E_{D_O}[f*(e)]             (χ², f*(y) = ½ relu(y+1)² − ½)
-
-with ``e = R + γ (1 - terminated) V(s') − V(s)``, and the primal ratios are
-``η = exp(e) / E_{D_O}[exp(e)]`` (KL, eq. 12) or ``η = relu(e + 1)`` (χ²). ``η · d_O`` is the
-occupancy of the imitating policy; DOI keeps ``log η_Ẽ`` of every offline transition as a fixed
-reward term (:func:`dataset_log_weights`).
+V_E minimises the KL (or χ²) dual with the reward ``R_E(s) = log d_E(s) / d_O(s)``; ``η · d_O``
+is the imitating policy's occupancy, and DOI keeps ``log η_Ẽ`` of every offline transition as a
+fixed reward term (:func:`dataset_log_weights`; docs/algorithm.md, "Execution order").
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -25,7 +18,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
-from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch, finite_float
+from doi_torchrl.objectives.checks import CachedKeys, column, finite_float, prefixed
 from doi_torchrl.objectives.functional import (
     DIVERGENCES,
     bellman_residual,
@@ -37,11 +30,7 @@ from doi_torchrl.objectives.functional import (
 )
 from doi_torchrl.progress import progress_bar
 
-__all__ = ["SMODICELoss", "dataset_log_weights"]
-
-
-def _next(key: NestedKey) -> tuple[str, ...]:
-    return ("next", key) if isinstance(key, str) else ("next", *key)
+__all__ = ["SMODICELoss"]
 
 
 class SMODICELoss(CachedKeys, LossModule):
@@ -49,38 +38,25 @@ class SMODICELoss(CachedKeys, LossModule):
 
     Args:
         value_network: a ``TensorDictModule`` writing ``"state_value"`` ``[B, 1]`` from its
-            ``in_keys``. It is called on the root, on ``td["next"]`` and on ``td["initial"]``
-            (one concatenated ``[3B]`` forward pass; the user's tensordict is not written to).
+            ``in_keys``, called once on the root, ``td["next"]`` and ``td["initial"]``
+            concatenated (the user's tensordict is not written to).
 
     Keyword Args:
         divergence: ``"kl"`` (eq. 11; finite log-weights, what DOI needs) or ``"chi2"``.
-        gamma: the discount γ of the dual, in [0, 1) (a constructor argument because it is part
-            of the objective, not of a value estimator).
-        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
-            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
-            setting the ``check_finite`` attribute) skips the check in a tuned loop.
+        gamma: the discount γ of the dual, in [0, 1).
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (``False``
+            skips the check).
 
-    Batch (leaf names in :attr:`tensor_keys`, remap with :meth:`set_keys`; TorchRL's layout):
-    the value network's in_keys at the root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0,
-    same batch size); ``("next", reward)`` ``[B, 1]``, the SMODICE reward of the transition's
-    *first* state (``set_keys(reward=...)`` rather than overwriting a dataset's task reward);
-    ``("next", terminated)`` ``[B, 1]``. :meth:`log_weights` and :meth:`importance_weights`
-    need no ``"initial"`` sub-batch (they only read s and s').
+    Batch (leaf names in :attr:`tensor_keys`, ``set_keys``): the value network's in_keys at the
+    root, under ``"next"`` and under ``"initial"`` (s0 ~ μ0, same B); ``("next", reward)``
+    ``[B, 1]`` (R_E of the transition's first state) and ``("next", terminated)`` ``[B, 1]``
+    (bootstraps to 0; train on :func:`doi_torchrl.data.add_absorbing_states` data instead,
+    docs/algorithm.md, "Pitfalls"). :meth:`log_weights` and :meth:`importance_weights` need no
+    ``"initial"``. The gradient flows through V(s), V(s') and V(s0).
 
-    The gradient flows through V(s), V(s') and V(s0) (no stop-gradient: the exact dual needs it).
-
-    A terminated transition bootstraps to value 0. With terminated transitions in the batch
-    the KL dual has no exact minimiser — raising every V by c lowers it
-    (``∂L/∂c = −γ · Σ_terminal η / N``) — so V drifts up while the weight of terminated
-    transitions decays. Train on :func:`doi_torchrl.data.add_absorbing_states` of the data
-    instead (what the recipes do by default): termination becomes entering an absorbing state
-    that loops on itself, nothing is terminated, the dual has an exact minimiser, and a value
-    network reading the flag (``make_value_network(..., absorbing_key="absorbing")``) gets
-    ``("next", "absorbing")`` through its in_keys (docs/algorithm.md, "Pitfalls").
-
-    Output: ``loss_value`` and detached metadata ``log_partition`` (KL: ``log E exp(e)``;
-    χ²: ``log E relu(e+1)``), ``weight_max`` (largest self-normalised η), ``effective_sample_size``
-    (``(Σ η)² / Σ η²``, between 1 and B) and ``initial_value`` (``E V(s0)``).
+    Out: ``loss_value``; metadata ``log_partition`` (KL ``log E exp(e)``, χ² ``log E relu(e+1)``),
+    ``weight_max`` (largest self-normalised η), ``effective_sample_size``
+    (``(Σ η)² / Σ η²``) and ``initial_value`` (``E V(s0)``).
 
     Examples:
         >>> import torch
@@ -91,46 +67,35 @@ class SMODICELoss(CachedKeys, LossModule):
         >>> value = TensorDictModule(torch.nn.Linear(3, 1), ["observation"], ["state_value"])
         >>> loss = SMODICELoss(value, gamma=0.9)
         >>> loss.set_keys(reward="smodice_reward")
-        >>> b = 8
+        >>> b, no_end = 8, torch.zeros(8, 1, dtype=torch.bool)
         >>> batch = TensorDict(
         ...     {
         ...         "observation": torch.randn(b, 3),
         ...         "next": {
         ...             "observation": torch.randn(b, 3),
         ...             "smodice_reward": torch.randn(b, 1),
-        ...             "terminated": torch.zeros(b, 1, dtype=torch.bool),
+        ...             "terminated": no_end,
         ...         },
         ...         "initial": {"observation": torch.randn(b, 3)},
         ...     },
         ...     [b],
         ... )
-        >>> out = loss(batch)
-        >>> sorted(out.keys()) == sorted(loss.out_keys)
+        >>> sorted(loss(batch).keys()) == sorted(loss.out_keys)
         True
-        >>> out["loss_value"].shape, bool(out["loss_value"].isfinite())
-        (torch.Size([]), True)
         >>> w = loss.importance_weights(batch.exclude("initial"))  # s, s' suffice
         >>> w.shape, round(w.mean().item(), 4)
         (torch.Size([8, 1]), 1.0)
         >>> batch["next", "smodice_reward"][2] = float("nan")
-        >>> try:
-        ...     loss(batch)
-        ... except ValueError as err:
-        ...     print(err)
-        SMODICELoss: batch key ('next', 'smodice_reward') has 1 non-finite rows of 8 (NaN/inf)
+        >>> loss(batch)
+        Traceback (most recent call last):
+        ...
+        ValueError: SMODICELoss: batch key ('next', 'smodice_reward') has 1 non-finite rows of 8 ...
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys (leaf names; ``reward`` and ``terminated`` are read
-        under ``"next"``).
-
-        Attributes:
-            value: where the value network writes V. Defaults to ``"state_value"``.
-            reward: the SMODICE reward R_E, under ``"next"``. Defaults to ``"reward"``.
-            terminated: under ``"next"``. Defaults to ``"terminated"``.
-            initial: the sub-batch of initial states s0 ~ μ0. Defaults to ``"initial"``.
-        """
+        """Configurable keys (leaf names; ``reward`` and ``terminated`` are read under
+        ``"next"``): ``value``, ``reward``, ``terminated`` and the ``initial`` sub-batch."""
 
         value: NestedKey = "state_value"
         reward: NestedKey = "reward"
@@ -156,15 +121,12 @@ class SMODICELoss(CachedKeys, LossModule):
         if divergence not in DIVERGENCES:
             raise ValueError(f"{who}: divergence must be one of {DIVERGENCES}, got {divergence!r}")
         gamma = finite_float(who, "gamma", gamma, low=0.0, high=1.0, high_open=True)
-        self._in_keys = None
-        self._out_keys = None
         super().__init__()
         self.convert_to_functional(value_network, "value_network", create_target_params=False)
         self.divergence = divergence
         self.gamma = gamma
         self.check_finite = bool(check_finite)
 
-    # ------------------------------------------------------------------ keys
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         for name in ("reward", "terminated"):
             key = getattr(self.tensor_keys, name)
@@ -176,48 +138,31 @@ class SMODICELoss(CachedKeys, LossModule):
                 )
         self._set_in_keys()
 
-    def _ratio_keys(self, with_initial: bool) -> list[NestedKey]:
+    def _ratio_keys(self, subs: Sequence[NestedKey]) -> list[NestedKey]:
         net_keys = list(self.value_network.in_keys)
-        subs = ["next", self.tensor_keys.initial] if with_initial else ["next"]
-        keys = [*net_keys, *(_prefix(sub, k) for sub in subs for k in net_keys)]
-        keys += [_next(self.tensor_keys.reward), _next(self.tensor_keys.terminated)]
+        keys = [*net_keys, *(prefixed(sub, k) for sub in subs for k in net_keys)]
+        keys += [
+            prefixed("next", self.tensor_keys.reward),
+            prefixed("next", self.tensor_keys.terminated),
+        ]
         return list(dict.fromkeys(keys))
 
     def _set_in_keys(self) -> None:
-        self._in_keys = sorted(self._ratio_keys(with_initial=True), key=str)
+        self._in_keys = sorted(self._ratio_keys(("next", self.tensor_keys.initial)), key=str)
 
     def _default_out_keys(self) -> list[str]:
-        return [
-            "loss_value",
-            "log_partition",
-            "weight_max",
-            "effective_sample_size",
-            "initial_value",
-        ]
+        return "loss_value log_partition weight_max effective_sample_size initial_value".split()
 
-    # ------------------------------------------------------------------ core
-    def _column(self, td: TensorDictBase, key: NestedKey) -> torch.Tensor:
-        who = type(self).__name__
-        x = td.get(key, None)
-        if x is None:
-            raise KeyError(f"{who}: key {key!r} missing from the input tensordict")
-        b = td.shape[0]
-        if x.shape != (b, 1):
-            raise ValueError(
-                f"{who}: {key!r} must have shape [B, 1] = [{b}, 1], got {list(x.shape)}"
-            )
-        return x
-
-    def _residual(self, td: TensorDictBase, with_initial: bool):
-        """``(e [B, 1], V(s0) [B, 1] or None)`` with gradients."""
+    def residual(self, td: TensorDictBase, with_initial: bool = True):
+        """``(e [B, 1], V(s0) [B, 1])`` with gradients (V(s0) is ``None`` without
+        ``with_initial``, which needs no ``"initial"`` sub-batch)."""
         who = type(self).__name__
         if td.batch_dims != 1:
             raise ValueError(f"{who}: expected a flat batch [B], got batch size {td.batch_size}")
-        if self.check_finite:
-            check_finite_batch(who, td, self._ratio_keys(with_initial))
-        reward = self._column(td, _next(self.tensor_keys.reward))
-        terminated = self._column(td, _next(self.tensor_keys.terminated))
         subs = ("next", self.tensor_keys.initial) if with_initial else ("next",)
+        self._check(td, self._ratio_keys(subs))
+        reward = column(who, td, prefixed("next", self.tensor_keys.reward))
+        terminated = column(who, td, prefixed("next", self.tensor_keys.terminated))
         v, v_next, *v0 = state_values(
             self.value_network,
             self.value_network_params,
@@ -229,10 +174,6 @@ class SMODICELoss(CachedKeys, LossModule):
         )
         e = bellman_residual(reward.to(v.dtype), v, v_next, terminated, self.gamma)
         return e, (v0[0] if v0 else None)
-
-    def residual(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(e [B, 1], V(s0) [B, 1])`` with gradients (the dual's two ingredients)."""
-        return self._residual(td, with_initial=True)
 
     def _log_weights_from_residual(self, e: torch.Tensor) -> torch.Tensor:
         if self.divergence == "kl":
@@ -263,13 +204,10 @@ class SMODICELoss(CachedKeys, LossModule):
         return out
 
     def log_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """Unnormalised ``log η`` ``[B, 1]`` (KL: ``e``; χ²: ``log relu(e+1)``, −inf where 0).
-
-        Reads s and s' only (no ``"initial"`` sub-batch needed). Constants: computed without
-        gradient.
-        """
+        """Unnormalised ``log η`` ``[B, 1]`` without gradient (KL: ``e``; χ²: ``log relu(e+1)``,
+        −inf where 0). Reads s and s' only."""
         with torch.no_grad():
-            e, _ = self._residual(tensordict, with_initial=False)
+            e, _ = self.residual(tensordict, with_initial=False)
             return self._log_weights_from_residual(e)
 
     def importance_weights(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -279,11 +217,6 @@ class SMODICELoss(CachedKeys, LossModule):
         if self.divergence == "kl":
             return self_normalized_weights(log_w)
         return torch.exp(log_w)
-
-
-def _prefix(prefix: NestedKey, key: NestedKey) -> tuple[str, ...]:
-    head = (prefix,) if isinstance(prefix, str) else tuple(prefix)
-    return (*head, *((key,) if isinstance(key, str) else key))
 
 
 def dataset_log_weights(
@@ -296,14 +229,9 @@ def dataset_log_weights(
 ) -> torch.Tensor:
     """Whole-dataset normalised ``log η`` ``[N, 1]`` on CPU (DOI's ``expert_log_weight``).
 
-    Calls ``loss.log_weights`` chunk by chunk under ``torch.no_grad`` (each chunk moved to
-    ``device``, default the loss's parameter device, and passed through ``transform`` first, e.g.
-    to write the SMODICE reward from a discriminator), then normalises with one logsumexp over
-    all chunks (:func:`~doi_torchrl.objectives.functional.normalize_log_weights`), so that
-    ``mean(exp(log η)) == 1`` over the whole dataset. ``td`` needs s and s' (no ``"initial"``
-    sub-batch); ``"next"`` must have the root's batch size ``[N]``.
-
-    With χ² the entries where ``relu(e+1) = 0`` are ``-inf``; DOI needs KL (finite log η).
+    ``loss.log_weights`` chunk by chunk (each moved to ``device``, default the loss's, and passed
+    through ``transform``, e.g. to write the SMODICE reward), then one logsumexp over all chunks:
+    ``mean(exp(log η)) == 1`` over ``td`` (s and s' only; χ² gives ``-inf`` where η = 0).
     """
     if td.batch_dims != 1 or td.shape[0] == 0:
         raise ValueError(f"dataset_log_weights: expected a non-empty [N] batch, got {td.shape}")

@@ -1,10 +1,7 @@
 """The expert-vs-offline state discriminator c(s) (Algorithm 1, "pre-compute").
 
-A binary classifier trained with ``E_{D_E}[-log σ(l)] + E_{D_O}[-log(1 - σ(l))]`` has the Bayes
-optimum ``σ(l) = d_E / (d_E + d_O)``, i.e. the logit ``l(s) = log d_E(s) / d_O(s)``: the SMODICE
-reward R_E(s). The WGAN-GP gradient penalty ``(‖∇_x l(x̂)‖ − 1)²`` on random interpolates
-``x̂ = u·x_E + (1 − u)·x_O`` (coefficient 10 in SMODICE) regularises the classifier and flattens
-its logit, so the logit is the exact log ratio only without the penalty.
+At the BCE optimum the logit is ``log d_E(s) / d_O(s)``, the SMODICE reward R_E(s); the
+WGAN-GP penalty (coefficient 10 in SMODICE) flattens it (docs/algorithm.md, "Execution order").
 """
 
 from __future__ import annotations
@@ -18,26 +15,22 @@ from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch, finite_float
+from doi_torchrl.objectives.checks import CachedKeys, finite_float, prefixed
 
-__all__ = ["StateDiscriminatorLoss", "interpolated_gradient_penalty"]
+__all__ = ["StateDiscriminatorLoss"]
 
 
 @torch.compiler.disable
-def interpolated_gradient_penalty(
+def _interpolated_gradient_penalty(
     discriminator: TensorDictModule,
     expert: TensorDictBase,
     offline: TensorDictBase,
     mix: torch.Tensor,
     logit_key: NestedKey = "logit",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """WGAN-GP penalty ``mean_b (‖∇_x l(x̂_b)‖₂ − 1)²`` and the per-row norms ``[B]``.
-
-    ``x̂ = mix·expert + (1 − mix)·offline`` for every in_key of ``discriminator`` (``mix`` is
-    ``[B, 1]``, broadcast over each key's trailing dimensions); the gradient norm is taken over all
-    in_keys concatenated. The graph is kept (``create_graph=True``) so the penalty trains the
-    discriminator. Outside ``torch.compile`` (double backward is unsupported by aot_autograd).
-    """
+    """``mean_b (‖∇_x l(x̂_b)‖₂ − 1)²`` and the norms ``[B]`` at ``x̂ = mix·expert + (1 − mix)·
+    offline`` (``mix`` ``[B, 1]``; the norm over all in_keys), with ``create_graph=True``.
+    Outside ``torch.compile`` (aot_autograd has no double backward)."""
     keys = list(discriminator.in_keys)
     b = mix.shape[0]
     inputs = {}
@@ -60,23 +53,19 @@ class StateDiscriminatorLoss(CachedKeys, LossModule):
 
     Args:
         discriminator: a ``TensorDictModule`` writing ``"logit"`` ``[B, 1]`` from its in_keys
-            (typically projected features Π(s), docs/algorithm.md, "Data layout").
+            (typically projected features Π(s)).
 
     Keyword Args:
-        gradient_penalty: coefficient of ``(‖∇ logit‖ − 1)²``, finite and ≥ 0 (10 as in
-            SMODICE; 0 disables it).
-        generator: optional ``torch.Generator`` for the interpolation weights u ~ U(0, 1) (one
-            per row), for reproducible penalties.
-        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
-            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
-            the ``check_finite`` attribute) skips the check in a tuned loop.
+        gradient_penalty: coefficient of ``(‖∇ logit‖ − 1)²`` on random interpolates, finite
+            and ≥ 0 (0 disables it).
+        generator: optional ``torch.Generator`` for the interpolation weights u ~ U(0, 1).
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (``False``
+            skips the check).
 
-    Batch: sub-tensordicts ``"expert"`` and ``"offline"`` (same B; names in
-    :attr:`tensor_keys`), each holding the discriminator's in_keys. Output:
-    ``loss_discriminator`` (BCE on both halves, each a mean, plus ``gradient_penalty ·``
-    penalty) and detached metadata ``gradient_penalty`` (the unscaled penalty, 0 when disabled),
-    ``accuracy`` (over the 2B rows, threshold logit 0), ``logit_expert`` / ``logit_offline``
-    (mean logits).
+    Batch: sub-tensordicts ``"expert"`` and ``"offline"`` (same B; ``set_keys``), each holding
+    the discriminator's in_keys. Out: ``loss_discriminator`` (mean BCE of each half plus
+    ``gradient_penalty ·`` penalty); metadata ``gradient_penalty`` (unscaled, 0 when disabled),
+    ``accuracy`` (logit threshold 0), ``logit_expert`` / ``logit_offline`` (mean logits).
 
     Examples:
         >>> import torch
@@ -84,34 +73,19 @@ class StateDiscriminatorLoss(CachedKeys, LossModule):
         >>> from tensordict.nn import TensorDictModule
         >>> from doi_torchrl.objectives import StateDiscriminatorLoss
         >>> _ = torch.manual_seed(0)
-        >>> net = torch.nn.Sequential(torch.nn.Linear(2, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
-        >>> disc = TensorDictModule(net, ["features"], ["logit"])
+        >>> disc = TensorDictModule(torch.nn.Linear(2, 1), ["features"], ["logit"])
         >>> loss = StateDiscriminatorLoss(disc, gradient_penalty=10.0)
-        >>> batch = TensorDict(
-        ...     {
-        ...         "expert": {"features": torch.randn(6, 2) + 1.0},
-        ...         "offline": {"features": torch.randn(6, 2)},
-        ...     },
-        ...     [6],
-        ... )
-        >>> out = loss(batch)
-        >>> sorted(out.keys()) == sorted(loss.out_keys)
+        >>> x = {"features": torch.randn(6, 2)}
+        >>> batch = TensorDict({"expert": x, "offline": {"features": torch.randn(6, 2)}}, [6])
+        >>> sorted(loss(batch).keys()) == sorted(loss.out_keys)
         True
-        >>> bool(out["loss_discriminator"].isfinite()), 0.0 <= out["accuracy"].item() <= 1.0
-        (True, True)
         >>> loss.log_ratio(batch["offline"]).shape  # ≈ log d_E(s) / d_O(s)
         torch.Size([6, 1])
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys.
-
-        Attributes:
-            expert: sub-tensordict of expert states, default ``"expert"``.
-            offline: sub-tensordict of offline states, default ``"offline"``.
-            logit: where the discriminator writes its logit, default ``"logit"``.
-        """
+        """Configurable keys: the ``expert`` and ``offline`` sub-batches and the ``logit``."""
 
         expert: NestedKey = "expert"
         offline: NestedKey = "offline"
@@ -135,31 +109,18 @@ class StateDiscriminatorLoss(CachedKeys, LossModule):
         gradient_penalty = finite_float(
             type(self).__name__, "gradient_penalty", gradient_penalty, low=0.0
         )
-        self._in_keys = None
-        self._out_keys = None
         super().__init__()
         self.convert_to_functional(discriminator, "discriminator", create_target_params=False)
         self.gradient_penalty = gradient_penalty
         self.generator = generator
         self.check_finite = bool(check_finite)
 
-    # ------------------------------------------------------------------ keys
     def _set_in_keys(self) -> None:
-        keys = []
-        for sub in (self.tensor_keys.expert, self.tensor_keys.offline):
-            sub = (sub,) if isinstance(sub, str) else tuple(sub)
-            for k in self.discriminator.in_keys:
-                keys.append((*sub, *((k,) if isinstance(k, str) else k)))
-        self._in_keys = keys
+        subs = (self.tensor_keys.expert, self.tensor_keys.offline)
+        self._in_keys = [prefixed(sub, k) for sub in subs for k in self.discriminator.in_keys]
 
     def _default_out_keys(self) -> list[str]:
-        return [
-            "loss_discriminator",
-            "gradient_penalty",
-            "accuracy",
-            "logit_expert",
-            "logit_offline",
-        ]
+        return "loss_discriminator gradient_penalty accuracy logit_expert logit_offline".split()
 
     def _split(self, td: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         who = type(self).__name__
@@ -191,11 +152,8 @@ class StateDiscriminatorLoss(CachedKeys, LossModule):
     def penalty(
         self, tensordict: TensorDictBase, mix: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The gradient penalty (unscaled) and per-row gradient norms on ``tensordict``.
-
-        ``mix`` ``[B, 1]`` fixes the interpolation weights; by default u ~ U(0, 1) per row drawn
-        with :attr:`generator`.
-        """
+        """The unscaled penalty and per-row gradient norms; ``mix`` ``[B, 1]`` fixes the
+        interpolation weights (default u ~ U(0, 1) per row, drawn with :attr:`generator`)."""
         expert, offline = self._split(tensordict)
         b = expert.shape[0]
         if mix is None:
@@ -208,15 +166,14 @@ class StateDiscriminatorLoss(CachedKeys, LossModule):
                 f"got {list(mix.shape)}"
             )
         with self.discriminator_params.to_module(self.discriminator):
-            return interpolated_gradient_penalty(
+            return _interpolated_gradient_penalty(
                 self.discriminator, expert, offline, mix, self.tensor_keys.logit
             )
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         expert, offline = self._split(tensordict)
-        if self.check_finite:
-            check_finite_batch(type(self).__name__, tensordict, self.in_keys)
+        self._check(tensordict, self.in_keys)
         b = expert.shape[0]
         with self.discriminator_params.to_module(self.discriminator):
             logits = self.discriminator(torch.cat([expert, offline], 0)).get(self.tensor_keys.logit)
@@ -250,14 +207,12 @@ class StateDiscriminatorLoss(CachedKeys, LossModule):
         return out
 
     def log_ratio(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The logit ``[B, 1]`` ≈ ``log d_E(s) / d_O(s)`` (exact only without the penalty),
-        read from the discriminator's in_keys at the root; a constant (no gradient)."""
+        """The logit ``[B, 1]`` ≈ ``log d_E(s) / d_O(s)`` at the root (no gradient)."""
         who = type(self).__name__
         missing = [k for k in self.discriminator.in_keys if k not in tensordict.keys(True)]
         if missing:
             raise KeyError(f"{who}: discriminator key(s) {missing} missing from the tensordict")
-        if self.check_finite:
-            check_finite_batch(who, tensordict, self.discriminator.in_keys)
+        self._check(tensordict, self.discriminator.in_keys)
         with torch.no_grad(), self.discriminator_params.to_module(self.discriminator):
             out = self.discriminator(tensordict.select(*self.discriminator.in_keys))
         return out.get(self.tensor_keys.logit)

@@ -1,9 +1,4 @@
-"""Weighted behaviour cloning: policy extraction from importance weights (Lemma 3.2).
-
-Given ratios η(s, a) = d_π(s, a) / d_O(s, a) on the offline data, the policy of the occupancy
-``η · d_O`` maximises ``E_{D_O}[η(s, a) log π(a|s)]``; the loss is its negation
-``−mean(w · log π(a|s))`` with w read from the batch (e.g. SMODICE's or DOI's η_z).
-"""
+"""Weighted behaviour cloning: policy extraction from importance weights (Lemma 3.2)."""
 
 from __future__ import annotations
 
@@ -15,23 +10,17 @@ from tensordict.nn import ProbabilisticTensorDictSequential, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from doi_torchrl.objectives.checks import CachedKeys, check_finite_batch
+from doi_torchrl.objectives.checks import CachedKeys, require
 
-__all__ = ["WeightedBCLoss", "clamp_to_support"]
+__all__ = ["WeightedBCLoss"]
 
-#: Relative margin kept from the bounds of a bounded distribution: with [-1, 1] actions are
-#: clamped to ``|a| ≤ 1 - 1e-6``, where a Tanh-Gaussian's log-density is finite
-#: (docs/algorithm.md, "Pitfalls").
+#: Relative margin kept from a bounded support: on [-1, 1] actions are clamped to
+#: ``|a| ≤ 1 - 1e-6``, where a Tanh-Gaussian's log-density is finite.
 BOUND_MARGIN = 1e-6
 
 
-def clamp_to_support(dist: torch.distributions.Distribution, action: torch.Tensor) -> torch.Tensor:
-    """Clamp ``action`` inside ``[low, high]`` shrunk by ``BOUND_MARGIN·(high − low)/2``.
-
-    Applies to distributions exposing finite ``low``/``high`` (TorchRL's ``TanhNormal``,
-    ``TruncatedNormal``); others are returned unchanged. Offline data with actions exactly at the
-    bounds (clipped random actions) would otherwise give ``log π = −inf`` under a Tanh-Gaussian.
-    """
+def _clamp_to_support(dist: torch.distributions.Distribution, action: torch.Tensor):
+    """Clamp ``action`` inside a finite ``[dist.low, dist.high]`` shrunk by ``BOUND_MARGIN``."""
     low, high = getattr(dist, "low", None), getattr(dist, "high", None)
     if not (isinstance(low, torch.Tensor) and isinstance(high, torch.Tensor)):
         return action
@@ -43,23 +32,20 @@ def clamp_to_support(dist: torch.distributions.Distribution, action: torch.Tenso
 
 
 class WeightedBCLoss(CachedKeys, LossModule):
-    """``loss_actor = −mean(w · log π(a|s))`` over the batch.
+    """``loss_actor = −mean(w · log π(a|s))`` over the batch, w detached.
 
     Args:
-        actor_network: a ``ProbabilisticActor`` (or any ``ProbabilisticTensorDictSequential``);
-            ``get_dist(td)`` gives π(·|s). Actions are clamped inside a bounded support
-            (:func:`clamp_to_support`, ``|a| ≤ 1 − 1e-6`` on [-1, 1]). A per-dimension
-            log-probability (``[B, A]``) is summed over the last dimension.
+        actor_network: a ``ProbabilisticActor`` (anything with ``get_dist(td)``). Actions are
+            clamped inside a bounded support (``|a| ≤ 1 − 1e-6`` on [-1, 1]); a per-dimension
+            log-probability ``[B, A]`` is summed over the last dimension.
 
     Keyword Args:
-        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (a
-            ``ValueError`` naming the key and the number of rows). On by default; ``False`` (or
-            the ``check_finite`` attribute) skips the check in a tuned loop.
+        check_finite: refuse a batch with a NaN/inf entry in a key the loss reads (``False``
+            skips the check).
 
-    Batch: the actor's in_keys, ``action`` ``[B, A]`` and ``weight`` ``[B, 1]`` (remap with
-    ``set_keys(weight=...)``). The weights are constants here (detached): the loss trains only
-    the actor. Output: ``loss_actor`` and detached metadata ``log_prob`` (unweighted mean
-    log-likelihood) and ``weighted_log_prob`` (``mean(w log π) / mean(w)``, 0 if all w = 0).
+    Batch: the actor's in_keys, ``action`` ``[B, A]`` and ``weight`` ``[B, 1]`` (``set_keys``).
+    Out: ``loss_actor``; metadata ``log_prob`` (unweighted mean) and ``weighted_log_prob``
+    (``mean(w log π) / mean(w)``, 0 if all w = 0).
 
     Examples:
         >>> import torch
@@ -84,20 +70,13 @@ class WeightedBCLoss(CachedKeys, LossModule):
         ...     [5],
         ... )
         >>> out = loss(batch)
-        >>> sorted(out.keys())
-        ['log_prob', 'loss_actor', 'weighted_log_prob']
-        >>> bool(out["loss_actor"].isfinite())  # actions clamped inside the Tanh support
-        True
+        >>> sorted(out.keys()), bool(out["loss_actor"].isfinite())
+        (['log_prob', 'loss_actor', 'weighted_log_prob'], True)
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys.
-
-        Attributes:
-            action: the offline action, default ``"action"``.
-            weight: the per-transition weight, default ``"weight"``.
-        """
+        """Configurable keys: ``action`` and ``weight`` (``[B, 1]``)."""
 
         action: NestedKey = "action"
         weight: NestedKey = "weight"
@@ -117,13 +96,10 @@ class WeightedBCLoss(CachedKeys, LossModule):
                 f"{type(self).__name__} needs a probabilistic actor with get_dist(td), got "
                 f"{type(actor_network).__name__}"
             )
-        self._in_keys = None
-        self._out_keys = None
         super().__init__()
         self.convert_to_functional(actor_network, "actor_network", create_target_params=False)
         self.check_finite = bool(check_finite)
 
-    # ------------------------------------------------------------------ keys
     def _set_in_keys(self) -> None:
         keys = set(self.actor_network.in_keys)
         keys.update([self.tensor_keys.action, self.tensor_keys.weight])
@@ -139,17 +115,14 @@ class WeightedBCLoss(CachedKeys, LossModule):
     def _log_prob(self, tensordict: TensorDictBase, check_finite: bool) -> torch.Tensor:
         who = type(self).__name__
         for key in (self.tensor_keys.action, *self.actor_network.in_keys):
-            if key not in tensordict.keys(include_nested=True):
-                raise KeyError(f"{who}: key {key!r} missing from the input tensordict")
+            require(who, tensordict, key)
         if check_finite:
-            check_finite_batch(
-                who, tensordict, [*self.actor_network.in_keys, self.tensor_keys.action]
-            )
+            self._check(tensordict, [*self.actor_network.in_keys, self.tensor_keys.action])
         action = tensordict.get(self.tensor_keys.action)
         td = tensordict.select(*self.actor_network.in_keys)
         with self.actor_network_params.to_module(self.actor_network):
             dist = self.actor_network.get_dist(td)
-        lp = dist.log_prob(clamp_to_support(dist, action))
+        lp = dist.log_prob(_clamp_to_support(dist, action))
         if lp.shape == action.shape:  # per-dimension (non-Independent) distribution
             lp = lp.sum(-1)
         if lp.shape != action.shape[:-1]:
@@ -161,11 +134,9 @@ class WeightedBCLoss(CachedKeys, LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         who = type(self).__name__
-        if self.tensor_keys.weight not in tensordict.keys(include_nested=True):
-            raise KeyError(f"{who}: key {self.tensor_keys.weight!r} missing from the batch")
-        if self.check_finite:
-            check_finite_batch(who, tensordict, self.in_keys)
-        weight = tensordict.get(self.tensor_keys.weight).detach()
+        weight = require(who, tensordict, self.tensor_keys.weight)
+        self._check(tensordict, self.in_keys)
+        weight = weight.detach()
         lp = self._log_prob(tensordict, check_finite=False)
         if weight.shape != lp.shape:
             raise ValueError(

@@ -1,9 +1,5 @@
-"""Stages 1-2 of the DOI pipeline (Algorithm 1's pre-computation): the state discriminator
-c(s) and SMODICE's expert ratios log η_Ẽ(s, a) for every transition of D_O.
-
-The result does not depend on ε, |Z| or α, so it is cached (atomically) next to the datasets,
-keyed by everything it does depend on: an ε sweep pays for it once.
-"""
+"""Stages 1-2 of the DOI pipeline: the state discriminator c(s) and SMODICE's expert ratios
+log η_Ẽ(s, a) for every transition of D_O, cached under a key of all they depend on (not ε)."""
 
 from __future__ import annotations
 
@@ -15,63 +11,27 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict
 
+from doi_torchrl.config import PresetConfig
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
-from doi_torchrl.data.sampling import TransitionSampler
+from doi_torchrl.data.sampling import PairedSampler, TransitionSampler
 from doi_torchrl.data.stamp import dataset_stamp
 from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.device import numerics_signature
-from doi_torchrl.io import load_torch
+from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics.behavior import behavior_diagnostics
 from doi_torchrl.models import make_state_discriminator, make_value_network
 from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
 from doi_torchrl.threads import current_governor
-from doi_torchrl.trainers import (
-    atomic_save,
-    precompute_expert_log_weights,
-    train_smodice,
-    train_state_discriminator,
-)
+from doi_torchrl.trainers import precompute_expert_log_weights, train_loss
 
-__all__ = [
-    "EXPERT_BEHAVIOR_KEYS",
-    "ExpertRatios",
-    "PairedSampler",
-    "absorbing_mass",
-    "expert_behavior_mass",
-    "train_expert_ratios",
-]
+__all__ = ["EXPERT_BEHAVIOR_KEYS", "ExpertRatios", "train_expert_ratios"]
 
-#: R_E = log c/(1-c) is clipped to this range before SMODICE (the GP-regularised logit stays far
-#: inside it; the clip only guards the exp in the dual against a diverging discriminator).
-REWARD_CLIP = 20.0
-
-
-class PairedSampler:
-    """``{"expert": [B], "offline": [B]}`` batches for :class:`StateDiscriminatorLoss`."""
-
-    def __init__(self, expert: TransitionSampler, offline: TransitionSampler) -> None:
-        self.expert, self.offline = expert, offline
-
-    def sample(self) -> TensorDict:
-        e = self.expert.sample().exclude("index")
-        o = self.offline.sample().exclude("index")
-        return TensorDict({"expert": e, "offline": o}, batch_size=e.batch_size, device=e.device)
-
-
-@dataclass
-class ExpertRatios:
-    """log η_Ẽ ``[N, 1]`` (whole-dataset normalised), the SMODICE reward ``[N, 1]`` and
-    diagnostics (discriminator accuracy, η_Ẽ mass per data source)."""
-
-    log_weights: torch.Tensor
-    reward: torch.Tensor
-    info: dict[str, Any]
+#: R_E = log c/(1-c) is clipped to ±this before SMODICE (guards the dual's exp).
+_REWARD_CLIP = 20.0
 
 
 def _collection_hash(card: Any) -> str | None:
-    """The collection config hash a collected dataset's card records (``None`` for others)."""
     collection = card.extra.get("collection")
     return collection.get("config_hash") if isinstance(collection, dict) else None
 
@@ -94,8 +54,8 @@ def _cache_key(data: TaskData, settings: dict[str, Any]) -> str:
 
 
 def _thread_changes() -> int:
-    """How often the thread policy changed torch's thread count in this process so far: ratios
-    computed across a change are not what the cache key's thread count would compute."""
+    """How often the thread policy changed torch's thread count (ratios computed across a
+    change are not what the cache key's thread count computes)."""
     governor = current_governor()
     return 0 if governor is None else governor.changes
 
@@ -106,25 +66,34 @@ def source_mass(weights: torch.Tensor, source: torch.Tensor, names: list[str]) -
     return {name: (weights[source == i].sum(0) / total).tolist() for i, name in enumerate(names)}
 
 
+@dataclass
+class ExpertRatios:
+    """log η_Ẽ ``[N, 1]`` (whole-dataset normalised), the SMODICE reward ``[N, 1]`` and
+    diagnostics (discriminator accuracy, η_Ẽ mass per data source)."""
+
+    log_weights: torch.Tensor
+    reward: torch.Tensor
+    info: dict[str, Any]
+
+
 def train_expert_ratios(
     data: TaskData,
+    preset: PresetConfig,
     *,
-    batch_size: int,
-    disc_steps: int,
-    smodice_steps: int,
     gamma: float,
-    hidden: tuple[int, ...],
-    disc_hidden: tuple[int, ...],
-    lr: float = 3e-4,
-    gradient_penalty: float = 10.0,
     seed: int = 0,
+    gradient_penalty: float = 10.0,
     device: torch.device | str = "cpu",
     cache_dir: str | os.PathLike | None = None,
     logger: Any = None,
     progress: bool = True,
 ) -> ExpertRatios:
-    """Train c(s) on (expert vs offline) ``"expert_features"``, write R_E = logit for every
-    transition, train SMODICE's V_E on it (KL, eq. 11) and return whole-dataset log η_Ẽ."""
+    """Train c(s) on (expert vs offline) ``"expert_features"``, then SMODICE's V_E (KL, eq. 11)
+    on R_E = logit; returns whole-dataset log η_Ẽ. Sizes are ``preset``'s; cached in
+    ``cache_dir`` under a key of the settings, the data's content and the numerics."""
+    batch_size, lr = preset.batch_size, preset.lr
+    hidden, disc_hidden = tuple(preset.hidden), tuple(preset.disc_hidden)
+    disc_steps, smodice_steps = preset.state_disc_steps, preset.smodice_steps
     settings = dict(
         batch_size=batch_size,
         disc_steps=disc_steps,
@@ -139,8 +108,7 @@ def train_expert_ratios(
     )
     if data.absorbing:  # another dual (data without terminations keep their cached ratios)
         settings["absorbing_states"] = True
-    # floating-point sums depend on where they run (and, on a CPU, on the thread count): a run
-    # reads only ratios computed as it would compute them itself
+    # sums depend on the device and thread count: read only ratios computed as this run would
     settings["numerics"] = numerics_signature(device)
     cache = None
     if cache_dir is not None:
@@ -148,7 +116,7 @@ def train_expert_ratios(
         if cache.exists():
             state = load_torch(cache, "expert-ratio cache", weights_only=False)
             print(f"using cached expert ratios {cache}")
-            info = {**state["info"], **expert_behavior_mass(state["log_weights"].exp(), data)}
+            info = {**state["info"], **_expert_behavior_mass(state["log_weights"].exp(), data)}
             return ExpertRatios(state["log_weights"], state["reward"], info)
 
     torch.manual_seed(seed)
@@ -166,15 +134,23 @@ def train_expert_ratios(
             td, batch_size, keys=feats, with_initial=False, seed=seed + 1, device=device
         ),
     )
-    disc_hist = train_state_discriminator(
-        disc_loss, pairs, disc_steps, lr=lr, device=device, logger=logger, progress=progress
+    disc_hist = train_loss(
+        disc_loss,
+        pairs,
+        disc_steps,
+        lr=lr,
+        device=device,
+        logger=logger,
+        log_prefix="state_discriminator",
+        progress=progress,
+        desc="state discriminator",
     )
     with torch.no_grad():
         disc = disc.to(device)
         logits = torch.cat(
             [disc(c.to(device))["logit"].cpu() for c in td.select(*feats).split(DEFAULT_CHUNK_SIZE)]
         )
-    reward = logits.clamp(-REWARD_CLIP, REWARD_CLIP)
+    reward = logits.clamp(-_REWARD_CLIP, _REWARD_CLIP)
     td.set(("next", "smodice_reward"), reward)  # R_E(s) of the transition's first state
 
     # --- SMODICE expert ratios (eq. 11-12 with R = R_E) ---
@@ -197,7 +173,7 @@ def train_expert_ratios(
         seed=seed + 2,
         device=device,
     )
-    smodice_hist = train_smodice(
+    smodice_hist = train_loss(  # weight decay 1e-4: the official SMODICE optimiser's
         smodice,
         sampler,
         smodice_steps,
@@ -205,7 +181,9 @@ def train_expert_ratios(
         weight_decay=1e-4,
         device=device,
         logger=logger,
+        log_prefix="smodice",
         progress=progress,
+        desc="SMODICE",
     )
 
     log_w = precompute_expert_log_weights(smodice, td.select(*keys), device=device, write=False)
@@ -228,12 +206,11 @@ def train_expert_ratios(
     if cache is not None and _thread_changes() != changes:
         print("expert ratios not cached: the thread count changed while they were computed")
     elif cache is not None:
-        atomic_save({"log_weights": log_w, "reward": reward, "info": info}, cache)
-    return ExpertRatios(log_w, reward, {**info, **expert_behavior_mass(log_w.exp(), data)})
+        atomic_save_torch({"log_weights": log_w, "reward": reward, "info": info}, cache)
+    return ExpertRatios(log_w, reward, {**info, **_expert_behavior_mass(log_w.exp(), data)})
 
 
-#: The behaviour diagnostics of η_Ẽ in ``ExpertRatios.info`` (left out for data without labels;
-#: ``expert_eta_mass_absorbing`` only with absorbing states).
+#: η_Ẽ's behaviour diagnostics in ``ExpertRatios.info`` (for labelled data / absorbing states).
 EXPERT_BEHAVIOR_KEYS = (
     "expert_eta_mass_by_behavior",
     "expert_eta_mass_before_fall",
@@ -242,8 +219,7 @@ EXPERT_BEHAVIOR_KEYS = (
 
 
 def absorbing_mass(eta: torch.Tensor, data: TaskData) -> list[float] | None:
-    """Each column's share of its mass on the s_abs rows ``[N:]`` of the working copy
-    (``eta`` ``[N + K, K']``); ``None`` without absorbing states."""
+    """Each column's share on the s_abs rows ``eta[N:]``; ``None`` without absorbing states."""
     if not data.absorbing:
         return None
     n = data.transitions_td.shape[0]
@@ -251,10 +227,8 @@ def absorbing_mass(eta: torch.Tensor, data: TaskData) -> list[float] | None:
     return (eta[n:].sum(0) / total).tolist()
 
 
-def expert_behavior_mass(eta: torch.Tensor, data: TaskData) -> dict[str, Any]:
-    """η_Ẽ's mass by behaviour and before falls (:mod:`doi_torchrl.metrics.behavior`) over D_O's
-    N transitions (renormalised on them), and its mass on the s_abs rows, keyed as in
-    :data:`EXPERT_BEHAVIOR_KEYS`; computed, never cached, so cached ratios get them too."""
+def _expert_behavior_mass(eta: torch.Tensor, data: TaskData) -> dict[str, Any]:
+    """:data:`EXPERT_BEHAVIOR_KEYS` over D_O's N transitions (never cached)."""
     n = data.transitions_td.shape[0]
     diag = behavior_diagnostics(eta[:n], data.offline.td, height_key=None)
     out = {f"expert_{k}": v for k, v in diag.items()}

@@ -1,8 +1,4 @@
-"""What a pipeline run leaves in its ``out_dir``: metrics, plots, videos, exported policies.
-
-Every file is written to a temporary name and renamed, so an interrupted run never leaves a
-half-written output that looks complete.
-"""
+"""What a pipeline run leaves in its ``out_dir`` (plots, exported policies), written atomically."""
 
 from __future__ import annotations
 
@@ -19,12 +15,7 @@ from doi_torchrl.io import atomic_save_program, atomic_write_json
 from doi_torchrl.models import DeployablePolicy
 from doi_torchrl.plotting import pyplot, save_figure
 
-__all__ = [
-    "atomic_write_json",
-    "export_policies",
-    "plot_source_mass",
-    "plot_training",
-]
+__all__ = ["export_policies", "plot_source_mass", "plot_training", "print_run_summary"]
 
 
 def plot_source_mass(
@@ -34,12 +25,9 @@ def plot_source_mass(
     expert_mass: Mapping[str, Sequence[float]] | None = None,
     title: str = "",
 ) -> Path:
-    """Bar chart: share of each skill's η_z over D_O by data source (and the expert's η_Ẽ).
-
-    Any grouping of D_O's transitions works the same: the recipes also draw the shares by
-    behaviour (``{behaviour: [Z]}``, ``plots/eta_by_behavior.png``)."""
+    """Bar chart: share of each skill's η_z (and the expert's η_Ẽ) over D_O per group
+    (``{source or behaviour: [Z]}``)."""
     plt = pyplot()
-
     names = list(mass)
     values = np.array([mass[n] for n in names])  # [sources, Z]
     columns = [f"skill {z}" for z in range(values.shape[1])]
@@ -63,7 +51,6 @@ def plot_training(
 ) -> Path:
     """σ(μ_z) and φ_z − ε over DOI iterations (paper Fig. 4)."""
     plt = pyplot()
-
     it = np.asarray(history.get("iteration", []))
     lam = np.asarray(history.get("multiplier", []))
     phi = np.asarray(history.get("kl_estimate", []))
@@ -89,13 +76,9 @@ def plot_training(
 def export_policies(
     actor, num_skills: int, obs_dim: int, out_dir: str | os.PathLike, info: Mapping[str, Any]
 ) -> list[Path]:
-    """Each skill's deterministic policy ``observation -> action`` as a ``torch.export`` program
-    (``skill_<z>.pt2``, load with ``torch.export.load(path).module()`` or, with clear messages
-    for wrongly shaped input, :func:`doi_torchrl.models.load_policy`), the observation
-    standardisation inside, plus ``policies.json`` describing the observation and action.
-
-    The program casts the observation to float32 and raises ``RuntimeError`` on a NaN or inf
-    entry (no silent NaN actions); ``policies.json``'s ``"input"`` says so."""
+    """Each skill's deterministic policy ``observation -> action`` (standardisation inside) as a
+    ``torch.export`` program ``skill_<z>.pt2`` (load: :func:`doi_torchrl.models.load_policy`),
+    plus ``policies.json``. The program casts to float32 and raises ``RuntimeError`` on NaN/inf."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -117,3 +100,12 @@ def export_policies(
         out_dir / "policies.json",
     )
     return paths
+
+
+def print_run_summary(header: str, out_dir: str | os.PathLike, lines: Sequence[str], metrics):
+    """Print ``header`` and the run folder, ``lines`` indented, then the run's and stages' times."""
+    print(f"\n{header}  ->  {out_dir}")
+    for line in lines:
+        print(f"  {line}")
+    timings = f"  {metrics['timings_s']}" if metrics.get("timings_s") else ""
+    print(f"  time {metrics['total_time_s']:.0f} s{timings}")

@@ -1,25 +1,11 @@
-"""Run folders, devices and loggers of the SOLO12 recipes.
+"""Run folders, devices and loggers of the recipes.
 
-An ``out_dir`` holds one run, and one process at a time works in it. :func:`open_run_dir`:
-
-1. refuses a non-empty folder with files the project did not write and no run in it (unless
-   ``overwrite``), before anything is written there;
-2. takes the folder's OS lock (:class:`doi_torchrl.io.DirLock`, the file ``out_dir/.lock``): a
-   second run into a held folder fails at once naming the folder and the holder's pid, and the
-   kernel releases the lock however the holder ends (a lock file left by a killed run is reused);
-3. compares ``config.json``, the run's signature (the resolved config minus keys that do not
-   change results), with the new one:
-
-   * the same signature resumes (the DOI checkpoint, the saved policy);
-   * another signature in a folder without progress (no checkpoint, no ``metrics.json``: the
-     earlier run failed before its first checkpoint) is replaced, so a corrected rerun is never
-     blocked by the failed attempt;
-   * another signature with progress is refused unless ``overwrite``;
-   * a ``config.json`` that cannot be read is refused naming the file unless ``overwrite``.
-
-Replacing removes only what the project writes into a run folder (:data:`RUN_ENTRIES`); any
-other file a user put there stays. The recipes validate their config before calling this, so an
-invalid config never writes anything.
+:func:`open_run_dir` refuses a non-empty folder holding no run unless ``overwrite``, takes the
+folder's OS lock (:class:`doi_torchrl.io.DirLock`: a second run fails at once naming the holder's
+pid) and compares ``config.json`` (:func:`run_signature`) with the new one: the same resumes;
+another replaces a run without progress (no checkpoint, no ``metrics.json``) and is refused
+otherwise unless ``overwrite``, as is an unreadable ``config.json``. Replacing removes only what
+the project writes (:data:`_RUN_ENTRIES`); a user's other files stay.
 """
 
 from __future__ import annotations
@@ -33,7 +19,7 @@ from typing import Any
 from omegaconf import OmegaConf
 from torchrl.record.loggers import CSVLogger, WandbLogger
 
-from doi_torchrl.config import NON_RESULT_KEYS
+from doi_torchrl.config import NON_RESULT_KEYS, RunConfig
 from doi_torchrl.data import DatasetError
 from doi_torchrl.data.stamp import dataset_root, dataset_stamp, stamp_changes
 from doi_torchrl.device import resolve_device  # noqa: F401  (re-exported for the recipes)
@@ -47,31 +33,24 @@ from doi_torchrl.io import (
 from doi_torchrl.metrics import RunMetrics
 
 __all__ = [
-    "DATASETS_FILE",
-    "NON_RESULT_KEYS",
-    "RUN_ENTRIES",
     "check_datasets",
     "close_logger",
     "finished_metrics",
     "log_files",
     "make_logger",
     "open_run_dir",
-    "prepare_out_dir",
     "resolve_device",
     "run_signature",
     "wandb_configured",
-    "wandb_mode",
 ]
 
+_DATASETS_FILE = "datasets.json"  # the content stamps of the datasets a run read
 
-#: The content stamps of the datasets a run read (:func:`check_datasets`).
-DATASETS_FILE = "datasets.json"
-
-#: What a recipe writes into its run folder: the only entries ``overwrite`` may remove.
-#: ``config.json`` comes last, so an interrupted removal still names the old config.
-RUN_ENTRIES = (
+#: What a recipe writes into its run folder: the only entries ``overwrite`` may remove
+#: (``config.json`` last, so an interrupted removal still names the old config).
+_RUN_ENTRIES = (
     "metrics.json",
-    DATASETS_FILE,
+    _DATASETS_FILE,
     "history.json",
     "checkpoints",
     "plots",
@@ -81,8 +60,6 @@ RUN_ENTRIES = (
     "wandb",
     "config.json",
 )
-#: Entries whose presence means the run made progress worth keeping.
-_PROGRESS = ("metrics.json", "checkpoints")
 
 
 def run_signature(cfg: Any) -> dict:
@@ -92,9 +69,8 @@ def run_signature(cfg: Any) -> dict:
 
 
 def _user_entries(out_dir: Path) -> list[str]:
-    """Entries of ``out_dir`` the project did not write (its lock and staging files aside)."""
-    names = {*RUN_ENTRIES, DirLock.FILE}
-    staging = tuple(f".{n}" for n in RUN_ENTRIES)
+    names = {*_RUN_ENTRIES, DirLock.FILE}
+    staging = tuple(f".{n}" for n in _RUN_ENTRIES)
     return sorted(
         e.name for e in out_dir.iterdir() if e.name not in names and not e.name.startswith(staging)
     )
@@ -108,8 +84,7 @@ def _has_progress(out_dir: Path) -> bool:
 
 
 def _clear_run(out_dir: Path) -> None:
-    """Remove what the project wrote into ``out_dir``; any other entry stays."""
-    for name in RUN_ENTRIES:
+    for name in _RUN_ENTRIES:
         path = out_dir / name
         if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path)
@@ -118,12 +93,9 @@ def _clear_run(out_dir: Path) -> None:
 
 
 def open_run_dir(out_dir: Path, signature: dict, overwrite: bool) -> tuple[DirLock, bool]:
-    """Lock ``out_dir`` for this run and write its ``config.json``: ``(held lock, resumed)``.
-
-    The caller releases the lock when the run ends (``with lock:``); see the module docstring
-    for the rule. Raises :class:`~doi_torchrl.io.LockedError` if another process holds it,
-    :class:`FileExistsError` if it holds another run or a user's files.
-    """
+    """Lock ``out_dir`` (the caller releases it) and write its ``config.json``; returns
+    ``(lock, resumed)``. Raises :class:`~doi_torchrl.io.LockedError` if another process holds
+    it, :class:`FileExistsError` if it holds another run or a user's files."""
     out_dir = Path(out_dir)
     config_file = out_dir / "config.json"
     if out_dir.is_dir() and not config_file.exists() and not overwrite:
@@ -188,19 +160,13 @@ def check_datasets(
     overwrite: bool = False,
     signature: dict | None = None,
 ) -> bool:
-    """Record what the run reads, or refuse a resumed run whose data changed; returns whether
-    the run still resumes.
-
-    ``datasets``: ``{role: reference}``, e.g. ``{"D_E": "<Minari id>", "D_O": Path(...)}``
-    (:func:`doi_torchrl.data.stamp.dataset_stamp` reads each). A new run, or a resumed one
-    without progress, writes the stamps into ``out_dir/datasets.json``. A resumed run with
-    progress compares them with the recorded ones: a dataset that is another one or whose files
-    changed raises :class:`~doi_torchrl.data.DatasetError` naming it and what changed, before
-    anything trained on the old data is reused; with ``overwrite`` the run's files are replaced
-    instead (``config.json`` rewritten from ``signature``) and the run starts afresh.
-    """
+    """Write the stamps of ``datasets`` (``{role: reference}``) into ``out_dir/datasets.json``,
+    or, for a resumed run with progress, compare them with the recorded ones: a changed dataset
+    raises :class:`~doi_torchrl.data.DatasetError` naming it and what changed, unless
+    ``overwrite`` (the run is then replaced, ``config.json`` from ``signature``). Returns whether
+    the run still resumes."""
     out_dir = Path(out_dir)
-    file = out_dir / DATASETS_FILE
+    file = out_dir / _DATASETS_FILE
     now = {
         role: {"ref": str(ref), "path": str(dataset_root(ref)), "stamp": dataset_stamp(ref)}
         for role, ref in datasets.items()
@@ -235,9 +201,8 @@ def check_datasets(
 
 
 def finished_metrics(out_dir: Path, evaluate: bool = True) -> dict | None:
-    """The ``metrics.json`` of a finished run in ``out_dir`` (``None`` if it is not finished):
-    a rerun of the same config returns it and leaves the run's files as they are. A run written
-    with ``evaluate=false`` is not finished for a rerun that evaluates."""
+    """The ``metrics.json`` of a finished run in ``out_dir``, else ``None`` (a run without
+    evaluation is not finished for one that evaluates)."""
     file = Path(out_dir) / "metrics.json"
     if not file.exists():
         return None
@@ -247,53 +212,38 @@ def finished_metrics(out_dir: Path, evaluate: bool = True) -> dict | None:
     return metrics
 
 
-def prepare_out_dir(out_dir: Path, signature: dict, overwrite: bool) -> bool:
-    """:func:`open_run_dir` without keeping the lock: ``True`` if it resumes a run of the same
-    config. For tools that set up a folder and exit; a running recipe keeps the lock."""
-    lock, resumed = open_run_dir(out_dir, signature, overwrite)
-    lock.release()
-    return resumed
-
-
-def wandb_mode() -> str:
-    """The one W&B mode rule: ``WANDB_MODE`` if set (``run`` means online, ``dryrun`` offline),
-    else ``"online"`` if the user set W&B up (``WANDB_API_KEY``, or a key stored by
-    ``wandb login`` in ``~/.netrc``), else ``"offline"``."""
+def wandb_configured() -> bool:
+    """Whether W&B runs online: ``WANDB_MODE`` if set (``online`` or ``run``), else whether the
+    user set W&B up (``WANDB_API_KEY``, or a key stored by ``wandb login`` in ``~/.netrc``)."""
     mode = os.environ.get("WANDB_MODE")
     if mode:
-        return {"run": "online", "dryrun": "offline"}.get(mode, mode)
+        return mode in ("online", "run")
     if os.environ.get("WANDB_API_KEY"):
-        return "online"
+        return True
     try:
-        found = netrc.netrc().authenticators("api.wandb.ai") is not None
+        return netrc.netrc().authenticators("api.wandb.ai") is not None
     except (FileNotFoundError, netrc.NetrcParseError, OSError):
-        found = False
-    return "online" if found else "offline"
+        return False
 
 
-def wandb_configured() -> bool:
-    """``True`` if :func:`wandb_mode` is online."""
-    return wandb_mode() == "online"
-
-
-def make_logger(cfg: Any, out_dir: Path, signature: dict):
-    """TorchRL's CSV or W&B logger writing into ``out_dir`` (``None`` for ``logger=none``)."""
-    if cfg.logger in (None, "none"):
+def make_logger(run: RunConfig, out_dir: Path, signature: dict):
+    """``run.logger``: TorchRL's CSV or W&B logger writing into ``out_dir`` (``None``: none)."""
+    if run.logger in (None, "none"):
         return None
     name = out_dir.name
-    if cfg.logger == "csv":
+    if run.logger == "csv":
         return CSVLogger(exp_name=name, log_dir=str(out_dir / "logs"))
     return WandbLogger(
         exp_name=name,
         save_dir=str(out_dir),
-        project=cfg.wandb_project,
-        offline=wandb_mode() != "online",
+        project=run.wandb_project,
+        offline=not wandb_configured(),
         config=signature,
     )
 
 
 def close_logger(logger: Any) -> None:
-    """Finish a W&B run (so every job of a Hydra multirun or sweep gets its own, complete run)."""
+    """Finish a W&B run (every job of a multirun gets its own)."""
     if isinstance(logger, WandbLogger):
         logger.experiment.finish()
 

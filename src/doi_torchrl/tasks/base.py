@@ -1,12 +1,7 @@
 """What a task gives the DOI stages: :class:`Task`, registered by name, and its evaluation.
 
-A task names its two datasets (D_E: expert states, D_O: offline transitions), the projections Π
-read by the expert classifier c(s) and the skill discriminator q(z|s)
-(:data:`~doi_torchrl.data.task_data.FeatureSpec`), what the policy observes, the env its
-policies are evaluated in and its own evaluation and pictures. Every stage (expert ratios, DOI,
-policy extraction, outputs) is the same for every task and reads only the working copy
-(:class:`~doi_torchrl.data.task_data.TaskData`) a task builds; ``recipes/doi.py`` composes the
-two. A new task is one module with a :class:`Task` subclass decorated with :func:`register`.
+Every stage reads only the working copy (:class:`~doi_torchrl.data.task_data.TaskData`) a task
+builds; a new task is one module with a :class:`Task` subclass decorated with :func:`register`.
 """
 
 from __future__ import annotations
@@ -16,35 +11,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from doi_torchrl.config import PresetConfig
 from doi_torchrl.data import OfflineDataset
 from doi_torchrl.data.task_data import FeatureSpec, TaskData, build_task_data
 
-__all__ = [
-    "EVAL_SEED_OFFSET",
-    "EXPERT_CACHE",
-    "TASKS",
-    "VIDEO_SEED_OFFSET",
-    "Evaluation",
-    "Task",
-    "TaskEvaluation",
-    "register",
-]
+__all__ = ["Evaluation", "Task", "TaskEvaluation", "register"]
 
-#: The evaluation's and the videos' env seeds are the run's seed plus these offsets, away from
-#: the seeds of the collection (the data seed) and of training (the run's seed).
+#: The evaluation's and the videos' env seeds: the run's seed plus these offsets.
 EVAL_SEED_OFFSET = 10_000
 VIDEO_SEED_OFFSET = 20_000
-#: Where expert ratios are cached for datasets the project may not write beside (a user's own
-#: data folder, a read-only cache, the Minari store), one folder per dataset pair.
+#: Where expert ratios are cached for datasets the project may not write beside (a user's data
+#: folder, a read-only cache, the Minari store), one folder per dataset pair.
 EXPERT_CACHE = Path("outputs") / "cache" / "expert_ratios"
 
 
 @dataclass(frozen=True)
 class Evaluation:
-    """How a task evaluates and pictures one run's policies: ``rollouts`` episodes of at most
-    ``steps`` steps per skill, videos of ``video_steps`` steps (0: none), successor features
-    discounted by ``gamma``; env seeds from ``seed`` (the run's) and :data:`EVAL_SEED_OFFSET` /
-    :data:`VIDEO_SEED_OFFSET`; ``epsilon`` titles the pictures."""
+    """How a task evaluates one run's policies: ``rollouts`` episodes of at most ``steps`` steps
+    per skill, videos of ``video_steps`` steps (0: none), successor features discounted by
+    ``gamma``, env seeds from ``seed`` (the run's); ``epsilon`` titles the pictures."""
 
     rollouts: int
     steps: int
@@ -54,12 +39,11 @@ class Evaluation:
     epsilon: float
 
     @classmethod
-    def from_config(cls, cfg: Any) -> Evaluation:
-        """A recipe config's: ``preset.eval_rollouts`` / ``eval_steps`` / ``video_steps``,
-        ``gamma``, ``seed``, ``epsilon`` (0 where the recipe has none)."""
-        p = cfg.preset
-        epsilon = float(getattr(cfg, "epsilon", 0.0))
-        return cls(p.eval_rollouts, p.eval_steps, p.video_steps, cfg.gamma, cfg.seed, epsilon)
+    def of(cls, preset: PresetConfig, *, gamma: float, seed: int, epsilon: float = 0.0):
+        """``preset``'s ``eval_rollouts`` / ``eval_steps`` / ``video_steps`` for a run."""
+        return cls(
+            preset.eval_rollouts, preset.eval_steps, preset.video_steps, gamma, seed, epsilon
+        )
 
     @property
     def env_seed(self) -> int:
@@ -72,12 +56,10 @@ class Evaluation:
 
 @dataclass
 class TaskEvaluation:
-    """What a task's evaluation reports.
-
-    ``metrics``: the keys written into ``metrics.json`` besides the offline ones, at least
-    ``return_pct_expert`` and ``per_skill`` (one dict per skill, each with
-    ``return_pct_expert``), plus the task's own keys. ``scalars``: what is logged as
-    ``eval/<name>`` (CSV / W&B). ``extra``: what the task's pictures reuse of the rollouts."""
+    """What a task's evaluation reports: ``metrics``, the ``metrics.json`` keys besides the
+    offline ones (at least ``return_pct_expert`` and ``per_skill``, one dict per skill with its
+    ``return_pct_expert``); ``scalars``, logged as ``eval/<name>``; ``extra``, what the pictures
+    reuse of the rollouts."""
 
     metrics: dict[str, Any]
     scalars: dict[str, float] = field(default_factory=dict)
@@ -85,31 +67,20 @@ class TaskEvaluation:
 
 
 class Task:
-    """One DOI task: data, projections, what the policy reads, evaluation and pictures.
+    """One DOI task: D_E (``expert``, states only) and D_O (``offline``, transitions), the Π read
+    by c(s) (``expert_features``) and by q(z|s) (``skill_features``, empty for a single policy),
+    the flat-observation indices the policy reads (``policy_observation``, ``None``: all), the
+    expert-ratio cache (``cache_dir``), the exported policies' card entries (``env_options``,
+    ``export_info``) and where the datasets were read (``expert_path``, ``offline_path``).
 
-    Attributes:
-        name: the task's registered name (``solo12``, ``minari`` ...).
-        keep_keys: further keys of both datasets the working copy keeps (the task's own
-            evaluation statistics).
-        expert: D_E, states only (an :class:`OfflineDataset` with ``expert=True``).
-        offline: D_O, transitions with actions.
-        expert_features: Π read by c(s) (standardised with D_E's statistics).
-        skill_features: Π read by q(z|s) (standardised with D_O's); empty for a single policy.
-        evaluation: the sizes and seeds of :meth:`evaluate` and :meth:`pictures`.
-        policy_observation: indices into the flat observation the policy reads (``None``: all);
-            the exported policies still take the whole observation.
-        cache_dir: where the expert ratios of this pair of datasets are cached.
-        env_options: what the exported policies' card records about the env.
-        export_info: further entries of the exported policies' card.
-        expert_path, offline_path: where D_E and D_O were read (a folder or a Minari id).
-
-    Subclasses build these from a recipe config in ``__init__(cfg, device)`` and implement
-    :meth:`evaluate`; :meth:`make_env`, :meth:`pictures`, :meth:`stats` and :meth:`summary`
-    are optional.
+    Subclasses build these in ``__init__(task, data, preset, evaluation, *, skill_features,
+    device, progress, evaluate)`` from the recipe's typed config and implement :meth:`evaluate`;
+    :meth:`make_env`, :meth:`pictures`, :meth:`stats` and :meth:`summary_lines` are optional.
     """
 
     name: ClassVar[str] = ""
-    keep_keys: ClassVar[Sequence[str]] = ()
+    title: ClassVar[str] = ""  # how the run summary names the task (default: ``name``)
+    keep_keys: ClassVar[Sequence[str]] = ()  # further dataset keys the working copy keeps
 
     def __init__(
         self,
@@ -137,10 +108,8 @@ class Task:
         self.expert_path, self.offline_path = expert_path, offline_path
 
     def data(self, *, absorbing_states: bool = False, skill_features: bool = True) -> TaskData:
-        """The working copy of the task's datasets with the projections and the task's
-        statistics (:meth:`stats`); ``absorbing_states``: as
-        :func:`~doi_torchrl.data.task_data.build_task_data`; ``skill_features=False``: no skill
-        projection (a single policy, the SMODICE baseline)."""
+        """The working copy of the datasets with the projections and :meth:`stats`
+        (``skill_features=False``: no skill projection, for a single policy)."""
         data = build_task_data(
             self.expert,
             self.offline,
@@ -174,9 +143,19 @@ class Task:
         ``out_dir`` (``plots/``, ``videos/``)."""
         return {}, {}
 
-    def summary(self, metrics: dict, out_dir: Path) -> bool:
-        """Print the run's result the task's way; ``False``: the recipe's short one."""
-        return False
+    def summary_lines(self, metrics: dict) -> list[str]:
+        """The run summary's lines under its header: η ℓ1 and the return, then one per skill."""
+        evaluated = metrics.get("return_pct_expert") is not None
+        result = (
+            f"return {metrics['return_pct_expert']:.1f}% of expert"
+            if evaluated
+            else "not evaluated (evaluate=false)"
+        )
+        lines = [f"η ℓ1 distance {metrics['eta_l1_distance']:.3f}   {result}"]
+        for s, phi in zip(metrics["per_skill"], metrics["kl_estimate"], strict=True):
+            ret = f"return {s['return_pct_expert']:.1f}%  " if evaluated else ""
+            lines.append(f"skill {s['skill']}: {ret}φ_z {phi:.2f}")
+        return lines
 
 
 #: ``name`` -> the :class:`Task` subclass registered under it.

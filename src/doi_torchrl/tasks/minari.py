@@ -1,22 +1,14 @@
 """DOI on any pair of local Minari datasets (``recipes/doi.py task=minari``).
 
-* D_O: ``task.offline`` read with :func:`~doi_torchrl.data.from_minari` (transitions);
-* D_E: ``task.expert`` read with ``from_minari(id, expert=True)``: only its states (and, for the
-  reference return, its rewards) are used;
-* Π of c(s) and q(z|s): ``task.expert_features`` / ``task.skill_features``, indices into the
-  flat observation, names of a dict observation's entries, or ``[key, indices | null]`` pairs
-  (:func:`~doi_torchrl.data.task_data.feature_spec`; default: the whole flat observation);
-* evaluation: in the env Minari recovers from the offline dataset
-  (``minari.load_dataset(id).recover_environment()``), or in ``task.env`` (a Gymnasium id) for data
-  that records none (``gymnasium.make(task.env)``; ``module:Id`` imports the module that registers
-  it); ``evaluate=false`` trains without any env. ``num_skills × preset.eval_rollouts`` episodes of
-  at most ``preset.eval_steps`` steps run in lockstep (:class:`GymBatch`), the policy's
-  deterministic action clipped to the action space. Reported: ``return_pct_expert`` (each skill's
-  mean episode return against the expert dataset's mean episode return), ``success_rate`` where the
-  env's ``info`` holds ``task.success_key``, and ``sf_l2_distance`` on the skill projection
-  (standardised with D_O's statistics, as q(z|s) reads it); ``plots/skill_features.png`` draws each
-  skill's visited states in the first two skill features, and ``videos/skill_<z>.mp4`` one episode
-  per skill where the env renders.
+D_O is ``task.offline``, D_E ``task.expert`` (only its states, and its rewards for the reference
+return); Π of c(s) and q(z|s) are ``task.expert_features`` / ``task.skill_features``
+(:func:`~doi_torchrl.data.task_data.feature_spec`; default: the whole flat observation). The
+evaluation runs in the env Minari recovers from D_O, or in ``task.env`` (a Gymnasium id,
+``module:Id`` imports the module registering it), ``num_skills × preset.eval_rollouts`` episodes
+in lockstep, the deterministic action clipped to the action space; it reports
+``return_pct_expert``, ``success_rate`` where the env's ``info`` holds ``task.success_key``, and
+``sf_l2_distance`` on the standardised skill projection; pictures: ``plots/skill_features.png``
+and ``videos/skill_<z>.mp4`` where the env renders.
 """
 
 from __future__ import annotations
@@ -30,6 +22,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from doi_torchrl.config import DataConfig, PresetConfig, TaskConfig
 from doi_torchrl.data import DatasetError, OfflineDataset, from_minari
 from doi_torchrl.data.layout import ACTION, EPISODE, OBSERVATION, REWARD
 from doi_torchrl.data.minari import _flat_names, _leaf, minari_dataset_path
@@ -41,14 +34,12 @@ from doi_torchrl.models import FeatureProjection, SkillConditionedPolicy
 from doi_torchrl.plotting import pyplot, save_figure
 from doi_torchrl.tasks.base import EXPERT_CACHE, Evaluation, Task, TaskEvaluation, register
 
-__all__ = ["GymBatch", "MinariTask", "expert_mean_return", "minari_cache_dir"]
+__all__ = ["MinariTask"]
 
 
 def minari_cache_dir(*dataset_ids: str) -> Path:
-    """A folder under :data:`~doi_torchrl.tasks.base.EXPERT_CACHE` (the Minari store is only
-    ever read) named after the datasets' resolved paths and
-    their files' sizes and modification times (a dataset written again gets a new folder).
-    Hidden names (a writer's staging files, a lock) are not part of a dataset."""
+    """A folder under ``EXPERT_CACHE`` (the Minari store is only read) named after the datasets'
+    resolved paths and their (non-hidden) files' sizes and modification times."""
     stamp = []
     for dataset_id in dataset_ids:
         root = minari_dataset_path(dataset_id).resolve()
@@ -59,8 +50,8 @@ def minari_cache_dir(*dataset_ids: str) -> Path:
     return EXPERT_CACHE / ("minari-" + hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16])
 
 
-def expert_mean_return(expert: OfflineDataset, dataset_id: str) -> float:
-    """Mean episode return of a dataset (its ``("next", "reward")`` summed per episode)."""
+def _expert_mean_return(expert: OfflineDataset, dataset_id: str) -> float:
+    """Mean episode return of a dataset (``("next", "reward")`` summed per episode)."""
     td = expert.td
     if REWARD not in td.keys(include_nested=True):
         raise DatasetError(
@@ -84,13 +75,10 @@ def expert_mean_return(expert: OfflineDataset, dataset_id: str) -> float:
     return value
 
 
-class GymBatch:
+class _GymBatch:
     """``num_envs`` gymnasium envs stepped in lockstep, observations as ``[N, D]`` tensors laid
-    out as :func:`~doi_torchrl.data.from_minari` lays them out (dict entries by their flattened
-    names, ``"observation"`` their concatenation in ``observation_keys`` order).
-
-    An env that terminated or was truncated is no longer stepped: it repeats its last
-    observation and reports zero reward with ``alive = False``."""
+    out as :func:`~doi_torchrl.data.from_minari` does; an env that ended is no longer stepped (it
+    repeats its last observation, zero reward, ``alive = False``)."""
 
     def __init__(self, make_one, num_envs: int, observation_keys: list[str]) -> None:
         self.envs = [make_one() for _ in range(num_envs)]
@@ -181,31 +169,17 @@ def _rollouts(e: Evaluation, data: TaskData, actor, num_skills: int, make_env, s
             lengths += alive.float()
             succeeded |= success & alive
     env.close()
-    return (
-        skills,
-        returns,
-        lengths,
-        succeeded,
-        reported,
-        torch.stack(feats, 1),
-        torch.stack(valid, 1),
-    )
+    feats, valid = torch.stack(feats, 1), torch.stack(valid, 1)
+    return skills, returns, lengths, succeeded, reported, feats, valid
 
 
-def _evaluate(
-    ev: Evaluation,
-    data: TaskData,
-    actor,
-    num_skills: int,
-    make_env,
-    expert_return: float,
-    success_key: str,
-) -> TaskEvaluation:
+def _evaluate(task: MinariTask, data: TaskData, actor, num_skills: int) -> TaskEvaluation:
+    ev, expert_return = task.evaluation, task.expert_return
     skills, returns, lengths, succeeded, reported, feats, valid = _rollouts(
-        ev, data, actor, num_skills, make_env, success_key
+        ev, data, actor, num_skills, task.make_env, task.success_key
     )
     e = ev.rollouts
-    per_skill, scalars = [], {}
+    per_skill, per_z = [], {}
     for z in range(num_skills):
         rows = skills == z
         entry = {
@@ -219,7 +193,7 @@ def _evaluate(
         per_skill.append(entry)
         for key in ("return_pct_expert", "success_rate"):
             if key in entry:
-                scalars[f"{key}/{z}"] = entry[key]
+                per_z[f"{key}/{z}"] = entry[key]
     metrics: dict[str, Any] = {
         "return_pct_expert": float(np.mean([s["return_pct_expert"] for s in per_skill])),
         "expert_return": expert_return,
@@ -231,13 +205,8 @@ def _evaluate(
         metrics["sf_l2_distance"] = float(successor_feature_distance(psi))
     if reported:
         metrics["success_rate"] = float(np.mean([s["success_rate"] for s in per_skill]))
-    for key in ("return_pct_expert", "sf_l2_distance", "success_rate"):
-        if key in metrics:
-            scalars[key] = metrics[key]
-    scalars = {
-        **{k: scalars[k] for k in scalars if "/" not in k},
-        **{k: v for k, v in scalars.items() if "/" in k},
-    }
+    keys = ("return_pct_expert", "sf_l2_distance", "success_rate")
+    scalars = {k: metrics[k] for k in keys if k in metrics} | per_z
     return TaskEvaluation(
         metrics=metrics, scalars=scalars, extra={"rollout_features": (skills, feats, valid)}
     )
@@ -245,7 +214,7 @@ def _evaluate(
 
 def _pictures(e: Evaluation, actor, num_skills: int, out_dir: Path, evaluation, make_env):
     """``plots/skill_features.png`` (each skill's visited states in the first two skill
-    features) and one video per skill where the env renders ``rgb_array`` frames."""
+    features) and one video per skill where the env renders."""
     plots: dict[str, Path] = {}
     skills, feats, valid = evaluation.extra["rollout_features"]
     if feats.shape[-1] >= 1:
@@ -302,9 +271,8 @@ def _videos(e: Evaluation, actor, num_skills: int, out_dir: Path, make_env) -> d
 
 
 def _env_factory(offline_id: str, env_id: str | None, evaluate: bool):
-    """``make_one(**kwargs)``: a gymnasium env of ``env_id`` if given, else the one D_O's Minari
-    metadata records. With ``evaluate``, one env is made and closed here, so that data without a
-    recoverable env is refused before any training, naming the dataset and the ways forward."""
+    """``make_one(**kwargs)``: a gymnasium env of ``env_id`` if given, else D_O's recorded one;
+    with ``evaluate``, one is made and closed here, so a missing env is refused before training."""
     import gymnasium as gym
     import minari
 
@@ -337,16 +305,24 @@ def _env_factory(offline_id: str, env_id: str | None, evaluate: bool):
 
 @register
 class MinariTask(Task):
-    """DOI on ``cfg.task``'s Minari datasets (``offline``, ``expert``, ``expert_features``,
-    ``skill_features``, ``policy_observation``, ``success_key``, ``env``), evaluated with the
-    preset's sizes. A task built on Minari data (e.g. a maze with its own metrics) subclasses
-    it, passing its own ``spec`` (an object with those attributes) and overriding
-    :meth:`evaluate` / :meth:`pictures`."""
+    """DOI on ``task``'s Minari datasets (:class:`~doi_torchrl.config.TaskConfig`). A task on
+    Minari data with its own metrics subclasses it, passing its own ``task``."""
 
     name = "minari"
 
-    def __init__(self, cfg: Any, device: Any, spec: Any = None) -> None:
-        t = cfg.task if spec is None else spec
+    def __init__(
+        self,
+        task: TaskConfig,
+        data: DataConfig | None,
+        preset: PresetConfig,
+        evaluation: Evaluation,
+        *,
+        skill_features: Any = (),
+        device: Any = "cpu",
+        progress: bool = True,
+        evaluate: bool = True,
+    ) -> None:
+        t = task
         offline = from_minari(t.offline, expert=False)
         expert = from_minari(t.expert, expert=True)
         action = offline.td[ACTION]
@@ -359,16 +335,11 @@ class MinariTask(Task):
                 path=t.offline,
             )
         keys = list(offline.card.observation_keys)  # a dict observation's entries, in order
-        whole = [(OBSERVATION, None)]
-        expert_features = (
-            feature_spec(t.expert_features, "task.expert_features", [OBSERVATION, *keys])
-            if t.expert_features
-            else whole
-        )
-        skill_features = (
-            feature_spec(t.skill_features, "task.skill_features", [OBSERVATION, *keys])
-            if t.skill_features
-            else whole
+        expert_features, skill_features = (
+            feature_spec(getattr(t, k), f"task.{k}", [OBSERVATION, *keys])
+            if getattr(t, k)
+            else [(OBSERVATION, None)]
+            for k in ("expert_features", "skill_features")
         )
         obs_dim = offline.td[OBSERVATION].shape[-1]
         if t.policy_observation is not None and any(i >= obs_dim for i in t.policy_observation):
@@ -376,8 +347,7 @@ class MinariTask(Task):
                 f"task.policy_observation {list(t.policy_observation)} indexes beyond the flat "
                 f"observation of {t.offline} ({obs_dim} features)"
             )
-        evaluate = getattr(cfg, "evaluate", True)
-        self.expert_return = expert_mean_return(expert, t.expert) if evaluate else None
+        self.expert_return = _expert_mean_return(expert, t.expert) if evaluate else None
         self._make_one = _env_factory(t.offline, getattr(t, "env", None), evaluate)
         self._observation_keys = keys
         self.success_key = t.success_key
@@ -386,7 +356,7 @@ class MinariTask(Task):
             offline,
             expert_features,
             skill_features,
-            Evaluation.from_config(cfg),
+            evaluation,
             policy_observation=t.policy_observation,
             cache_dir=minari_cache_dir(t.offline, t.expert),
             env_options={"minari": {"offline": t.offline, "expert": t.expert}},
@@ -398,20 +368,12 @@ class MinariTask(Task):
         )
 
     def make_env(self, num_envs: int, seed: int, device: Any = "cpu", render: bool = False):
-        """``num_envs`` of the dataset's env in lockstep (:class:`GymBatch`)."""
+        """``num_envs`` of the dataset's env in lockstep."""
         kwargs = {"render_mode": "rgb_array"} if render else {}
-        return GymBatch(lambda: self._make_one(**kwargs), num_envs, self._observation_keys)
+        return _GymBatch(lambda: self._make_one(**kwargs), num_envs, self._observation_keys)
 
     def evaluate(self, data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
-        return _evaluate(
-            self.evaluation,
-            data,
-            actor,
-            num_skills,
-            self.make_env,
-            self.expert_return,
-            self.success_key,
-        )
+        return _evaluate(self, data, actor, num_skills)
 
     def pictures(self, data, actor, num_skills: int, out_dir: Path, evaluation):
         return _pictures(self.evaluation, actor, num_skills, out_dir, evaluation, self.make_env)

@@ -1,28 +1,16 @@
 """The PointMaze with several routes (``recipes/doi.py task=pointmaze``).
 
-* data: D_E and D_O of :func:`doi_torchrl.collect.pointmaze.collect_pointmaze` for
-  ``(preset.data_preset, data_seed)``, read from the local Minari store
-  (``$MINARI_DATASETS_PATH``; when unset, the project's store :data:`POINTMAZE_STORE`,
-  ``outputs/minari``), collected there first if absent. A store that holds them is only read
-  (it may be read-only); jobs that collect into a store wait for one another (an OS lock on
-  the datasets' namespace folder) instead of collecting twice;
-* Π of c(s) and of q(z|s): the point's ``(x, y)`` (``achieved_goal``); the policy observes
-  ``(x, y, vx, vy)`` (``obs_observation``); the exported policies read the whole flat
-  observation;
-* evaluation (:func:`~doi_torchrl.envs.pointmaze_eval.evaluate_pointmaze_skills`):
-  ``preset.eval_rollouts`` episodes per skill and of the scripted expert from the maze's start,
-  each up to the env's time limit (the data's episode length): ``success_rate`` (mean over
-  skills), ``expert_success_rate``, ``expert_route_share`` and per skill ``success_rate``,
-  ``route_share`` (``{route: fraction}``) and ``return_pct_expert``;
-* pictures: ``plots/trajectories.png`` (every skill's trajectories over the maze walls) and
-  ``videos/skill_<z>.mp4`` (none when ``preset.video_steps`` is 0).
+D_E and D_O of :func:`doi_torchrl.collect.pointmaze.collect_pointmaze` for
+``(preset.data_preset, data_seed)`` in the local Minari store, collected there first if absent;
+Π of c(s) and q(z|s) is the point's ``(x, y)`` (``achieved_goal``), the policy observes
+``(x, y, vx, vy)``. The evaluation reports success rates, route shares and
+``return_pct_expert``; pictures: ``plots/trajectories.png`` and ``videos/skill_<z>.mp4``.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 from doi_torchrl.collect.pointmaze import (
@@ -31,6 +19,7 @@ from doi_torchrl.collect.pointmaze import (
     collect_pointmaze,
     dataset_ids,
 )
+from doi_torchrl.config import DataConfig, PresetConfig, TaskConfig
 from doi_torchrl.data.minari import _is_local, minari_dataset_path
 from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.envs.pointmaze import route_maze
@@ -41,38 +30,33 @@ from doi_torchrl.envs.pointmaze_eval import (
     write_pointmaze_videos,
 )
 from doi_torchrl.io import DirLock, remove_stale_staging_tree
-from doi_torchrl.tasks.base import TaskEvaluation, register
+from doi_torchrl.tasks.base import Evaluation, TaskEvaluation, register
 from doi_torchrl.tasks.minari import MinariTask
 
-__all__ = ["POINTMAZE_STORE", "PointMazeTask", "ensure_pointmaze_datasets", "pointmaze_store"]
+__all__ = ["PointMazeTask"]
 
 #: The Minari store the PointMaze datasets go to when ``MINARI_DATASETS_PATH`` is unset.
-POINTMAZE_STORE = Path("outputs") / "minari"
+_STORE = Path("outputs") / "minari"
 #: The env's observation entries in the order of the flat ``"observation"`` of the data.
 ENV_OBSERVATION_KEYS = ("achieved_goal", "desired_goal", "observation")
 
 
-def pointmaze_store() -> Path:
-    """The Minari store in use: ``$MINARI_DATASETS_PATH``, else :data:`POINTMAZE_STORE` (which
-    is then set as ``MINARI_DATASETS_PATH`` for this process, so Minari reads it too)."""
+def _store() -> Path:
+    """``$MINARI_DATASETS_PATH``, else :data:`_STORE` (then set as ``MINARI_DATASETS_PATH``)."""
     root = os.environ.get("MINARI_DATASETS_PATH")
     if root:
         return Path(root)
-    root = POINTMAZE_STORE.resolve()
+    root = _STORE.resolve()
     os.environ["MINARI_DATASETS_PATH"] = os.fspath(root)
     return root
 
 
 def ensure_pointmaze_datasets(preset: str, seed: int) -> tuple[str, str]:
     """``(expert_id, offline_id)`` of the PointMaze datasets for ``(preset, seed)`` in the local
-    Minari store, collected into it first when either is absent.
-
-    When both are complete (each has its ``data/metadata.json``; ``to_minari`` moves a dataset
-    into the store only once it is whole), the store is only read: no lock, no write, so a
-    read-only store works. Otherwise the namespace folder's lock is taken (a second job waits for
-    the first one's collection), the check repeated under it, staging a killed collection left in
-    the namespace folder removed, and the datasets collected."""
-    root = pointmaze_store()
+    Minari store. When both are complete the store is only read (it may be read-only); else they
+    are collected under the namespace folder's lock (a second job waits), after removing what a
+    killed collection left there."""
+    root = _store()
     expert_id, offline_id = dataset_ids(preset, seed)
     if _is_local(expert_id) and _is_local(offline_id):
         return expert_id, offline_id
@@ -82,7 +66,7 @@ def ensure_pointmaze_datasets(preset: str, seed: int) -> tuple[str, str]:
     try:
         if not (_is_local(expert_id) and _is_local(offline_id)):
             print(f"collecting the PointMaze datasets ({preset}, seed {seed}) into {root}")
-            remove_stale_staging_tree(namespace)  # what a killed collection left there
+            remove_stale_staging_tree(namespace)
             collect_pointmaze(preset, seed, overwrite=True)
     finally:
         lock.release()
@@ -106,23 +90,33 @@ def _policy_indices(task: MinariTask) -> list[int]:
 
 @register
 class PointMazeTask(MinariTask):
-    """The PointMaze task of a recipe config (``preset.data_preset``, ``data_seed``; evaluation
-    sizes ``preset.eval_rollouts``, ``preset.video_steps``, ``seed``)."""
+    """The PointMaze: the datasets of ``(preset.data_preset, data.data_seed)`` in the local
+    Minari store (collected there first), Π the point's (x, y)."""
 
     name = "pointmaze"
+    title = "PointMaze"
 
-    def __init__(self, cfg: Any, device: Any) -> None:
-        expert_id, offline_id = ensure_pointmaze_datasets(cfg.preset.data_preset, cfg.data_seed)
-        spec = SimpleNamespace(
+    def __init__(
+        self,
+        task: TaskConfig,
+        data: DataConfig,
+        preset: PresetConfig,
+        evaluation: Evaluation,
+        *,
+        skill_features: Any = (),
+        device: Any = "cpu",
+        progress: bool = True,
+        evaluate: bool = True,
+    ) -> None:
+        expert_id, offline_id = ensure_pointmaze_datasets(preset.data_preset, data.data_seed)
+        maze = TaskConfig(
+            name=self.name,
             offline=offline_id,
             expert=expert_id,
             expert_features=[PROJECTION_KEY],
             skill_features=[PROJECTION_KEY],
-            policy_observation=None,
-            success_key="success",
-            env=None,
         )
-        super().__init__(cfg, device, spec)
+        super().__init__(maze, data, preset, evaluation, device=device, evaluate=evaluate)
         self.maze = route_maze()
         self.steps = int(self.offline.card.episode_length)
         self.policy_observation = _policy_indices(self)
@@ -156,7 +150,6 @@ class PointMazeTask(MinariTask):
             scalars[f"return_pct_expert/{z}"] = s["return_pct_expert"]
             for route, share in s["route_share"].items():
                 scalars[f"route_share/{z}/{route}"] = share
-        # with the trajectories, for the pictures
         return TaskEvaluation(metrics=metrics, scalars=scalars, extra={"result": result})
 
     def pictures(self, data, actor, num_skills: int, out_dir: Path, evaluation):
@@ -183,32 +176,26 @@ class PointMazeTask(MinariTask):
             videos = {f"video/skill_{z}": p for z, p in enumerate(paths)}
         return {"trajectories": path}, videos
 
-    def summary(self, metrics: dict, out_dir: Path) -> bool:
-        print_pointmaze_summary(metrics, out_dir)
-        return True
+    def summary_lines(self, metrics: dict) -> list[str]:
+        """Success, route shares per skill, η ℓ1, φ_z, σ(μ_z)."""
+        if metrics.get("return_pct_expert") is None:
+            return super().summary_lines(metrics)
 
+        def shares(share: dict) -> str:
+            return " ".join(f"{k}:{v:.2f}" for k, v in share.items())
 
-def print_pointmaze_summary(metrics: dict, out_dir: Path) -> None:
-    """The run's result on the maze: success, route shares per skill, η ℓ1, φ_z, σ(μ_z)."""
-
-    def shares(share: dict) -> str:
-        return " ".join(f"{k}:{v:.2f}" for k, v in share.items())
-
-    print(
-        f"\nDOI on PointMaze: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
-        f"α = {metrics['diversity_scale']}  ->  {out_dir}"
-    )
-    print(
-        f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   success {metrics['success_rate']:.2f}"
-        f" (expert {metrics['expert_success_rate']:.2f}, routes "
-        f"{shares(metrics['expert_route_share'])})   return {metrics['return_pct_expert']:.1f}%"
-    )
-    for s, phi, lam in zip(
-        metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
-    ):
-        print(
-            f"  skill {s['skill']}: success {s['success_rate']:.2f}  routes "
-            f"{shares(s['route_share'])}  return {s['return_pct_expert']:.1f}%  φ_z {phi:.2f}  "
-            f"σ(μ_z) {lam:.3f}"
-        )
-    print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
+        lines = [
+            f"η ℓ1 distance {metrics['eta_l1_distance']:.3f}   success "
+            f"{metrics['success_rate']:.2f} (expert {metrics['expert_success_rate']:.2f}, routes "
+            f"{shares(metrics['expert_route_share'])})   return "
+            f"{metrics['return_pct_expert']:.1f}%"
+        ]
+        for s, phi, lam in zip(
+            metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
+        ):
+            lines.append(
+                f"skill {s['skill']}: success {s['success_rate']:.2f}  routes "
+                f"{shares(s['route_share'])}  return {s['return_pct_expert']:.1f}%  "
+                f"φ_z {phi:.2f}  σ(μ_z) {lam:.3f}"
+            )
+        return lines

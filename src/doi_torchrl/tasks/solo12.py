@@ -1,12 +1,12 @@
-"""The SOLO12 quadruped task (``recipes/doi.py task=solo12``): its datasets (collected by
-:mod:`doi_torchrl.collect` into a data folder), the projections the paper uses, the env spec
-check, the evaluation in the batched :class:`~doi_torchrl.envs.Solo12Env` against the scripted
-trot gait, and one video per skill."""
+"""The SOLO12 quadruped task (``recipes/doi.py task=solo12``): datasets collected by
+:mod:`doi_torchrl.collect`, evaluation in :class:`~doi_torchrl.envs.Solo12Env` against the
+scripted trot gait, one video per skill."""
 
 from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +14,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from doi_torchrl.collect import CACHE_MARKER, ensure_datasets
+from doi_torchrl.config import DataConfig, DOIConfig, PresetConfig, TaskConfig
 from doi_torchrl.data import DatasetError, OfflineDataset
 from doi_torchrl.data.layout import ACTION, OBSERVATION
 from doi_torchrl.data.normalization import mean_std
@@ -23,26 +24,7 @@ from doi_torchrl.evaluation import SF_KEYS, evaluate_skills, sf_feature_values
 from doi_torchrl.models import SkillConditionedPolicy
 from doi_torchrl.tasks.base import EXPERT_CACHE, Evaluation, Task, TaskEvaluation, register
 
-__all__ = [
-    "EXPERT_FEATURES",
-    "SKILL_FEATURES",
-    "Solo12Task",
-    "default_data_dir",
-    "expert_cache_dir",
-    "load_solo12_data",
-    "write_skill_videos",
-]
-
-#: c(s) reads body-frame (v_x, v_y, ω_z): the paper's expert projection.
-EXPERT_FEATURES: FeatureSpec = (("base_linvel", (0, 1)), ("base_angvel", (2,)))
-#: q(z|s) reads the state minus the expert projection (the neutral default).
-SKILL_FEATURES: FeatureSpec = (
-    ("base_height", None),
-    ("base_linvel", (2,)),
-    ("base_angvel", (0, 1)),
-    ("gravity", None),
-    ("joint_pos", None),
-)
+__all__ = ["Solo12Task", "write_skill_videos"]
 
 
 def default_data_dir(preset: str, seed: int) -> Path:
@@ -61,10 +43,9 @@ def _check_against_env(
             specs[ACTION] = env.action_spec
     finally:
         env.close()
-    n = len(ds)
     for key, spec in specs.items():
         value = ds.td.get(key)
-        want = [n, *spec.shape[1:]]
+        want = [len(ds), *spec.shape[1:]]
         if value.dtype != spec.dtype or list(value.shape) != want:
             raise DatasetError(
                 "data does not fit the SOLO12 env it is trained and evaluated in",
@@ -96,30 +77,25 @@ def load_solo12_data(
     *,
     preset: str = "quick",
     seed: int = 0,
-    expert_features: FeatureSpec = EXPERT_FEATURES,
-    skill_features: FeatureSpec = SKILL_FEATURES,
+    expert_features: FeatureSpec | None = None,
+    skill_features: FeatureSpec | None = None,
     progress: bool = True,
     cache: bool | None = None,
 ) -> TaskData:
-    """The datasets in ``data_dir``, validated, with the projected features computed once.
+    """The datasets in ``data_dir``, validated, with the projections (default: the config's).
 
-    ``data_dir=None`` (or :func:`default_data_dir`) is the project's cache folder: collected
-    with :func:`doi_torchrl.collect.ensure_datasets` if absent, refreshed (after saying why)
-    if it was made with another preset/seed or does not load. Any other ``data_dir`` is read,
-    never replaced: datasets that do not load or were collected with another configuration
-    stop the run with the reason; an absent or empty one is collected into. ``cache``
-    overrides which of the two a folder is. Concurrent runs on one folder wait for one
-    another instead of collecting it twice.
+    ``data_dir=None`` (:func:`default_data_dir`) is the project's cache folder: collected if
+    absent, refreshed (saying why) if made with another preset/seed or unreadable. Any other
+    ``data_dir`` is read, never replaced (an absent or empty one is collected into); ``cache``
+    overrides which of the two a folder is. Concurrent runs on one folder wait for one another.
     """
     expert, offline, env_options, expert_path, offline_path = _solo12_datasets(
         data_dir, preset, seed, progress, cache
     )
-    return _working_copy(
-        expert, offline, env_options, expert_features, skill_features, expert_path, offline_path
-    )
-
-
-def _working_copy(expert, offline, env_options, expert_features, skill_features, e_path, o_path):
+    if expert_features is None:
+        expert_features = [tuple(x) for x in DataConfig().expert_features]
+    if skill_features is None:
+        skill_features = [tuple(x) for x in DOIConfig().skill_features]
     data = build_task_data(
         expert,
         offline,
@@ -127,8 +103,8 @@ def _working_copy(expert, offline, env_options, expert_features, skill_features,
         skill_features,
         keep_keys=SF_KEYS,
         env_options=env_options,
-        expert_path=e_path,
-        offline_path=o_path,
+        expert_path=expert_path,
+        offline_path=offline_path,
     )
     _sf_stats(data)
     return data
@@ -140,11 +116,9 @@ def _sf_stats(data: TaskData) -> None:
 
 
 def expert_cache_dir(data_dir: Path) -> Path:
-    """``<data_dir>/cache`` for a data cache the project made (it holds
-    :data:`~doi_torchrl.collect.CACHE_MARKER`) and may write to; for a folder of the user's or a
-    read-only cache, a folder under :data:`~doi_torchrl.tasks.base.EXPERT_CACHE` named after the
-    folder's resolved path and its cards' sizes and modification times, so a user's data folder
-    is never written to."""
+    """``<data_dir>/cache`` for a writable data cache the project made (it holds
+    :data:`~doi_torchrl.collect.CACHE_MARKER`); else a folder under ``EXPERT_CACHE`` named after
+    the folder's resolved path and its cards' sizes and modification times."""
     data_dir = Path(data_dir)
     if (data_dir / CACHE_MARKER).exists() and os.access(data_dir, os.W_OK):
         return data_dir / "cache"  # (a read-only cache is treated as the user's folder)
@@ -156,16 +130,11 @@ def expert_cache_dir(data_dir: Path) -> Path:
     return EXPERT_CACHE / hashlib.sha256("|".join(stamp).encode()).hexdigest()[:16]
 
 
-#: control steps per video frame of :func:`write_skill_videos`
-VIDEO_FRAME_EVERY = 2
-
-
 def write_skill_videos(
     make_env, actor, num_skills: int, out_dir: str | os.PathLike, *, steps: int, seed: int = 0
 ) -> list[Path]:
-    """One MP4 per skill (env 0 of a 1-env ``Solo12Env``, tracking camera), a frame every
-    :data:`VIDEO_FRAME_EVERY` control steps (25 fps at SOLO12's 50 Hz control: off-screen
-    rendering costs most of the time, about 12 ms a frame on a CPU)."""
+    """One MP4 per skill (a 1-env ``Solo12Env``, tracking camera), a frame every 2 control steps
+    (25 fps at SOLO12's 50 Hz control: rendering costs about 12 ms a frame on a CPU)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -174,7 +143,7 @@ def write_skill_videos(
         policy = SkillConditionedPolicy(actor, torch.tensor([z], device=env.device), num_skills)
         path = out_dir / f"skill_{z}.mp4"
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            render_rollout(env, policy, path, max_steps=steps, every=VIDEO_FRAME_EVERY)
+            render_rollout(env, policy, path, max_steps=steps, every=2)
         env.close()
         paths.append(path if path.exists() else path.with_suffix(".gif"))
     return paths
@@ -183,25 +152,35 @@ def write_skill_videos(
 # --------------------------------------------------------------------------- the task
 @register
 class Solo12Task(Task):
-    """The SOLO12 task of a recipe config: the datasets in ``data_dir`` (default: the project's
-    cache ``outputs/data/solo12-<preset.data_preset>-s<data_seed>``, collected on first use), Π
-    from the top-level ``expert_features`` / ``skill_features``, evaluation sizes from the
-    preset."""
+    """SOLO12: the datasets in ``data.data_dir`` (default: the project's cache, collected on first
+    use), Π of c(s) from ``data.expert_features`` and of q(z|s) from ``skill_features``."""
 
     name = "solo12"
+    title = "SOLO12"
     keep_keys = SF_KEYS
 
-    def __init__(self, cfg: Any, device: Any) -> None:
-        data_dir = Path(cfg.data_dir or default_data_dir(cfg.preset.data_preset, cfg.data_seed))
+    def __init__(
+        self,
+        task: TaskConfig,
+        data: DataConfig,
+        preset: PresetConfig,
+        evaluation: Evaluation,
+        *,
+        skill_features: Sequence = (),
+        device: Any = "cpu",
+        progress: bool = True,
+        evaluate: bool = True,
+    ) -> None:
+        data_dir = Path(data.data_dir or default_data_dir(preset.data_preset, data.data_seed))
         expert, offline, env_options, expert_path, offline_path = _solo12_datasets(
-            data_dir, cfg.preset.data_preset, cfg.data_seed, cfg.progress, None
+            data_dir, preset.data_preset, data.data_seed, progress, None
         )
         super().__init__(
             expert,
             offline,
-            [tuple(x) for x in cfg.expert_features],
-            [tuple(x) for x in getattr(cfg, "skill_features", ())],
-            Evaluation.from_config(cfg),
+            [tuple(x) for x in data.expert_features],
+            [tuple(x) for x in skill_features],
+            evaluation,
             cache_dir=expert_cache_dir(data_dir),
             env_options=env_options,
             export_info={
@@ -221,8 +200,7 @@ class Solo12Task(Task):
         return Solo12Env(num_envs, device=device, seed=seed, **self.env_options)
 
     def evaluate(self, data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
-        """:func:`~doi_torchrl.evaluation.evaluate_skills` in the env the data was collected
-        in, against the scripted reference gait from the same initial states."""
+        """:func:`~doi_torchrl.evaluation.evaluate_skills` against the scripted gait."""
         e = self.evaluation
         result = evaluate_skills(
             lambda n, seed: self.make_env(n, seed),
@@ -251,7 +229,6 @@ class Solo12Task(Task):
         return TaskEvaluation(metrics=metrics, scalars=scalars)
 
     def pictures(self, data, actor, num_skills: int, out_dir: Path, evaluation):
-        """One video per skill (env 0 of a 1-env Solo12Env, tracking camera)."""
         if self.evaluation.video_steps <= 0:
             return {}, {}
         paths = write_skill_videos(
@@ -264,26 +241,23 @@ class Solo12Task(Task):
         )
         return {}, {f"video/skill_{z}": p for z, p in enumerate(paths)}
 
-    def summary(self, metrics: dict, out_dir: Path) -> bool:
+    def summary_lines(self, metrics: dict) -> list[str]:
         """Diversity, return, per-skill body statistics, φ_z, σ(μ_z)."""
-        print(
-            f"\nDOI on SOLO12: ε = {metrics['epsilon']}, |Z| = {metrics['num_skills']}, "
-            f"α = {metrics['diversity_scale']}  ->  {out_dir}"
-        )
-        print(
-            f"  η ℓ1 distance {metrics['eta_l1_distance']:.3f}   "
+        if metrics.get("return_pct_expert") is None:
+            return super().summary_lines(metrics)
+        lines = [
+            f"η ℓ1 distance {metrics['eta_l1_distance']:.3f}   "
             f"SF ℓ2 {metrics['sf_l2_distance']:.3f}   return "
             f"{metrics['return_pct_expert']:.1f}% of expert   std_z(height) "
-            f"{100 * metrics['base_height_std']:.2f} cm"
-        )
-        print("  skill  return%  height(m)  v_x(m/s)  world v(m/s)  falls   φ_z    σ(μ_z)")
+            f"{100 * metrics['base_height_std']:.2f} cm",
+            "skill  return%  height(m)  v_x(m/s)  world v(m/s)  falls   φ_z    σ(μ_z)",
+        ]
         for s, phi, lam in zip(
             metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
         ):
-            print(
-                f"  {s['skill']:>5}  {s['return_pct_expert']:7.1f}  {s['base_height']:9.3f}  "
+            lines.append(
+                f"{s['skill']:>5}  {s['return_pct_expert']:7.1f}  {s['base_height']:9.3f}  "
                 f"{s['forward_velocity']:8.3f}  {s['world_velocity']:12.3f}  {s['falls']:5d}  "
                 f"{phi:5.2f}  {lam:6.3f}"
             )
-        print(f"  time {metrics['total_time_s']:.0f} s  {metrics['timings_s']}")
-        return True
+        return lines

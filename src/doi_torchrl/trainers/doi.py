@@ -1,22 +1,10 @@
-"""The alternating DOI trainer (Algorithm 1): a plain loop like TorchRL's offline recipes.
+"""The alternating DOI trainer (Algorithm 1), a plain loop like TorchRL's offline recipes.
 
-Each iteration runs a few gradient steps per phase, every step on a fresh batch from ``sampler``::
-
-    for it in range(num_iterations):
-        phase 1  value          (steps_per_phase[0])  V_z on the dual eq. 11 with R_z of eq. 14
-        phase 2  discriminator  (steps_per_phase[1])  q on Lemma 3.3, weights η_z
-        phase 3  multiplier     (steps_per_phase[2])  μ on Σ σ(μ_z)(ε − φ_z)
-                 actor          (steps_per_phase[3])  π on Lemma 3.2 (only reads η_z)
-
-``mode="simultaneous"`` instead takes one step of every optimiser on the sum of all ``loss_*`` per
-step (valid because each term only has gradient for its own module, see :class:`DOILoss`).
-
-``sampler`` is any object with ``.sample() -> TensorDict[B]`` (an ``OfflineDataset`` sampler, a
-``TensorDictReplayBuffer``, ...). Checkpoints are one file written atomically
-(:func:`doi_torchrl.io.atomic_save_torch`) holding the loss, the optimisers, the iteration, the
-history and the RNG states (Python, NumPy, torch and CUDA through
-``torchrl.checkpoint.GlobalRNGState``; the sampler's and the loss's ``generator`` when they have
-one), so a resumed run repeats an uninterrupted one exactly.
+Each iteration runs, per phase, a few gradient steps on fresh ``sampler.sample()`` batches:
+value V_z (eq. 11 with R_z of eq. 14), discriminator q (Lemma 3.3), multiplier μ, actor π
+(Lemma 3.2). ``mode="simultaneous"`` instead steps every optimiser on the sum of all ``loss_*``.
+A checkpoint (one atomic file) holds the loss, optimisers, iteration, history and RNG states, so
+a resumed run repeats an uninterrupted one exactly.
 """
 
 from __future__ import annotations
@@ -36,47 +24,25 @@ from doi_torchrl.io import ReadBackError, atomic_save_torch, load_torch
 from doi_torchrl.objectives.doi import TERMS, DOILoss
 from doi_torchrl.trainers.loop import optimize, train_loop
 
-__all__ = ["DEFAULT_LRS", "DOITrainer", "default_device"]
+__all__ = ["DOITrainer"]
 
-#: Adam learning rates per parameter group: V and π 3e-4, q 1e-3, μ 1e-2.
-DEFAULT_LRS = {"value": 3e-4, "actor": 3e-4, "discriminator": 1e-3, "multiplier": 1e-2}
-CHECKPOINT_NAME = "checkpoint.pt"
+#: Adam learning rates per parameter group.
+_DEFAULT_LRS = {"value": 3e-4, "actor": 3e-4, "discriminator": 1e-3, "multiplier": 1e-2}
 _CHECKPOINT_KEYS = ("loss", "optimizers", "iteration", "history", "rng")
 
 
-def default_device() -> torch.device:
-    """``cuda`` when available, else ``cpu`` (:func:`doi_torchrl.device.resolve_device`)."""
-    return resolve_device("auto")
-
-
 class DOITrainer:
-    """Alternating (or simultaneous) optimisation of a :class:`DOILoss`.
+    """Alternating (or simultaneous) optimisation of a :class:`DOILoss` (moved to ``device``,
+    ``None``/``"auto"``: CUDA when available).
 
-    Args:
-        loss: the DOI loss (moved to ``device``).
-        sampler: any object whose ``.sample()`` returns a 1-D TensorDict batch.
-        optimizers: optional ``{group: optimizer}`` for the groups of
-            :meth:`DOILoss.module_parameters` (``value``, ``actor``, ``discriminator``,
-            ``multiplier``); missing groups get Adam with ``lrs``.
-        lrs: learning rates per group (defaults :data:`DEFAULT_LRS`).
-        value_weight_decay: Adam weight decay on V (the official SMODICE code uses 1e-4).
-        steps_per_phase: gradient steps per iteration for (value, discriminator, multiplier,
-            actor).
-        mode: ``"alternating"`` (phases in turn) or ``"simultaneous"`` (sum of all losses, all
-            optimisers step; ``steps_per_phase[0]`` steps per iteration).
-        logger: a ``torchrl.record.loggers.Logger``; the iteration's metrics are logged prefixed
-            ``"train/"``, a ``[Z]`` tensor such as ``multiplier`` as the scalars
-            ``"train/multiplier/<z>"`` (:func:`~doi_torchrl.trainers.loop.logged_scalars`).
-        log_every: log (and append to :attr:`history`) every this many iterations.
-        checkpoint_dir: folder for ``checkpoint.pt`` (none when ``None``).
-        checkpoint_every: save every this many iterations (0: only at the end of ``train``).
-        device: ``None``/``"auto"``: ``cuda`` when available
-            (:func:`~doi_torchrl.device.resolve_device`).
-
-    Attributes:
-        history: ``{"iteration": [...], "multiplier": [[Z] ...], "kl_estimate": [[Z] ...],
-            "eta_l1": [...], "loss_value": [...], ...}`` (Python lists, for plotting).
-        iteration: iterations completed.
+    ``sampler.sample()`` returns a 1-D TensorDict batch. Each group of
+    :meth:`DOILoss.module_parameters` with parameters gets Adam with ``lrs`` (defaults: V and π
+    3e-4, q 1e-3, μ 1e-2; ``value_weight_decay`` on V). ``steps_per_phase``: steps per iteration
+    for (value, discriminator, multiplier, actor); simultaneous mode takes ``steps_per_phase[0]``.
+    Every ``log_every`` iterations the metrics go to :attr:`history` (``{"iteration": [...],
+    "multiplier": [[Z] ...], "kl_estimate", "eta_l1", "loss_value", ...}``) and to ``logger``
+    as ``"train/<name>"`` (a ``[Z]`` tensor as ``"train/<name>/<z>"``). ``checkpoint_dir``
+    receives ``checkpoint.pt`` every ``checkpoint_every`` iterations (0: at the end only).
     """
 
     def __init__(
@@ -84,7 +50,6 @@ class DOITrainer:
         loss: DOILoss,
         sampler: Any,
         *,
-        optimizers: Mapping[str, torch.optim.Optimizer] | None = None,
         lrs: Mapping[str, float] | None = None,
         value_weight_decay: float = 0.0,
         steps_per_phase: Sequence[int] = (1, 1, 1, 1),
@@ -115,26 +80,20 @@ class DOITrainer:
         self.log_every = max(1, int(log_every))
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         self.checkpoint_every = int(checkpoint_every)
-        rates = dict(DEFAULT_LRS)
-        if lrs is not None:
-            unknown = set(lrs) - set(DEFAULT_LRS)
-            if unknown:
-                raise ValueError(f"DOITrainer: unknown lr groups {sorted(unknown)}")
-            rates.update(lrs)
-        self.optimizers: dict[str, torch.optim.Optimizer] = {}
-        given = dict(optimizers or {})
-        for name, params in loss.module_parameters().items():
-            if name in given:
-                self.optimizers[name] = given.pop(name)
-            elif params:
-                wd = value_weight_decay if name == "value" else 0.0
-                self.optimizers[name] = torch.optim.Adam(params, lr=rates[name], weight_decay=wd)
-        if given:
-            raise ValueError(f"DOITrainer: unknown optimizer groups {sorted(given)}")
+        unknown = set(lrs or {}) - set(_DEFAULT_LRS)
+        if unknown:
+            raise ValueError(f"DOITrainer: unknown lr groups {sorted(unknown)}")
+        rates = {**_DEFAULT_LRS, **(lrs or {})}
+        self.optimizers: dict[str, torch.optim.Optimizer] = {
+            name: torch.optim.Adam(
+                params, lr=rates[name], weight_decay=value_weight_decay if name == "value" else 0.0
+            )
+            for name, params in loss.module_parameters().items()
+            if params
+        }
         self.iteration = 0
         self.history: dict[str, list] = {}
 
-    # ------------------------------------------------------------------ steps
     def _step(self, terms: Sequence[str]) -> TensorDictBase:
         out = self.loss.compute(self.sampler.sample().to(self.device), terms)
         return optimize(
@@ -147,11 +106,8 @@ class DOITrainer:
         )
 
     def train_iteration(self) -> dict[str, torch.Tensor]:
-        """One outer iteration of Algorithm 1; returns its metrics (0-d and ``[Z]`` tensors).
-
-        The metadata (φ_z, λ, η l1, ...) is the one measured by the iteration's first step,
-        before any update; each ``loss_<term>`` is the one of the term's last step.
-        """
+        """One iteration of Algorithm 1; returns its metrics: the metadata (φ_z, λ, ...) of its
+        first step, before any update, and each ``loss_<term>`` of the term's last step."""
         metrics: dict[str, torch.Tensor] = {}
         if self.mode == "simultaneous":
             for _ in range(self.steps_per_phase[0]):
@@ -171,10 +127,7 @@ class DOITrainer:
         return metrics
 
     def train(self, num_iterations: int, progress: bool = True) -> dict[str, list]:
-        """Train until ``self.iteration == num_iterations`` (a total: resuming continues).
-
-        Returns :attr:`history`.
-        """
+        """Train until ``self.iteration == num_iterations`` (a total); returns :attr:`history`."""
 
         def checkpoint(iteration: int) -> None:
             if self.checkpoint_dir is not None and self.checkpoint_every:
@@ -200,9 +153,7 @@ class DOITrainer:
             self.save_checkpoint()
         return self.history
 
-    # -------------------------------------------------------------- state I/O
     def _generators(self) -> dict[str, torch.Generator]:
-        """The private generators whose draws a resumed run must repeat."""
         gens = {}
         sampler_gen = getattr(self.sampler, "generator", None)
         if isinstance(sampler_gen, torch.Generator):
@@ -212,10 +163,8 @@ class DOITrainer:
         return gens
 
     def state_dict(self) -> dict[str, Any]:
-        """Loss, optimisers, iteration, history and RNG states (the process-global ones through
-        ``torchrl.checkpoint.GlobalRNGState``, and the sampler's and the loss's
-        ``torch.Generator``), plus the sampler's ``state_dict`` when it has one and is not a
-        replay buffer, whose state would include its storage."""
+        """Loss, optimisers, iteration, history, RNG states (``GlobalRNGState``, the sampler's
+        and the loss's generators) and the sampler's ``state_dict`` (not a replay buffer's)."""
         state = {
             "loss": self.loss.state_dict(),
             "optimizers": {k: opt.state_dict() for k, opt in self.optimizers.items()},
@@ -251,26 +200,23 @@ class DOITrainer:
             if name in generators:
                 generators[name].set_state(gen_state.cpu())
 
-    def checkpoint_path(self) -> Path:
+    def _checkpoint_file(self, path: str | os.PathLike | None) -> Path:
+        if path is not None:
+            return Path(path)
         if self.checkpoint_dir is None:
             raise ValueError("DOITrainer: no checkpoint_dir was given")
-        return self.checkpoint_dir / CHECKPOINT_NAME
+        return self.checkpoint_dir / "checkpoint.pt"
 
     def save_checkpoint(self, path: str | os.PathLike | None = None) -> Path:
         """Write the state atomically to ``path`` (default ``checkpoint_dir/checkpoint.pt``)."""
-        path = path if path is not None else self.checkpoint_path()
-        return atomic_save_torch(self.state_dict(), path)
+        return atomic_save_torch(self.state_dict(), self._checkpoint_file(path))
 
     def load_checkpoint(self, path: str | os.PathLike | None = None) -> bool:
-        """Resume from ``path`` (default ``checkpoint_dir/checkpoint.pt``); False if absent.
-
-        Tensors are read onto the CPU (RNG states must stay there); ``load_state_dict`` copies
-        parameters and optimiser states onto the devices of the live ones.
-        """
-        path = Path(path) if path is not None else self.checkpoint_path()
+        """Resume from ``path`` (default ``checkpoint_dir/checkpoint.pt``); False if absent."""
+        path = self._checkpoint_file(path)
         if not path.is_file():
             return False
-        what = "DOI checkpoint"
+        what = "DOI checkpoint"  # read onto the CPU: RNG states must stay there
         state = load_torch(path, what=what, map_location="cpu", weights_only=False)
         state = state if isinstance(state, Mapping) else {}
         missing = [k for k in _CHECKPOINT_KEYS if k not in state]

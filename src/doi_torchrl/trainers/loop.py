@@ -1,18 +1,7 @@
-"""The pieces every trainer shares: one update step, one loop, one logger adapter.
-
-A trainer writes its own ``update`` closure (sample → loss → :func:`optimize`) and hands it to
-:func:`train_loop`, which draws the progress bar (:func:`doi_torchrl.progress.progress_bar`),
-logs, keeps the history and advances the thread governor (:func:`doi_torchrl.threads.tick`)::
-
-    def update(step):
-        out = loss(sampler.sample().to(device))
-        return optimize(out, [optimizer], who="train_loss", where=f"step {step}")
-
-    history = train_loop(update, steps, logger=logger, prefix="smodice", log_every=100)
-
-Loss outputs follow TorchRL's convention: ``loss_*`` entries are minimised, every other entry
-is metadata. Metadata is a 0-d tensor, or a 1-D tensor with one value per skill (``[Z]``), which
-:func:`logged_scalars` turns into the scalars ``name/<z>`` a logger can take.
+"""What every trainer shares: :func:`optimize` (one update step) and :func:`train_loop`
+(progress bar, logging, history, the thread governor's tick) around a trainer's ``update``
+closure. ``loss_*`` entries are minimised; every other entry is metadata, a 0-d tensor or a
+``[Z]`` one logged as the scalars ``name/<z>``.
 """
 
 from __future__ import annotations
@@ -26,7 +15,7 @@ from tensordict import TensorDictBase
 from doi_torchrl import threads
 from doi_torchrl.progress import progress_bar
 
-__all__ = ["logged_scalars", "optimize", "train_loop"]
+__all__ = ["train_loop"]
 
 Metrics = Mapping[str, torch.Tensor]
 
@@ -39,12 +28,8 @@ def optimize(
     where: str,
     hint: str = "check the batch and the learning rates",
 ) -> TensorDictBase:
-    """Backward the sum of every ``loss_*`` entry of ``out``, step ``optimizers``; ``out`` detached.
-
-    A non-finite loss is refused before any gradient is taken, naming the entry, ``where``
-    (e.g. ``"step 12"``) and ``hint``. When no loss entry carries a gradient (nothing trainable
-    in this step) the optimisers are not stepped.
-    """
+    """Backward the sum of the ``loss_*`` entries of ``out`` and step ``optimizers`` (not when
+    no entry has a gradient); returns ``out`` detached. A non-finite loss is refused first."""
     names = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
     if not names:
         raise ValueError(f"{who}: the loss returned no 'loss_*' entries (got {list(out.keys())})")
@@ -65,8 +50,7 @@ def optimize(
 
 
 def logged_scalars(metrics: Metrics) -> dict[str, float]:
-    """The logger's view of loss metrics: a 0-d tensor ``name`` stays the scalar ``name``; a
-    1-D ``[Z]`` tensor ``name`` becomes the scalars ``name/0`` … ``name/<Z-1>``."""
+    """0-d tensors as scalars ``name``, ``[Z]`` ones as ``name/0`` … ``name/<Z-1>``."""
     scalars: dict[str, float] = {}
     for name, value in metrics.items():
         if value.ndim == 0:
@@ -75,14 +59,6 @@ def logged_scalars(metrics: Metrics) -> dict[str, float]:
             for z, item in enumerate(value.tolist()):
                 scalars[f"{name}/{z}"] = item
     return scalars
-
-
-def _append_history(history: dict[str, list], metrics: Metrics) -> None:
-    for name, value in metrics.items():
-        if value.ndim == 0:
-            history.setdefault(name, []).append(float(value))
-        elif value.ndim == 1:
-            history.setdefault(name, []).append(value.tolist())
 
 
 def train_loop(
@@ -101,18 +77,12 @@ def train_loop(
     postfix: Callable[[Metrics], Mapping[str, str]] | None = None,
     after_step: Callable[[int], None] | None = None,
 ) -> dict[str, list]:
-    """Call ``update(step)`` for ``step`` in ``range(start, steps)`` under a progress bar.
-
-    Steps are numbered ``step + first`` in the logs and the history (``first=1`` numbers
-    iterations by how many are done). Every ``log_every``-th number and the last step are
-    logged: ``history[count]`` gets the number, ``history[name]`` each metric (a float, or a
-    list for a ``[Z]`` tensor), and ``logger.log_scalar(f"{prefix}/{name}", ...)`` every scalar
-    of :func:`logged_scalars`. ``postfix(metrics)`` sets the bar's postfix when logging;
-    ``after_step(number)`` runs after every step (e.g. a checkpoint). After every step the
-    process's thread governor is ticked (:func:`doi_torchrl.threads.tick`: the thread policy's
-    count follows the machine's load; nothing with an explicit ``num_threads``). Returns
-    ``history``.
-    """
+    """Call ``update(step)`` for ``step`` in ``range(start, steps)`` under a progress bar,
+    numbering steps ``step + first``. Every ``log_every``-th number and the last step append the
+    number to ``history[count]`` and each metric to ``history[name]`` (a float, or a list for
+    ``[Z]``), log ``f"{prefix}/{name}"`` scalars and set the bar's ``postfix(metrics)``;
+    ``after_step(number)`` runs after every step, and so does :func:`doi_torchrl.threads.tick`.
+    Returns ``history``."""
     history = {} if history is None else history
     history.setdefault(count, [])
     log_every = max(1, int(log_every))
@@ -126,7 +96,10 @@ def train_loop(
             number = step + first
             if number % log_every == 0 or step == steps - 1:
                 history[count].append(number)
-                _append_history(history, metrics)
+                for name, value in metrics.items():
+                    if value.ndim <= 1:
+                        entry = float(value) if value.ndim == 0 else value.tolist()
+                        history.setdefault(name, []).append(entry)
                 if logger is not None:
                     for name, value in logged_scalars(metrics).items():
                         logger.log_scalar(f"{prefix}/{name}", value, step=number)
