@@ -44,8 +44,10 @@ def minari_pair(tmp_path_factory):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Mark every test with its tier, from the folder it lives in."""
+    """Mark every test with its tier, from the folder it lives in, and queue the integration
+    tier first: its long tests then start early and the two xdist workers end together."""
     for item in items:
         tier = Path(item.path).parent.name
         if tier in ("unit", "integration"):
             item.add_marker(getattr(pytest.mark, tier))
+    items.sort(key=lambda item: Path(item.path).parent.name != "integration")

@@ -31,6 +31,7 @@ REPO = Path(__file__).resolve().parents[2]
 RECIPE = REPO / "recipes" / "doi_solo12.py"
 
 
+@pytest.mark.slow  # 35 s of a worker: `pytest -m slow` (the joblib test runs by default)
 def test_submitit_local_launcher_runs_the_jobs_side_by_side(tmp_path):
     """``hydra/launcher=submitit_local``: every job a process of its own, all started at once,
     as ``submitit_slurm`` submits them to SLURM. A job counts itself alone (the launcher has no
@@ -154,6 +155,7 @@ def ray_cluster(tmp_path):
     assert not left, f"Ray processes left running: {left}"
 
 
+@pytest.mark.slow  # 40 s of a worker with the cluster: `pytest -m slow`
 def test_ray_launcher_runs_the_jobs_side_by_side(tmp_path, ray_cluster):
     """``hydra/launcher=ray`` on a running Ray cluster: the two jobs of one CPU each run side by
     side in Ray workers. Ray's workers do not inherit the launcher's environment: the sweep's
