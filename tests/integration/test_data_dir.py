@@ -22,7 +22,7 @@ import pytest
 
 from doi_torchrl.collect import CACHE_MARKER, CollectPreset, collect_datasets, ensure_datasets
 from doi_torchrl.data import DatasetError
-from doi_torchrl.tasks.solo12 import default_data_dir, load_solo12_data
+from doi_torchrl.tasks.solo12 import default_data_dir, load_solo12_datasets
 
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=2_000, num_envs=8)
 SMALL_ARGS = "CollectPreset(expert_transitions=250, offline_transitions=2_000, num_envs=8)"
@@ -55,7 +55,7 @@ def test_user_data_dir_with_another_seed_is_refused_and_left_byte_identical(tiny
     user = _user_copy(tiny_seed0, tmp_path / "my-data")
     before = _tree(user)
     with pytest.raises(DatasetError) as err:
-        load_solo12_data(user, preset="tiny", seed=1, progress=False)
+        load_solo12_datasets(user, preset="tiny", seed=1, progress=False)
     message = str(err.value)
     assert "seed: expected 1, found 0" in message
     assert str(user) in message and "never replaced" in message
@@ -72,7 +72,7 @@ def test_user_data_dir_with_a_nan_is_refused_with_the_loaders_message(tiny_seed0
     del arr
     before = _tree(user)
     with pytest.raises(DatasetError) as err:
-        load_solo12_data(user, preset="tiny", seed=0, progress=False)
+        load_solo12_datasets(user, preset="tiny", seed=0, progress=False)
     message = str(err.value)
     assert "the data does not load" in message
     assert "non-finite value (NaN or inf) at row 1234" in message
@@ -101,7 +101,7 @@ def test_data_that_does_not_fit_the_env_is_refused_at_load(tiny_seed0, tmp_path)
         extra=card.extra,
     ).save(user / "offline")
     with pytest.raises(DatasetError) as err:
-        load_solo12_data(user, preset="tiny", seed=0, progress=False)
+        load_solo12_datasets(user, preset="tiny", seed=0, progress=False)
     message = str(err.value)
     assert "'action'" in message and "SOLO12 env" in message
     assert "expected shape [20000, 12] dtype torch.float32" in message
@@ -145,7 +145,7 @@ def test_default_data_dir_is_the_cache(tmp_path, monkeypatch):
     monkeypatch.setattr(solo12, "ensure_datasets", record)
     for data_dir in (None, "outputs/data/solo12-tiny-s3", tmp_path / "mine"):
         with pytest.raises(RuntimeError, match="stop"):
-            load_solo12_data(data_dir, preset="tiny", seed=3)
+            load_solo12_datasets(data_dir, preset="tiny", seed=3)
     assert [c[1] for c in calls] == [True, True, False]
 
 

@@ -10,9 +10,13 @@ import os
 import pytest
 
 from doi_torchrl.collect import CACHE_MARKER, CollectPreset, ensure_datasets
-from doi_torchrl.tasks.solo12 import expert_cache_dir, load_solo12_data
+from doi_torchrl.data.task_data import build_task_data
+from doi_torchrl.tasks.solo12 import expert_cache_dir, load_solo12_datasets
 from support.read_only import MODES, read_only, tree_state
 
+#: projections of the SOLO12 keys (c(s)'s default and part of q(z|s)'s) for the working copy
+EXPERT_FEATURES = [("base_linvel", [0, 1]), ("base_angvel", [2])]
+SKILL_FEATURES = [("base_height", None), ("base_linvel", [2]), ("gravity", None)]
 SMALL = CollectPreset(expert_transitions=250, offline_transitions=2_000, num_envs=8)
 
 
@@ -30,9 +34,13 @@ def test_a_read_only_data_folder_with_its_datasets_is_read_without_a_lock(cache,
     before = tree_state(cache)
     with read_only(cache, mode) as view:
         for as_cache in (True, False):  # the project's cache folder, or named as a user's
-            data = load_solo12_data(view, preset=SMALL, seed=0, progress=False, cache=as_cache)
-            assert len(data.offline) == 2_000 and data.offline.path == view / "offline"
-            del data  # its memory maps of the folder are closed before the unmount
+            expert, offline, *_ = load_solo12_datasets(
+                view, preset=SMALL, seed=0, progress=False, cache=as_cache
+            )
+            assert len(offline) == 2_000 and offline.path == view / "offline"
+            data = build_task_data(expert, offline, EXPERT_FEATURES, SKILL_FEATURES)
+            assert data.offline_td.shape[0] == 2_000
+            del expert, offline, data  # its memory maps of the folder are closed before the unmount
         # the expert ratios of a folder that cannot be written are cached outside it
         writable = os.access(view, os.W_OK)  # root writes through permission bits
         assert (expert_cache_dir(view) == view / "cache") == writable

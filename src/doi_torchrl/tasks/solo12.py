@@ -14,11 +14,11 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from doi_torchrl.collect import CACHE_MARKER, ensure_datasets
-from doi_torchrl.config import DataConfig, DOIConfig, PresetConfig, TaskConfig
+from doi_torchrl.config import DataConfig, PresetConfig, TaskConfig
 from doi_torchrl.data import DatasetError, OfflineDataset
 from doi_torchrl.data.layout import ACTION, OBSERVATION
 from doi_torchrl.data.normalization import mean_std
-from doi_torchrl.data.task_data import FeatureSpec, TaskData, build_task_data
+from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.envs import Solo12Env, TrotGait, render_rollout
 from doi_torchrl.evaluation import SF_KEYS, evaluate_skills, sf_feature_values
 from doi_torchrl.models import SkillConditionedPolicy
@@ -56,7 +56,22 @@ def _check_against_env(
             )
 
 
-def _solo12_datasets(data_dir, preset, seed, progress, cache):
+def load_solo12_datasets(
+    data_dir: str | os.PathLike | None = None,
+    *,
+    preset: Any = "quick",
+    seed: int = 0,
+    progress: bool = True,
+    cache: bool | None = None,
+) -> tuple[OfflineDataset, OfflineDataset, dict[str, Any], Path, Path]:
+    """``(expert, offline, env_options, expert_path, offline_path)``: the datasets in
+    ``data_dir``, checked against the SOLO12 env they were collected in.
+
+    ``data_dir=None`` (:func:`default_data_dir`) is the project's cache folder: collected if
+    absent, refreshed (saying why) if made with another preset/seed or unreadable. Any other
+    ``data_dir`` is read, never replaced (an absent or empty one is collected into); ``cache``
+    overrides which of the two a folder is. Concurrent runs on one folder wait for one another.
+    """
     default = default_data_dir(preset, seed)
     data_dir = default if data_dir is None else Path(data_dir)
     if cache is None:
@@ -70,44 +85,6 @@ def _solo12_datasets(data_dir, preset, seed, progress, cache):
     _check_against_env(expert, env_options, actions=False, path=expert_path)
     _check_against_env(offline, env_options, actions=True, path=offline_path)
     return expert, offline, env_options, expert_path, offline_path
-
-
-def load_solo12_data(
-    data_dir: str | os.PathLike | None = None,
-    *,
-    preset: str = "quick",
-    seed: int = 0,
-    expert_features: FeatureSpec | None = None,
-    skill_features: FeatureSpec | None = None,
-    progress: bool = True,
-    cache: bool | None = None,
-) -> TaskData:
-    """The datasets in ``data_dir``, validated, with the projections (default: the config's).
-
-    ``data_dir=None`` (:func:`default_data_dir`) is the project's cache folder: collected if
-    absent, refreshed (saying why) if made with another preset/seed or unreadable. Any other
-    ``data_dir`` is read, never replaced (an absent or empty one is collected into); ``cache``
-    overrides which of the two a folder is. Concurrent runs on one folder wait for one another.
-    """
-    expert, offline, env_options, expert_path, offline_path = _solo12_datasets(
-        data_dir, preset, seed, progress, cache
-    )
-    if expert_features is None:
-        expert_features = [tuple(x) for x in DataConfig().expert_features]
-    if skill_features is None:
-        skill_features = [tuple(x) for x in DOIConfig().skill_features]
-    data = build_task_data(
-        expert,
-        offline,
-        expert_features,
-        skill_features,
-        keep_keys=SF_KEYS,
-        env_options=env_options,
-        expert_path=expert_path,
-        offline_path=offline_path,
-    )
-    _sf_stats(data)
-    return data
 
 
 def _sf_stats(data: TaskData) -> None:
@@ -172,8 +149,8 @@ class Solo12Task(Task):
         evaluate: bool = True,
     ) -> None:
         data_dir = Path(data.data_dir or default_data_dir(preset.data_preset, data.data_seed))
-        expert, offline, env_options, expert_path, offline_path = _solo12_datasets(
-            data_dir, preset.data_preset, data.data_seed, progress, None
+        expert, offline, env_options, expert_path, offline_path = load_solo12_datasets(
+            data_dir, preset=preset.data_preset, seed=data.data_seed, progress=progress
         )
         super().__init__(
             expert,
