@@ -50,7 +50,7 @@ def update_fn(
     if every_member:  # the general path, for every batch
         actor.module[0].module.body._skill_major = lambda skill: False
     loss = WeightedBCLoss(actor)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)  # as extract_policy
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)  # as fit_policy
     gen = torch.Generator().manual_seed(1)
     log_weights = torch.randn(ROWS, fits * z, generator=gen)
     sampler = SkillWeightedSampler(

@@ -5,9 +5,9 @@
 
 For every run directory (a finished ``recipes/doi_solo12.py`` run), the DOI checkpoint gives
 η_z(s, a) over D_O; for each ``extraction.dropout`` p given (default 0, 0.1, 0.3 and 0.5) the
-study fits fresh skill policies to those fixed weights (Lemma 3.2) exactly like the recipe
-(:func:`doi_torchrl.pipeline.stages.train_policy`, this version's extraction settings otherwise)
-and evaluates them in Solo12Env like the recipe.
+study fits fresh skill policies to those fixed weights (Lemma 3.2) with the recipe's own stages
+(``recipes/doi.py``: ``fit_expert_ratios``, ``fit_policy``; this version's extraction settings
+otherwise) and evaluates them in Solo12Env like the recipe.
 
 Reported per p: mean return % of the expert, span and std of the skills' mean base heights,
 falls, and how well each skill's height follows its η-weighted data height (correlation, mean
@@ -31,14 +31,14 @@ import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from doi_torchrl.config import DOISolo12Config, ExtractionConfig, TaskConfig, validate_config
+from doi import GRADIENT_PENALTY, fit_expert_ratios, fit_policy  # this folder's recipe
+
+from doi_torchrl.config import DOIRecipeConfig, ExtractionConfig, TaskConfig, validate_config
 from doi_torchrl.data.layout import EXPERT_LOG_WEIGHT
 from doi_torchrl.io import atomic_write_json, atomic_write_text, load_torch, read_json
 from doi_torchrl.metrics.behavior import weighted_rank
-from doi_torchrl.pipeline import build_doi_loss, dataset_skill_log_weights
-from doi_torchrl.pipeline.expert import train_expert_ratios
+from doi_torchrl.pipeline import ExpertRatioCache, build_doi_loss, dataset_skill_log_weights
 from doi_torchrl.pipeline.runs import resolve_device
-from doi_torchrl.pipeline.stages import train_policy
 from doi_torchrl.tasks.base import Evaluation
 from doi_torchrl.tasks.solo12 import Solo12Task
 
@@ -56,7 +56,9 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
         for k, v in signature.get("extraction", {}).items()
         if k in {f.name for f in dataclasses.fields(ExtractionConfig)}
     }
-    cfg: DOISolo12Config = validate_config({**signature, "progress": False}, DOISolo12Config)
+    # the alternation's actor phase of earlier versions was never used (always 0 steps)
+    signature.get("preset", {}).get("steps_per_phase", {}).pop("actor", None)
+    cfg: DOIRecipeConfig = validate_config({**signature, "progress": False}, DOIRecipeConfig)
     evaluation = Evaluation.of(cfg.preset, gamma=cfg.gamma, seed=cfg.seed, epsilon=cfg.epsilon)
     task = Solo12Task(
         TaskConfig(),
@@ -68,14 +70,19 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
         progress=cfg.progress,
     )
     data = task.data(absorbing_states=cfg.absorbing_states)
-    ratios = train_expert_ratios(
+    cache = ExpertRatioCache(
         data,
         cfg.preset,
         gamma=cfg.gamma,
         seed=cfg.data_seed,
+        gradient_penalty=GRADIENT_PENALTY,
         device=device,
         cache_dir=task.cache_dir,
-        progress=cfg.progress,
+    )
+    ratios = cache.load() or cache.save(
+        fit_expert_ratios(
+            data, cfg.preset, gamma=cfg.gamma, seed=cfg.data_seed, device=device, progress=False
+        )
     )
     data.offline_td.set(EXPERT_LOG_WEIGHT, ratios.log_weights)
     loss = build_doi_loss(data, cfg, cfg.preset, gamma=cfg.gamma, seed=cfg.seed)
@@ -85,7 +92,7 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
         map_location="cpu",
         weights_only=False,
     )
-    loss.load_state_dict(state["loss"])
+    loss.load_state_dict(state["modules"]["loss"])
     log_eta = dataset_skill_log_weights(loss, data.offline_td, device=device)
     n = data.transitions_td.shape[0]  # D_O's transitions (then any absorbing-state rows)
     eta = log_eta[:n].exp()
@@ -94,8 +101,8 @@ def study_run(run_dir: Path, rates: list[float], device) -> list[dict]:
     rows = []
     for rate in rates:
         extraction = dataclasses.replace(cfg.extraction, dropout=float(rate))
-        actor = train_policy(
-            data, log_eta, cfg.preset, extraction, device=device, seed=int(cfg.seed), progress=False
+        actor = fit_policy(
+            data, log_eta, cfg.preset, extraction, seed=int(cfg.seed), device=device, progress=False
         )
         result = task.evaluate(data, actor, cfg.num_skills, device).metrics
         heights = torch.tensor([s["base_height"] for s in result["per_skill"]])

@@ -23,7 +23,7 @@
 #
 #   /usr/bin/env python recipes/doi_solo12.py logger=wandb progress=false epsilon=1 seed=0
 #
-# Any other key of the recipe (src/doi_torchrl/config.py, DOISolo12Config) can be fixed for the whole
+# Any other key of the recipe (src/doi_torchrl/config.py, DOIRecipeConfig) can be fixed for the whole
 # sweep by adding it to `command` before ${args_no_hyphens}, e.g. `preset=paper`, `device=cuda`,
 # `num_skills=4`, `data_dir=/shared/solo12-data` (one dataset for all agents of a machine) or, for
 # a smoke test of the sweep itself, `preset=tiny`; tests/integration/test_sweep.py runs this very command

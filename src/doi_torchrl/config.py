@@ -22,11 +22,9 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 __all__ = [
     "ConfigError",
     "DOIRecipeConfig",
-    "DOISolo12Config",
     "DataConfig",
     "ExtractionConfig",
     "PresetConfig",
-    "SMODICESolo12Config",
     "TaskConfig",
     "note_multirun",
     "ray_runtime_env",
@@ -235,7 +233,6 @@ class PhaseSteps:
     value: int = MISSING  # V_z
     discriminator: int = MISSING  # q(z|s)
     multiplier: int = MISSING  # μ_z
-    actor: int = MISSING  # π during the alternation (0: extracted afterwards)
 
 
 @dataclass
@@ -274,7 +271,7 @@ class PresetConfig:
         errors = _positive_ints(self, ones, 1, "preset.")
         zeros = ("state_disc_steps", "smodice_steps", "bc_steps", "video_steps")
         errors += _positive_ints(self, zeros, 0, "preset.")
-        phases = ("value", "discriminator", "multiplier", "actor")
+        phases = ("value", "discriminator", "multiplier")
         errors += _positive_ints(self.steps_per_phase, phases, 0, "preset.steps_per_phase.")
         for key in ("lr", "skill_disc_lr", "multiplier_lr"):
             value = getattr(self, key)
@@ -287,36 +284,6 @@ class PresetConfig:
 
 
 # ----------------------------------------------------------------------------- recipes
-@dataclass
-class SMODICESolo12Config(RunConfig, DataConfig, ExpertRatioConfig):
-    """``recipes/smodice_solo12.py``: data, expert ratios, one policy, evaluation."""
-
-    preset: PresetConfig = field(default_factory=PresetConfig)
-    # the policy's weighted BC on η_Ẽ: DOI's extraction with one skill
-    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
-
-    def __post_init__(self) -> None:
-        _refuse(self.errors())
-
-    def errors(self) -> list[str]:
-        return RunConfig.errors(self) + DataConfig.errors(self) + ExpertRatioConfig.errors(self)
-
-
-@dataclass
-class DOISolo12Config(SMODICESolo12Config, DOIConfig):
-    """``recipes/doi_solo12.py``: every stage of DOI on SOLO12."""
-
-    def errors(self) -> list[str]:
-        errors = SMODICESolo12Config.errors(self) + DOIConfig.errors(self)
-        if self.preset.batch_size < self.num_skills:  # each skill's BC rows are B // |Z|
-            errors.append(
-                f"preset.batch_size ({self.preset.batch_size}) must be >= num_skills "
-                f"({self.num_skills}): policy extraction draws batch_size // num_skills rows "
-                "per skill"
-            )
-        return errors
-
-
 @dataclass
 class TaskConfig:
     """The task ``recipes/doi.py`` runs (``task=solo12 | minari | pointmaze``, ``task.<key>=``):
@@ -363,17 +330,44 @@ class TaskConfig:
         return errors
 
 
-@dataclass
-class DOIRecipeConfig(DOISolo12Config):
-    """``recipes/doi.py``: every stage of DOI on the task ``task``."""
+#: What ``recipes/doi.py`` runs: DOI's skills, or the SMODICE baseline (one policy on η_Ẽ).
+METHODS = ("doi", "smodice")
 
+
+@dataclass
+class DOIRecipeConfig(RunConfig, DataConfig, ExpertRatioConfig, DOIConfig):
+    """``recipes/doi.py``: every stage of DOI (``method=doi``), or the SMODICE baseline
+    (``method=smodice``: one policy by weighted BC on η_Ẽ, no DOI stage), on the task ``task``."""
+
+    # doi | smodice (the method/ config group; smodice sets num_skills=1 and skips stage 3)
+    method: str = "doi"
+    preset: PresetConfig = field(default_factory=PresetConfig)
+    # stage 4, the skill policies' weighted BC on η_z (on η_Ẽ for SMODICE)
+    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     # stage 5, the evaluation in the task's env, and its plots and videos (false: train and write
     # the offline metrics only, for data without an env; rerun with true to evaluate the run)
     evaluate: bool = True
 
+    def __post_init__(self) -> None:
+        _refuse(self.errors())
+
     def errors(self) -> list[str]:
-        return DOISolo12Config.errors(self) + self.task.errors()
+        errors = RunConfig.errors(self) + DataConfig.errors(self) + ExpertRatioConfig.errors(self)
+        errors += DOIConfig.errors(self) + self.task.errors()
+        if self.method not in METHODS:
+            errors.append(f"method must be doi | smodice, got {self.method!r}")
+        if self.method == "smodice" and self.num_skills != 1:
+            errors.append(
+                f"method=smodice fits one policy: num_skills must be 1, got {self.num_skills}"
+            )
+        if self.preset.batch_size < self.num_skills:  # each skill's BC rows are B // |Z|
+            errors.append(
+                f"preset.batch_size ({self.preset.batch_size}) must be >= num_skills "
+                f"({self.num_skills}): policy extraction draws batch_size // num_skills rows "
+                "per skill"
+            )
+        return errors
 
 
 #: Carry a multirun's folder name and its swept keys (comma-separated) from the sweeper, which
@@ -463,8 +457,6 @@ _register("doi_job_dirname", job_dirname, replace=True)
 
 _store = ConfigStore.instance()
 _store.store(name="doi_schema", node=DOIRecipeConfig)
-_store.store(name="doi_solo12_schema", node=DOISolo12Config)
-_store.store(name="smodice_solo12_schema", node=SMODICESolo12Config)
 
 
 def validate_config(cfg: Any, schema: type | None = None) -> Any:

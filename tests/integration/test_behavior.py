@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from doi_torchrl.collect.pipeline import COLLECTION_FILE, _config_hash
 from doi_torchrl.data import OfflineDataset
 from doi_torchrl.data.layout import BEHAVIORS
-from doi_torchrl.metrics import RunMetrics, SkillMetrics, SMODICERunMetrics
+from doi_torchrl.metrics import RunMetrics, SkillMetrics
 from doi_torchrl.metrics.behavior import (
     FALL_HORIZON,
     before_fall_mask,
@@ -152,16 +152,21 @@ def test_metrics_records_read_the_new_fields_and_older_files_without_them():
     assert old.eta_mass_by_behavior is None and "weighted_data_height" not in old.to_dict()
     with pytest.raises(ValueError, match=r"per_skill\[0\]\.eta_mass_before_fall' must be"):
         SkillMetrics.from_dict({**skill, "eta_mass_before_fall": "x"}, key="per_skill[0]")
-    smodice = SMODICERunMetrics.from_dict(
+    run = RunMetrics.from_dict(
         {
+            "epsilon": 0.0,
+            "num_skills": 1,
             "seed": 0,
+            "method": "smodice",
+            "eta_l1_distance": 0.0,
             "return_pct_expert": 95.0,
+            "per_skill": [{"return_pct_expert": 95.0}],
             "expert_eta_mass_by_behavior": {name: [0.2] for name in BEHAVIORS},
             "expert_eta_mass_before_fall": [0.01],
         }
     )
-    assert smodice.expert_eta_mass_before_fall == [0.01]
-    assert list(smodice.to_dict())[-2:] == [
+    assert run.expert_eta_mass_before_fall == [0.01]
+    assert list(run.to_dict())[-2:] == [
         "expert_eta_mass_by_behavior",
         "expert_eta_mass_before_fall",
     ]

@@ -112,10 +112,18 @@ def test_discovers_multirun_default_tree_and_wandb_runs(tmp_path):
         "epsilon:\n  desc: null\n  value: 4.0\nnum_skills:\n  value: 3\nseed:\n  value: 2\n"
         "diversity_scale:\n  value: 10.0\npreset:\n  value: {name: tiny, batch_size: 64}\n"
     )
-    # the single-policy SMODICE recipe's metrics.json is not a DOI run: skipped
+    # the SMODICE baseline's metrics.json and W&B run are not DOI runs: skipped
     smodice = tmp_path / "outputs" / "smodice_solo12" / "tiny" / "s0"
     smodice.mkdir(parents=True)
-    (smodice / "metrics.json").write_text(json.dumps({"seed": 0, "return_pct_expert": 80.0}))
+    baseline = {**run_metrics(0.0, 0), "method": "smodice"}
+    (smodice / "metrics.json").write_text(json.dumps(baseline))
+    synced = tmp_path / "outputs" / "wandb" / "offline-run-20250101_000000-smo" / "files"
+    synced.mkdir(parents=True)
+    (synced / "wandb-summary.json").write_text(json.dumps(summary))
+    (synced / "config.yaml").write_text(
+        "method:\n  value: smodice\nepsilon:\n  value: 1.0\nnum_skills:\n  value: 1\n"
+        "seed:\n  value: 0\n"
+    )
 
     # overlapping directories: every run once
     runs = discover_runs([tmp_path / "multirun", tmp_path / "outputs", tree])

@@ -23,17 +23,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 import doi_torchrl.config  # noqa: F401  (registers the recipes' structured configs with Hydra)
+from doi_torchrl.config import ConfigError
 from doi_torchrl.io import ReadBackError
 from support.recipes import (
-    CONFIG_DIR,
     DOI_RECIPE,
     FAST,
     NUM_SKILLS,
     RECIPE,
-    REPO,
     TINY_CHECKPOINT_EVERY,
     TINY_ITERATIONS,
     assert_finite,
@@ -163,30 +161,35 @@ def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeyp
     with exactly the metrics of the uninterrupted run (out_dir is not part of the config)."""
     out_dir = tmp_path / "run"
     cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none"))
-    trainer_cls = recipe.DOITrainer
-    original = trainer_cls.train_iteration
-    kill_at = TINY_CHECKPOINT_EVERY + 2
+    kill_at = TINY_CHECKPOINT_EVERY + 2  # the 0-based step of the iteration that dies
+    trained: list[int] = []
+    loop = recipe.train_loop
 
-    def dies(self):
-        if self.iteration == kill_at:
-            raise _Interrupted
-        return original(self)
+    def watched(die: bool):
+        def train_loop(update, steps, **kwargs):  # the DOI loop's iterations, watched
+            if kwargs.get("desc") != "DOI":
+                return loop(update, steps, **kwargs)
 
-    monkeypatch.setattr(trainer_cls, "train_iteration", dies)
+            def iteration(step):
+                if die and step == kill_at:
+                    raise _Interrupted
+                trained.append(step + 1)
+                return update(step)
+
+            return loop(iteration, steps, **kwargs)
+
+        return train_loop
+
+    monkeypatch.setattr(recipe, "train_loop", watched(die=True))
     with pytest.raises(_Interrupted):
         recipe.run(cfg)
     state = torch.load(out_dir / "checkpoints" / "checkpoint.pt", weights_only=False)
-    assert state["iteration"] == TINY_CHECKPOINT_EVERY
+    assert state["step"] == TINY_CHECKPOINT_EVERY
     assert not (out_dir / "metrics.json").exists()
     assert not (out_dir / "checkpoints" / "policy.pt").exists()
 
-    trained: list[int] = []
-
-    def counts(self):
-        trained.append(self.iteration + 1)
-        return original(self)
-
-    monkeypatch.setattr(trainer_cls, "train_iteration", counts)
+    trained.clear()
+    monkeypatch.setattr(recipe, "train_loop", watched(die=False))
     capsys.readouterr()
     metrics = recipe.run(cfg)
     printed = capsys.readouterr().out
@@ -216,7 +219,7 @@ def stop_after_run_dir(recipe, monkeypatch) -> None:
     def stop(*args, **kwargs):
         raise _Stop
 
-    monkeypatch.setattr(recipe, "train_expert_ratios", stop)
+    monkeypatch.setattr(recipe, "ExpertRatioCache", stop)
 
 
 def test_different_config_in_the_same_out_dir_is_refused(
@@ -474,7 +477,7 @@ def test_a_failed_run_does_not_block_its_corrected_rerun(recipe, data_dir, tmp_p
     def fails(*args, **kwargs):
         raise RuntimeError("the data stage failed")
 
-    monkeypatch.setattr(recipe, "train_expert_ratios", fails)
+    monkeypatch.setattr(recipe, "ExpertRatioCache", fails)
     with pytest.raises(RuntimeError, match="the data stage failed"):
         recipe.run(compose_cfg(tiny_overrides(data_dir, out_dir, "logger=csv", "epsilon=3")))
     assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 3
@@ -550,32 +553,29 @@ def test_corrupt_expert_ratio_cache_names_its_path(recipe, data_dir, tiny_run, t
     assert cache.stat().st_size == 64  # reported, not silently replaced
 
 
-def test_smodice_recipe_resumes_its_policy(data_dir, tmp_path):
-    """``recipes/smodice_solo12.py`` run twice into one out_dir: the second run loads the saved
-    policy (the network the extraction config trains) and reports the same metrics."""
-    spec = importlib.util.spec_from_file_location(
-        "smodice_recipe", REPO / "recipes" / "smodice_solo12.py"
-    )
-    smodice = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(smodice)
+def test_smodice_baseline_is_the_recipe_with_one_policy_and_resumes_it(
+    recipe, data_dir, tmp_path, capsys
+):
+    """``method=smodice``: the same recipe with one policy on η_Ẽ and no DOI stage (no DOI
+    checkpoint, no history); run twice into one out_dir, the second run loads the saved policy
+    (the network the extraction config trains) and reports the same metrics."""
     out_dir = tmp_path / "smodice"
-    overrides = [
-        "preset=tiny",
-        f"data_dir={data_dir}",
-        f"out_dir={out_dir}",
-        "progress=false",
-        "logger=none",
-        "preset.bc_steps=20",
-        "preset.video_steps=0",
-    ]
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose(config_name="smodice_solo12", overrides=overrides)
-    first = smodice.run(cfg)
+    overrides = tiny_overrides(data_dir, out_dir, "method=smodice", "logger=none", *FAST)
+    first = recipe.run(compose_cfg(overrides))
+    assert first["method"] == "smodice" and first["num_skills"] == 1
+    assert first["epsilon"] == 0.0 and "multiplier" not in first
+    assert first["eta_l1_distance"] == 0.0 and first["kl_estimate"] == [0.0]
+    assert sorted(p.name for p in (out_dir / "checkpoints").iterdir()) == ["policy.pt"]
+    assert not (out_dir / "history.json").exists()
+    assert "SMODICE on SOLO12: one policy on η_Ẽ" in capsys.readouterr().out
     policy = out_dir / "checkpoints" / "policy.pt"
     stamp = policy.stat().st_mtime_ns
-    second = smodice.run(cfg)
-    assert policy.stat().st_mtime_ns == stamp  # loaded, not trained again
+    (out_dir / "metrics.json").unlink()  # unfinished: the policy is reused, not refitted
+    second = recipe.run(compose_cfg(overrides))
+    assert policy.stat().st_mtime_ns == stamp
     assert without_times(second) == without_times(first)
+    with pytest.raises(ConfigError, match="method=smodice fits one policy: num_skills must be 1"):
+        recipe.run(compose_cfg([*overrides, "num_skills=3"]))
 
 
 def test_extraction_study_refits_a_finished_runs_weights(tiny_run, tmp_path, monkeypatch):
@@ -586,6 +586,7 @@ def test_extraction_study_refits_a_finished_runs_weights(tiny_run, tmp_path, mon
         "extraction_study", DOI_RECIPE.with_name("extraction_study.py")
     )
     study = importlib.util.module_from_spec(spec)
+    monkeypatch.syspath_prepend(str(DOI_RECIPE.parent))  # as `python recipes/...` has it
     spec.loader.exec_module(study)
     monkeypatch.chdir(tmp_path)  # the expert-ratio cache of a user's data_dir is cwd-relative
     out_dir, _ = tiny_run

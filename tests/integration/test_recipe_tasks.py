@@ -1,5 +1,5 @@
 """``recipes/doi.py task=<name>``: the generic recipe on local Minari datasets (a real
-subprocess, end to end) and on SOLO12, where it must equal ``recipes/doi_solo12.py``.
+subprocess, end to end) and on SOLO12, which ``recipes/doi_solo12.py`` (a link to it) runs.
 
 The Minari datasets are a tiny PointMaze D_E / D_O pair written into a temporary Minari store
 (``MINARI_DATASETS_PATH``) by :func:`doi_torchrl.collect.pointmaze.collect_pointmaze`.
@@ -24,7 +24,7 @@ from hydra import compose, initialize_config_dir  # noqa: E402
 from doi_torchrl.config import ConfigError, validate_config  # noqa: E402
 from doi_torchrl.data.task_data import feature_spec  # noqa: E402
 from doi_torchrl.metrics import RunMetrics  # noqa: E402
-from support.recipes import FAST, REPO, VOLATILE, recipe_env, tiny_data_dir  # noqa: E402
+from support.recipes import FAST, REPO, recipe_env  # noqa: E402
 
 DOI = REPO / "recipes" / "doi.py"
 CONFIG_DIR = REPO / "recipes" / "config" / "doi"
@@ -188,34 +188,29 @@ def _load(path: Path, name: str):
     return module
 
 
-def test_task_solo12_equals_doi_solo12(tmp_path_factory, tmp_path):
-    """``recipes/doi.py task=solo12`` and ``recipes/doi_solo12.py``: the same config.json
-    (so existing run folders resume), default out_dir and metrics."""
-    data_dir = tiny_data_dir(tmp_path_factory)
+def test_doi_solo12_is_the_recipe_and_keeps_solo12_signatures():
+    """``recipes/doi_solo12.py`` is ``recipes/doi.py`` (a link: one file, its default task
+    SOLO12); a SOLO12 DOI run's config.json holds neither ``task`` nor ``method`` (so run
+    folders made before either existed resume), other tasks and SMODICE record theirs."""
+    alias = REPO / "recipes" / "doi_solo12.py"
+    assert alias.is_symlink() and alias.resolve() == DOI.resolve()
     doi = _load(DOI, "doi_recipe_tasks")
-    alias = _load(REPO / "recipes" / "doi_solo12.py", "doi_solo12_recipe_tasks")
-    results = []
-    for name, module, extra in (("doi", doi, ["task=solo12"]), ("doi_solo12", alias, [])):
-        out_dir = tmp_path / name
-        overrides = [
-            "preset=tiny",
-            "logger=none",
-            "progress=false",
-            f"data_dir={data_dir}",
-            f"out_dir={out_dir}",
-            *FAST,
-            *extra,
-        ]
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-            cfg = compose(config_name=name, overrides=overrides)
-        typed = validate_config(cfg)
-        assert str(module.default_out_dir(typed)).startswith("outputs/doi_solo12/tiny/")
-        metrics = module.run(cfg)
-        config = json.loads((out_dir / "config.json").read_text())
-        assert "task" not in config
-        config.pop("out_dir", None)
-        results.append(({k: v for k, v in metrics.items() if k not in VOLATILE}, config))
-    assert results[0] == results[1]
+    base = ["preset=tiny", "logger=none"]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        solo = doi.run_signature(compose(config_name="doi", overrides=base))
+        smodice = doi.run_signature(compose(config_name="doi", overrides=[*base, "method=smodice"]))
+        maze = doi.run_signature(compose(config_name="doi", overrides=[*base, "task=pointmaze"]))
+    assert "task" not in solo and "method" not in solo and "logger" not in solo
+    assert smodice["method"] == "smodice" and smodice["num_skills"] == 1 and "task" not in smodice
+    assert maze["task"]["name"] == "pointmaze" and "method" not in maze
+    assert str(doi.default_out_dir(validate_config(compose_solo(base)))).startswith(
+        "outputs/doi_solo12/tiny/eps1.0-z3-"
+    )
+
+
+def compose_solo(overrides):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name="doi", overrides=overrides)
 
 
 def test_minari_default_out_dir_names_the_datasets():

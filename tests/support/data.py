@@ -91,7 +91,7 @@ def make_dataset(
 
 def bc_task(td: TensorDict, *, bc_steps: int = 40, batch_size: int = 48) -> tuple[Any, Any]:
     """``(preset, data)``: the least of a preset and of task data that
-    ``pipeline.stages.train_policy`` reads, for BC on ``td`` (``"observation"``, ``"action"``)
+    the recipe's ``fit_policy`` reads, for BC on ``td`` (``"observation"``, ``"action"``)
     with 16-16 networks at learning rate 1e-3."""
     preset = SimpleNamespace(hidden=(16, 16), batch_size=batch_size, bc_steps=bc_steps, lr=1e-3)
     data = SimpleNamespace(

@@ -20,9 +20,9 @@ from hydra import compose, initialize_config_dir
 import doi_torchrl.config  # noqa: F401  (registers the recipes' structured configs with Hydra)
 
 REPO = Path(__file__).resolve().parents[2]
-RECIPE = REPO / "recipes" / "doi_solo12.py"
+RECIPE = REPO / "recipes" / "doi_solo12.py"  # a link to recipes/doi.py (task=solo12, its default)
 CONFIG_DIR = REPO / "recipes" / "config" / "doi"
-#: the code recipes/doi_solo12.py runs (task=solo12), patched in-process by some tests
+#: the file recipes/doi_solo12.py links to, imported (and patched) in-process by some tests
 DOI_RECIPE = REPO / "recipes" / "doi.py"
 NUM_SKILLS = 3  # the config's default |Z|
 TINY_ITERATIONS = 8  # recipes/config/doi/preset/tiny.yaml: doi_iterations
@@ -47,7 +47,7 @@ def tiny_data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def compose_cfg(overrides: list[str]):
     """The recipe's config with ``overrides``, composed as ``@hydra.main`` would."""
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(config_name="doi_solo12", overrides=overrides)
+        return compose(config_name="doi", overrides=overrides)
 
 
 def tiny_overrides(data_dir: Path, out_dir: Path, *extra: str) -> list[str]:
@@ -77,7 +77,7 @@ def assert_finite(obj, where: str = "metrics") -> None:
 
 
 def load_recipe(path: Path = None):
-    """A recipe script (default ``recipes/doi.py``, the code ``recipes/doi_solo12.py`` runs)
+    """A recipe script (default ``recipes/doi.py``, which ``recipes/doi_solo12.py`` links to)
     imported as a module (it is a script, not a package)."""
     path = DOI_RECIPE if path is None else path
     spec = importlib.util.spec_from_file_location(f"recipe_{path.stem}", path)

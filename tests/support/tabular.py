@@ -740,8 +740,8 @@ def transitions_into_absorbing(mdp: TabularMDP, occupancy: np.ndarray) -> float:
 
 # --------------------------------------------------------------------- DOI on a tabular MDP
 class FullBatchSampler:
-    """A sampler (``sample()``, as :class:`~doi_torchrl.trainers.DOITrainer` expects) that
-    returns the whole, tiny dataset every time: full-batch training on a tabular MDP."""
+    """A sampler (``sample()``, as :func:`alternate` expects) that returns the whole, tiny
+    dataset every time: full-batch training on a tabular MDP."""
 
     def __init__(self, td: TensorDict) -> None:
         self.td = td
@@ -857,6 +857,78 @@ def branch_mass(problem: DOIProblem, eta: torch.Tensor) -> np.ndarray:
     return np.stack(out)
 
 
+#: DOI's default Adam rates on the tabular problems (full batch).
+TABULAR_LRS = {"value": 0.1, "discriminator": 0.1, "multiplier": 0.05, "actor": 3e-4}
+
+
+def alternate(
+    loss,
+    sampler,
+    iterations: int,
+    *,
+    steps: tuple[int, ...] = (10, 5, 1, 0),
+    lrs: dict | None = None,
+    checkpoint=None,
+    logger=None,
+    log_every: int = 1,
+) -> dict:
+    """Alternating DOI as ``recipes/doi.py``'s stage 3 runs it (its reference on small
+    problems): per iteration, ``steps`` Adam steps of each phase of
+    :data:`doi_torchrl.objectives.doi.TERMS` with parameters (value, discriminator,
+    multiplier, actor) on ``sampler.sample()``, rates :data:`TABULAR_LRS` updated by ``lrs``.
+    With a ``checkpoint`` path it resumes from the file (when there is one) and saves there at
+    the end. Returns the history (``"iteration"``, the first step's metadata, each phase's last
+    loss)."""
+    from doi_torchrl.objectives.doi import TERMS
+    from doi_torchrl.trainers import Checkpoint, optimize, train_loop
+
+    rates = {**TABULAR_LRS, **(lrs or {})}
+    optimizers = {
+        t: torch.optim.Adam(p, lr=rates[t]) for t, p in loss.module_parameters().items() if p
+    }
+    phases = [(t, n) for t, n in zip(TERMS, steps, strict=True) if t in optimizers]
+    generator = getattr(sampler, "generator", None)
+    state = Checkpoint(
+        checkpoint or "unused",
+        modules={"loss": loss},
+        optimizers=optimizers,
+        generators={} if generator is None else {"sampler": generator},
+    )
+    if checkpoint is not None:
+        state.load()
+
+    def iteration(step: int) -> dict:
+        metrics = {}
+        for term, n in phases:
+            for _ in range(n):
+                out = optimize(
+                    loss.compute(sampler.sample(), (term,)),
+                    [optimizers[term]],
+                    who="DOI",
+                    where=f"iteration {step + 1}",
+                )
+                if not metrics:
+                    metrics.update((k, v) for k, v in out.items() if not k.startswith("loss_"))
+            if n:
+                metrics[f"loss_{term}"] = out.get(f"loss_{term}")
+        return metrics
+
+    train_loop(
+        iteration,
+        iterations,
+        start=state.step,
+        first=1,
+        count="iteration",
+        history=state.history,
+        logger=logger,
+        log_every=log_every,
+        progress=False,
+    )
+    if checkpoint is not None:
+        state.save(iterations)
+    return state.history
+
+
 def run_tabular_doi(
     epsilon: float,
     diversity_scale: float,
@@ -870,26 +942,20 @@ def run_tabular_doi(
     **loss_kwargs,
 ) -> dict:
     """Alternating DOI, full batch, on a tabular problem (default
-    :func:`multimodal_doi_problem`), with :class:`~doi_torchrl.trainers.DOITrainer`.
+    :func:`multimodal_doi_problem`), with :func:`alternate`.
 
     ``steps`` are the gradient steps per phase (value, discriminator, multiplier, actor); ``lrs``
     override the default Adam rates (value 0.1, discriminator 0.1, multiplier 0.05). Returns the
     final ``eta`` ``[N, Z]``, ``eta_l1``, ``phi`` (φ_z), ``multiplier`` (λ_z), ``branch_mass``,
-    the trainer's ``history`` and the ``loss``.
+    the ``history`` and the ``loss``.
     """
     from doi_torchrl.metrics import eta_l1_distance
-    from doi_torchrl.trainers import DOITrainer
 
     problem = problem or multimodal_doi_problem()
     loss = tabular_doi_loss(
         problem, num_skills, seed, epsilon=epsilon, diversity_scale=diversity_scale, **loss_kwargs
     )
-    rates = {"value": 0.1, "discriminator": 0.1, "multiplier": 0.05}
-    rates.update(lrs or {})
-    trainer = DOITrainer(
-        loss, FullBatchSampler(problem.td), lrs=rates, steps_per_phase=steps, device="cpu"
-    )
-    trainer.train(iterations, progress=False)
+    history = alternate(loss, FullBatchSampler(problem.td), iterations, steps=steps, lrs=lrs)
     eta = loss.skill_weights(problem.td)
     return {
         "eta": eta,
@@ -897,7 +963,7 @@ def run_tabular_doi(
         "phi": loss.kl_estimates(problem.td).numpy(),
         "multiplier": loss.multiplier.numpy(),
         "branch_mass": branch_mass(problem, eta),
-        "history": trainer.history,
+        "history": history,
         "loss": loss,
     }
 

@@ -2,14 +2,24 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
 from doi_torchrl.data import add_absorbing_states
+from doi_torchrl.data.sampling import SkillWeightedSampler
 from doi_torchrl.objectives import SMODICELoss
+from doi_torchrl.pipeline import ExpertRatioCache
 from support import tabular as tb
+from support.recipes import load_recipe
+
+
+@pytest.fixture(scope="module")
+def recipe_module():
+    return load_recipe()
 
 
 def _episodes(lengths=(3, 2, 4), terminated=(True, False, True)):
@@ -261,21 +271,22 @@ def test_an_expert_that_never_terminates_gets_no_absorbing_rows():
     assert data.expert_td["expert_features"][:, -1].eq(0).all()  # c(s) learns s_abs is not expert
 
 
-def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path):
-    from types import SimpleNamespace
+_PRESET = SimpleNamespace(
+    batch_size=16, state_disc_steps=3, smodice_steps=3, hidden=(8,), disc_hidden=(8,), lr=3e-4
+)
 
-    from doi_torchrl.pipeline.expert import train_expert_ratios
 
-    def ratios(data):
-        preset = SimpleNamespace(
-            batch_size=16,
-            state_disc_steps=3,
-            smodice_steps=3,
-            hidden=(8,),
-            disc_hidden=(8,),
-            lr=3e-4,
-        )
-        return train_expert_ratios(data, preset, gamma=0.9, cache_dir=tmp_path, progress=False)
+def _cache(data, cache_dir):
+    return ExpertRatioCache(
+        data, _PRESET, gamma=0.9, seed=0, gradient_penalty=10.0, device="cpu", cache_dir=cache_dir
+    )
+
+
+def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path, recipe_module):
+    def ratios(data):  # as recipes/doi.py reads or computes them
+        cache = _cache(data, tmp_path)
+        fit = recipe_module.fit_expert_ratios
+        return cache.load() or cache.save(fit(data, _PRESET, gamma=0.9, seed=0, progress=False))
 
     on, off = _task_data(True), _task_data(False)
     r_on, r_off = ratios(on), ratios(off)
@@ -301,23 +312,41 @@ def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path):
     torch.testing.assert_close(cached.log_weights, r_on.log_weights)
 
 
-def test_policy_extraction_never_reads_absorbing_rows(monkeypatch):
-    from types import SimpleNamespace
+def test_the_cache_key_holds_the_datasets_content(tmp_path):
+    """Two datasets with the same card but other file contents get their own cache entries."""
+    folders = []
+    for i in range(2):
+        folder = tmp_path / f"d{i}"
+        folder.mkdir()
+        (folder / "data.bin").write_bytes(bytes([i]) * 8)
+        folders.append(folder)
+    data = _task_data(False)
+    paths = []
+    for folder in folders:
+        data.offline_path = folder
+        paths.append(_cache(data, tmp_path).path)
+    assert paths[0] != paths[1]
+    data.offline_path = folders[0]
+    assert _cache(data, tmp_path).path == paths[0]
 
-    import doi_torchrl.pipeline.stages as stages
+
+def test_policy_extraction_never_reads_absorbing_rows(monkeypatch, recipe_module):
     from doi_torchrl.config import ExtractionConfig
-    from doi_torchrl.pipeline.stages import train_policy
 
     data = _task_data(True)
     n, total = data.num_transitions, data.offline_td.shape[0]
     seen = []
-    monkeypatch.setattr(
-        stages, "extract_policy", lambda actor, sampler, *a, **k: seen.append(sampler)
-    )
+
+    class Seen(SkillWeightedSampler):
+        def __init__(self, td, log_weights, *args, **kwargs):
+            super().__init__(td, log_weights, *args, **kwargs)
+            seen.append(self)
+
+    monkeypatch.setattr(recipe_module, "SkillWeightedSampler", Seen)
     preset = SimpleNamespace(hidden=[8], batch_size=8, bc_steps=1, lr=1e-3)
     log_w = torch.zeros(total, 2)
     log_w[n:] = 30.0  # all the mass on s_abs: extraction must still ignore it
-    train_policy(data, log_w, preset, ExtractionConfig(), progress=False)
+    recipe_module.fit_policy(data, log_w, preset, ExtractionConfig(), seed=0, progress=False)
     (sampler,) = seen
     assert sampler.data.shape == (n,) and sampler.weights.shape == (n, 2)
     torch.testing.assert_close(sampler.weights.mean(0), torch.ones(2))
@@ -325,7 +354,7 @@ def test_policy_extraction_never_reads_absorbing_rows(monkeypatch):
 
 def test_metrics_schema_reads_and_checks_the_absorbing_mass():
     from doi_torchrl.io import ReadBackError
-    from doi_torchrl.metrics import RunMetrics, SMODICERunMetrics
+    from doi_torchrl.metrics import RunMetrics
 
     skill = {"return_pct_expert": 90.0, "base_height": 0.25, "eta_mass_absorbing": 0.01}
     d = {
@@ -346,9 +375,8 @@ def test_metrics_schema_reads_and_checks_the_absorbing_mass():
     assert list(record.to_dict())[-1] == "expert_eta_mass_absorbing"
     with pytest.raises(ReadBackError, match=r"per_skill\[0\]\.eta_mass_absorbing"):
         RunMetrics.from_dict({**d, "per_skill": [{**skill, "eta_mass_absorbing": "x"}]})
-    smodice = SMODICERunMetrics.from_dict(
-        {"seed": 0, "return_pct_expert": 95.0, "expert_eta_mass_absorbing": [0.0]}
-    )
+    smodice = RunMetrics.from_dict({**d, "method": "smodice", "expert_eta_mass_absorbing": [0.0]})
     assert smodice.to_dict()["expert_eta_mass_absorbing"] == [0.0]
+    assert smodice.to_dict()["method"] == "smodice" and "method" not in record.to_dict()
     old = RunMetrics.from_dict({k: v for k, v in d.items() if k != "expert_eta_mass_absorbing"})
     assert "expert_eta_mass_absorbing" not in old.to_dict()

@@ -1,14 +1,24 @@
-"""Policy extraction: the weight-proportional sampler and the fit it drives."""
+"""Policy extraction: the weight-proportional sampler and the recipe's fit it drives
+(``recipes/doi.py``, ``fit_policy``)."""
 
 from __future__ import annotations
 
+import math
+
+import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.record.loggers.csv import CSVLogger
 
 from doi_torchrl.config import ExtractionConfig
 from doi_torchrl.data.sampling import SkillWeightedSampler
-from doi_torchrl.pipeline.stages import train_policy
 from support.data import bc_task
+from support.recipes import load_recipe
+
+
+@pytest.fixture(scope="module")
+def fit_policy():
+    return load_recipe().fit_policy
 
 
 def _data(n: int) -> TensorDict:
@@ -53,8 +63,8 @@ def test_a_restored_sampler_draws_the_same_batches():
     torch.testing.assert_close(again.sample(), first)
 
 
-def test_train_policy_fits_with_dropout_and_returns_an_acting_policy():
-    """``train_policy`` fits one network per skill with the extraction's dropout and returns it
+def test_fit_policy_fits_with_dropout_and_returns_an_acting_policy(fit_policy, tmp_path):
+    """``fit_policy`` fits one network per skill with the extraction's dropout and returns it
     in ``eval()`` mode: its actions are deterministic and follow each skill's weighted actions."""
     n = 400
     obs = torch.randn(n, 3, generator=torch.Generator().manual_seed(0))
@@ -62,7 +72,10 @@ def test_train_policy_fits_with_dropout_and_returns_an_acting_policy():
     td = TensorDict({"observation": obs, "action": action.clone()}, [n])
     log_w = torch.stack([(action[:, 0] > 0).float(), (action[:, 0] < 0).float()], -1).log()
     preset, data = bc_task(td, bc_steps=300)
-    actor = train_policy(data, log_w, preset, ExtractionConfig(), seed=0, progress=False)
+    logger = CSVLogger("bc", log_dir=str(tmp_path))
+    actor = fit_policy(
+        data, log_w, preset, ExtractionConfig(), seed=0, logger=logger, progress=False
+    )
     net = actor.module[0].module
     assert not actor.training and net.body.dropout == 0.3
     probe = torch.randn(8, 3)
@@ -71,3 +84,12 @@ def test_train_policy_fits_with_dropout_and_returns_an_acting_policy():
         a1 = net.deterministic_action(probe, torch.eye(2)[[1] * 8])
         assert torch.equal(a0, net.deterministic_action(probe, torch.eye(2)[[0] * 8]))
     assert (a0 > 0.2).all() and (a1 < -0.2).all()  # each skill on its own actions (±0.6)
+    # logged every 100 steps and at the last: the loss falls, the rate anneals from lr to 0
+    logged = tmp_path / "bc" / "scalars" / "extraction"
+    assert sorted(p.name for p in logged.iterdir()) == ["loss_actor.csv", "lr.csv"]
+    rows = [line.split(",") for line in (logged / "lr.csv").read_text().splitlines()]
+    assert [int(r[0]) for r in rows] == [0, 100, 200, 299]
+    cosine = [0.5e-3 * (1 + math.cos(math.pi * k / 300)) for k in (0, 100, 200, 299)]
+    assert [float(r[1]) for r in rows] == pytest.approx(cosine)
+    loss = [float(line.split(",")[1]) for line in (logged / "loss_actor.csv").read_text().split()]
+    assert loss[-1] < loss[0]

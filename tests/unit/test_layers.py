@@ -43,12 +43,14 @@ def test_a_task_importing_a_stage_breaks_the_contract(tmp_path):
     copy = tmp_path / "src" / "doi_torchrl"
     shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__"))
     task = copy / "tasks" / "pointmaze.py"
-    task.write_text(task.read_text() + "\nfrom doi_torchrl.pipeline.stages import train_policy\n")
+    task.write_text(
+        task.read_text() + "\nfrom doi_torchrl.pipeline.skills import make_skill_actor\n"
+    )
     proc = lint_imports(tmp_path / "src", tmp_path)
     assert proc.returncode != 0
     assert "Layers run one way BROKEN" in proc.stdout
     assert "doi_torchrl.tasks is not allowed to import doi_torchrl.pipeline" in proc.stdout
-    assert "doi_torchrl.tasks.pointmaze -> doi_torchrl.pipeline.stages" in proc.stdout
+    assert "doi_torchrl.tasks.pointmaze -> doi_torchrl.pipeline.skills" in proc.stdout
 
 
 #: third-party modules a function may import where it uses them: optional, or heavy to load

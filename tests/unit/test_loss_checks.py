@@ -216,14 +216,22 @@ def test_weights_helpers_check_too():
 @pytest.mark.parametrize(
     "make, kwargs, match",
     [
-        (make_doi, {"epsilon": math.nan}, "DOILoss: epsilon must be finite, got [nan, nan, nan]"),
-        (make_doi, {"epsilon": -0.1}, "DOILoss: epsilon must lie >= 0"),
+        (
+            make_doi,
+            {"epsilon": math.nan},
+            "KLConstraintLoss: epsilon must be finite, got [nan, nan, nan]",
+        ),
+        (make_doi, {"epsilon": -0.1}, "KLConstraintLoss: epsilon must lie >= 0"),
         (
             make_doi,
             {"fixed_multiplier": math.nan},
-            "DOILoss: fixed_multiplier must be finite, got [nan, nan, nan]",
+            "KLConstraintLoss: fixed_multiplier must be finite, got [nan, nan, nan]",
         ),
-        (make_doi, {"fixed_multiplier": 1.5}, "DOILoss: fixed_multiplier must lie in [0, 1]"),
+        (
+            make_doi,
+            {"fixed_multiplier": 1.5},
+            "KLConstraintLoss: fixed_multiplier must lie in [0, 1]",
+        ),
         (
             make_doi,
             {"diversity_scale": math.inf},

@@ -117,7 +117,7 @@ def _doi_metrics(z: int = 2) -> dict:
 
 
 def test_run_metrics_round_trips_the_recipes_file_exactly(tmp_path):
-    from doi_torchrl.metrics import RunMetrics, SMODICERunMetrics
+    from doi_torchrl.metrics import RunMetrics
 
     raw = _doi_metrics()
     path = tmp_path / "metrics.json"
@@ -129,20 +129,14 @@ def test_run_metrics_round_trips_the_recipes_file_exactly(tmp_path):
     # built the way a recipe builds it: per_skill as evaluate_skills' dicts
     built = RunMetrics(**{k: v for k, v in raw.items()})
     assert built.to_dict() == raw
-    smodice = {
-        "seed": 1,
-        "preset": "tiny",
-        "return_pct_expert": 70.0,
-        "expert_return": 200.0,
-        "forward_velocity": 0.9,
-        "world_velocity": 0.8,
-        "base_height": 0.22,
-        "falls": 0,
-        "expert_ratios": {"ess": 0.1},
-        "device": "cpu",
-        "total_time_s": 2.0,
-    }
-    assert list(SMODICERunMetrics.from_dict(smodice).to_dict().items()) == list(smodice.items())
+    # the SMODICE baseline's file: one skill, its method named (DOI's leave it out)
+    smodice = {**raw, "num_skills": 1, "method": "smodice", "per_skill": raw["per_skill"][:1]}
+    for key in ("kl_estimate", "kl_estimate_batch", "multiplier"):
+        smodice.pop(key, None)
+    smodice["eta_mass_by_source"] = {k: v[:1] for k, v in raw["eta_mass_by_source"].items()}
+    record = RunMetrics.from_dict(smodice)
+    assert record.method == "smodice" and record.to_dict() == smodice
+    assert "method" not in RunMetrics.from_dict(raw).to_dict()
     # keys from a newer writer survive a read and write
     assert RunMetrics.from_dict({**raw, "new_key": [1]}).to_dict()["new_key"] == [1]
 

@@ -127,12 +127,15 @@ def _number(value: Any, path: Path, key: str) -> float:
 
 def load_wandb_run(files_dir: str | os.PathLike) -> RunRecord | None:
     """Read a W&B run's ``files/``: the final scalars from ``wandb-summary.json`` (one scalar
-    per skill, ``<key>/<z>``, gathered into ``[Z]`` lists), the settings from ``config.yaml``,
-    the curves from ``history.json`` when saved. ``None`` when the config is not a DOI run's."""
+        per skill, ``<key>/<z>``, gathered into ``[Z]`` lists), the settings from ``config.yaml``,
+        the curves from ``history.json`` when saved. ``None`` when the config is not a DOI run's (the
+    SMODICE baseline's is not)."""
     files_dir = Path(files_dir)
     summary_file, config_file = files_dir / "wandb-summary.json", files_dir / "config.yaml"
     config = _wandb_config(config_file)
     if "epsilon" not in config or "num_skills" not in config:
+        return None
+    if config.get("method", "doi") != "doi":  # the SMODICE baseline: not a DOI run
         return None
     if "seed" not in config:
         raise ReadBackError(f"{config_file}: missing required key 'seed'")

@@ -7,7 +7,6 @@ from doi_torchrl.metrics.run import (
     RunHistory,
     RunMetrics,
     SkillMetrics,
-    SMODICERunMetrics,
 )
 from doi_torchrl.metrics.weights import (
     effective_sample_size,
@@ -22,7 +21,6 @@ from doi_torchrl.metrics.weights import (
 __all__ = [
     "RunHistory",
     "RunMetrics",
-    "SMODICERunMetrics",
     "SkillMetrics",
     "effective_sample_size",
     "eta_l1_distance",

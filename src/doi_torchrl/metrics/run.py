@@ -1,6 +1,6 @@
 """The files a recipe run leaves for other tools, as typed records: :class:`RunMetrics` (the
-``metrics.json`` of ``recipes/doi.py``, any task) with a :class:`SkillMetrics` per skill,
-:class:`SMODICERunMetrics` (that of ``recipes/smodice_solo12.py``) and :class:`RunHistory`
+``metrics.json`` of ``recipes/doi.py``, any task, DOI or the SMODICE baseline) with a
+:class:`SkillMetrics` per skill and :class:`RunHistory`
 (``history.json``). The meaning of the numbers: docs/algorithm.md, "Evaluation protocol".
 
 Each record's fields, in the order the recipes write them, are its schema: ``to_dict()`` (the
@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 from doi_torchrl.io import ReadBackError, atomic_write_json, read_json
 
-__all__ = ["RunHistory", "RunMetrics", "SMODICERunMetrics", "SkillMetrics"]
+__all__ = ["RunHistory", "RunMetrics", "SkillMetrics"]
 
 
 def _where(path: str | os.PathLike | None) -> str:
@@ -224,7 +224,9 @@ class SkillMetrics(_JSONRecord):
 
 @dataclasses.dataclass(kw_only=True)
 class RunMetrics(_JSONRecord):
-    """``metrics.json`` of one DOI run (``recipes/doi.py``, any task).
+    """``metrics.json`` of one run of ``recipes/doi.py`` (any task): DOI's, or with ``method``
+    ``"smodice"`` the SMODICE baseline's (one skill, η_Ẽ's weights, ε recorded as 0: its
+    occupancy is the expert's estimate itself).
 
     Required: ``epsilon`` (ε), ``num_skills`` (Z), ``seed``, ``eta_l1_distance`` (offline
     diversity, 0 … 2), ``return_pct_expert`` (the skills' mean return as % of the expert's;
@@ -243,6 +245,7 @@ class RunMetrics(_JSONRecord):
     diversity_scale: float | None = None
     seed: int
     preset: str | None = None
+    method: str | None = None
     eta_l1_distance: float
     sf_l2_distance: float | None = None
     return_pct_expert: float | None
@@ -316,36 +319,14 @@ class RunMetrics(_JSONRecord):
 
 
 def is_doi_metrics(d: Any) -> bool:
-    """Whether a parsed ``metrics.json`` is a DOI run's (the SMODICE recipe's holds none of
-    ``epsilon``, ``num_skills``, ``eta_l1_distance``)."""
-    return isinstance(d, Mapping) and any(
-        k in d for k in ("epsilon", "num_skills", "eta_l1_distance")
+    """Whether a parsed ``metrics.json`` is a DOI run's: not the SMODICE baseline's
+    (``"method": "smodice"``), nor another file without ``epsilon``, ``num_skills`` or
+    ``eta_l1_distance``."""
+    return (
+        isinstance(d, Mapping)
+        and d.get("method", "doi") == "doi"
+        and any(k in d for k in ("epsilon", "num_skills", "eta_l1_distance"))
     )
-
-
-@dataclasses.dataclass(kw_only=True)
-class SMODICERunMetrics(_JSONRecord):
-    """``metrics.json`` of one single-policy SMODICE run (``recipes/smodice_solo12.py``): the
-    policy's evaluation (fields as in :class:`SkillMetrics`) against the scripted expert."""
-
-    seed: int
-    preset: str | None = None
-    return_pct_expert: float
-    expert_return: float | None = None
-    forward_velocity: float | None = None
-    world_velocity: float | None = None
-    base_height: float | None = None
-    falls: int | None = None
-    expert_ratios: dict[str, Any] | None = None
-    device: str | None = None
-    total_time_s: float | None = None
-    expert_eta_mass_by_behavior: dict[str, list[float]] | None = None
-    expert_eta_mass_before_fall: list[float] | None = None
-    expert_eta_mass_absorbing: list[float] | None = None
-    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
-    path: Path | None = dataclasses.field(default=None, compare=False, repr=False)
-
-    REQUIRED: ClassVar[tuple[str, ...]] = ("seed", "return_pct_expert")
 
 
 @dataclasses.dataclass(kw_only=True)

@@ -31,7 +31,6 @@ from doi_torchrl.objectives.checks import (
     CachedKeys,
     column,
     finite_float,
-    per_skill_values,
     positive_int,
     prefixed,
     warn_epsilon_beyond_batch,
@@ -173,11 +172,6 @@ class DOILoss(CachedKeys, LossModule):
             )
         num_skills = positive_int(who, "num_skills", num_skills)
         ensemble_size = positive_int(who, "ensemble_size", ensemble_size)
-        per_skill_values(who, "epsilon", epsilon, num_skills, low=0.0)
-        if fixed_multiplier is not None:
-            per_skill_values(
-                who, "fixed_multiplier", fixed_multiplier, num_skills, low=0.0, high=1.0
-            )
         diversity_scale = finite_float(who, "diversity_scale", diversity_scale, low=0.0)
         info_gain_coef = finite_float(who, "info_gain_coef", info_gain_coef)
         log_q_floor = finite_float(who, "log_q_floor", log_q_floor)

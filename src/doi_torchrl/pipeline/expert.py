@@ -1,5 +1,7 @@
-"""Stages 1-2 of the DOI pipeline: the state discriminator c(s) and SMODICE's expert ratios
-log η_Ẽ(s, a) for every transition of D_O, cached under a key of all they depend on (not ε)."""
+"""What stages 1-2 of the recipe (the state discriminator c(s), SMODICE's value V_E) leave: the
+expert ratios log η_Ẽ(s, a) of every transition of D_O with their diagnostics
+(:class:`ExpertRatios`), SMODICE's reward from c(s) (:func:`expert_reward`) and the cache of the
+ratios under a key of all they depend on, not ε (:class:`ExpertRatioCache`)."""
 
 from __future__ import annotations
 
@@ -11,21 +13,18 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 
 from doi_torchrl.config import PresetConfig
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
-from doi_torchrl.data.sampling import PairedSampler, TransitionSampler
 from doi_torchrl.data.stamp import dataset_stamp
 from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.device import numerics_signature
 from doi_torchrl.io import atomic_save_torch, load_torch
 from doi_torchrl.metrics.behavior import behavior_diagnostics
-from doi_torchrl.models import make_state_discriminator, make_value_network
-from doi_torchrl.objectives import SMODICELoss, StateDiscriminatorLoss
 from doi_torchrl.threads import current_governor
-from doi_torchrl.trainers import precompute_expert_log_weights, train_loss
 
-__all__ = ["EXPERT_BEHAVIOR_KEYS", "ExpertRatios", "train_expert_ratios"]
+__all__ = ["EXPERT_BEHAVIOR_KEYS", "ExpertRatioCache", "ExpertRatios", "expert_reward"]
 
 #: R_E = log c/(1-c) is clipped to ±this before SMODICE (guards the dual's exp).
 _REWARD_CLIP = 20.0
@@ -38,8 +37,7 @@ def _collection_hash(card: Any) -> str | None:
 
 def _cache_key(data: TaskData, settings: dict[str, Any]) -> str:
     card, expert = data.offline.card, data.expert.card
-    task = getattr(data, "task", None)  # the datasets' files, by content (data.stamp)
-    refs = [getattr(task, "expert_path", None), getattr(task, "offline_path", None)]
+    refs = [data.expert_path, data.offline_path]  # the datasets' files, by content (data.stamp)
     blob = json.dumps(
         {
             "offline": [card.num_transitions, card.seed, _collection_hash(card)],
@@ -75,139 +73,105 @@ class ExpertRatios:
     reward: torch.Tensor
     info: dict[str, Any]
 
+    @classmethod
+    def of(
+        cls,
+        log_weights: torch.Tensor,
+        reward: torch.Tensor,
+        data: TaskData,
+        *,
+        discriminator_history: dict[str, list],
+        smodice_history: dict[str, list],
+    ) -> ExpertRatios:
+        """The ratios with their diagnostics over D_O's N transitions (the s_abs rows follow
+        them): the last logged discriminator accuracy and SMODICE loss, the mean reward (on the
+        expert rows too), η_Ẽ's mass per source and its effective sample size."""
+        n = data.transitions_td.shape[0]
+        eta, reward_n, source = log_weights[:n].exp(), reward[:n], data.offline_td["source"][:n]
+        info = {
+            "discriminator_accuracy": discriminator_history.get("accuracy", [float("nan")])[-1],
+            "smodice_loss": smodice_history.get("loss_value", [float("nan")])[-1],
+            "reward_mean_expert_rows": float(
+                reward_n[source == data.source_names.index("expert")].mean()
+            )
+            if "expert" in data.source_names
+            else None,
+            "reward_mean": float(reward_n.mean()),
+            "eta_mass_by_source": source_mass(eta, source, data.source_names),
+            "effective_sample_size": float(eta.sum() ** 2 / (eta.pow(2).sum() * eta.shape[0])),
+        }
+        return cls(log_weights, reward, info)
 
-def train_expert_ratios(
-    data: TaskData,
-    preset: PresetConfig,
-    *,
-    gamma: float,
-    seed: int = 0,
-    gradient_penalty: float = 10.0,
-    device: torch.device | str = "cpu",
-    cache_dir: str | os.PathLike | None = None,
-    logger: Any = None,
-    progress: bool = True,
-) -> ExpertRatios:
-    """Train c(s) on (expert vs offline) ``"expert_features"``, then SMODICE's V_E (KL, eq. 11)
-    on R_E = logit; returns whole-dataset log η_Ẽ. Sizes are ``preset``'s; cached in
-    ``cache_dir`` under a key of the settings, the data's content and the numerics."""
-    batch_size, lr = preset.batch_size, preset.lr
-    hidden, disc_hidden = tuple(preset.hidden), tuple(preset.disc_hidden)
-    disc_steps, smodice_steps = preset.state_disc_steps, preset.smodice_steps
-    settings = dict(
-        batch_size=batch_size,
-        disc_steps=disc_steps,
-        smodice_steps=smodice_steps,
-        gamma=gamma,
-        hidden=list(hidden),
-        disc_hidden=list(disc_hidden),
-        lr=lr,
-        gradient_penalty=gradient_penalty,
-        seed=seed,
-        expert_feature_stats=[t.tolist() for t in data.expert_feature_stats],
-    )
-    if data.absorbing:  # another dual (data without terminations keep their cached ratios)
-        settings["absorbing_states"] = True
-    # sums depend on the device and thread count: read only ratios computed as this run would
-    settings["numerics"] = numerics_signature(device)
-    cache = None
-    if cache_dir is not None:
-        cache = Path(cache_dir) / f"expert_ratios-{_cache_key(data, settings)}.pt"
-        if cache.exists():
-            state = load_torch(cache, "expert-ratio cache", weights_only=False)
-            print(f"using cached expert ratios {cache}")
-            info = {**state["info"], **_expert_behavior_mass(state["log_weights"].exp(), data)}
-            return ExpertRatios(state["log_weights"], state["reward"], info)
 
-    torch.manual_seed(seed)
-    changes = _thread_changes()
-    td = data.offline_td
-    # --- state discriminator c(s) (Algorithm 1, pre-compute; WGAN-GP penalty) ---
-    disc = make_state_discriminator(td["expert_features"].shape[-1], hidden=disc_hidden)
-    disc_loss = StateDiscriminatorLoss(disc, gradient_penalty=gradient_penalty)
-    feats = ["expert_features"]
-    pairs = PairedSampler(
-        TransitionSampler(
-            data.expert_td, batch_size, keys=feats, with_initial=False, seed=seed, device=device
-        ),
-        TransitionSampler(
-            td, batch_size, keys=feats, with_initial=False, seed=seed + 1, device=device
-        ),
-    )
-    disc_hist = train_loss(
-        disc_loss,
-        pairs,
-        disc_steps,
-        lr=lr,
-        device=device,
-        logger=logger,
-        log_prefix="state_discriminator",
-        progress=progress,
-        desc="state discriminator",
-    )
-    with torch.no_grad():
-        disc = disc.to(device)
-        logits = torch.cat(
-            [disc(c.to(device))["logit"].cpu() for c in td.select(*feats).split(DEFAULT_CHUNK_SIZE)]
+@torch.no_grad()
+def expert_reward(discriminator: torch.nn.Module, td: TensorDictBase, device: Any) -> torch.Tensor:
+    """SMODICE's reward R_E(s) = log c(s)/(1 - c(s)), the logit of the state discriminator on
+    every row's ``"expert_features"`` ``[N, 1]``, clipped to ±20 (the dual's exp overflows
+    beyond)."""
+    chunks = td.select("expert_features").split(DEFAULT_CHUNK_SIZE)
+    logits = torch.cat([discriminator(c.to(device))["logit"].cpu() for c in chunks])
+    return logits.clamp(-_REWARD_CLIP, _REWARD_CLIP)
+
+
+class ExpertRatioCache:
+    """The file ``cache_dir/expert_ratios-<key>.pt`` holding a dataset pair's
+    :class:`ExpertRatios`, keyed by every setting they depend on (``preset``'s sizes, γ, the
+    seed, the gradient penalty, the expert features' statistics, absorbing states; not ε), the
+    data's content and the numerics (device, thread count); ``cache_dir=None``: no cache.
+    Ratios computed while the thread policy changed the thread count are not saved."""
+
+    def __init__(
+        self,
+        data: TaskData,
+        preset: PresetConfig,
+        *,
+        gamma: float,
+        seed: int,
+        gradient_penalty: float,
+        device: torch.device | str,
+        cache_dir: str | os.PathLike | None,
+    ) -> None:
+        settings = dict(
+            batch_size=preset.batch_size,
+            disc_steps=preset.state_disc_steps,
+            smodice_steps=preset.smodice_steps,
+            gamma=gamma,
+            hidden=list(preset.hidden),
+            disc_hidden=list(preset.disc_hidden),
+            lr=preset.lr,
+            gradient_penalty=gradient_penalty,
+            seed=seed,
+            expert_feature_stats=[t.tolist() for t in data.expert_feature_stats],
         )
-    reward = logits.clamp(-_REWARD_CLIP, _REWARD_CLIP)
-    td.set(("next", "smodice_reward"), reward)  # R_E(s) of the transition's first state
+        if data.absorbing:  # another dual (data without terminations keep their cached ratios)
+            settings["absorbing_states"] = True
+        # sums depend on the device and thread count: read only ratios computed as this run would
+        settings["numerics"] = numerics_signature(device)
+        self.data = data
+        self.path = None
+        if cache_dir is not None:
+            self.path = Path(cache_dir) / f"expert_ratios-{_cache_key(data, settings)}.pt"
+        self._changes = _thread_changes()
 
-    # --- SMODICE expert ratios (eq. 11-12 with R = R_E) ---
-    value = make_value_network(
-        data.obs_dim,
-        1,
-        stats=data.observation_stats,
-        hidden=hidden,
-        absorbing_key=data.absorbing_key,
-    )
-    smodice = SMODICELoss(value, divergence="kl", gamma=gamma)
-    smodice.set_keys(reward="smodice_reward")
-    keys = [*data.value_keys, ("next", "smodice_reward")]
-    sampler = TransitionSampler(
-        td,
-        batch_size,
-        keys=keys,
-        initial_indices=data.initial_indices,
-        initial_keys=data.initial_keys,
-        seed=seed + 2,
-        device=device,
-    )
-    smodice_hist = train_loss(  # weight decay 1e-4: the official SMODICE optimiser's
-        smodice,
-        sampler,
-        smodice_steps,
-        lr=lr,
-        weight_decay=1e-4,
-        device=device,
-        logger=logger,
-        log_prefix="smodice",
-        progress=progress,
-        desc="SMODICE",
-    )
+    def load(self) -> ExpertRatios | None:
+        """The cached ratios (their behaviour diagnostics recomputed), or ``None``."""
+        if self.path is None or not self.path.exists():
+            return None
+        state = load_torch(self.path, "expert-ratio cache", weights_only=False)
+        print(f"using cached expert ratios {self.path}")
+        info = {**state["info"], **_expert_behavior_mass(state["log_weights"].exp(), self.data)}
+        return ExpertRatios(state["log_weights"], state["reward"], info)
 
-    log_w = precompute_expert_log_weights(smodice, td.select(*keys), device=device, write=False)
-    td.del_(("next", "smodice_reward"))
-    # per-transition diagnostics over D_O's N transitions (the s_abs rows follow them)
-    n = data.transitions_td.shape[0]
-    eta, reward_n, source = log_w[:n].exp(), reward[:n], td["source"][:n]
-    info = {
-        "discriminator_accuracy": disc_hist.get("accuracy", [float("nan")])[-1],
-        "smodice_loss": smodice_hist.get("loss_value", [float("nan")])[-1],
-        "reward_mean_expert_rows": float(
-            reward_n[source == data.source_names.index("expert")].mean()
-        )
-        if "expert" in data.source_names
-        else None,
-        "reward_mean": float(reward_n.mean()),
-        "eta_mass_by_source": source_mass(eta, source, data.source_names),
-        "effective_sample_size": float(eta.sum() ** 2 / (eta.pow(2).sum() * eta.shape[0])),
-    }
-    if cache is not None and _thread_changes() != changes:
-        print("expert ratios not cached: the thread count changed while they were computed")
-    elif cache is not None:
-        atomic_save_torch({"log_weights": log_w, "reward": reward, "info": info}, cache)
-    return ExpertRatios(log_w, reward, {**info, **_expert_behavior_mass(log_w.exp(), data)})
+    def save(self, ratios: ExpertRatios) -> ExpertRatios:
+        """Cache ``ratios`` (unless the thread count changed since this cache was made) and
+        return them with their behaviour diagnostics."""
+        if self.path is not None and _thread_changes() != self._changes:
+            print("expert ratios not cached: the thread count changed while they were computed")
+        elif self.path is not None:
+            state = {"log_weights": ratios.log_weights, "reward": ratios.reward}
+            atomic_save_torch({**state, "info": ratios.info}, self.path)
+        info = {**ratios.info, **_expert_behavior_mass(ratios.log_weights.exp(), self.data)}
+        return ExpertRatios(ratios.log_weights, ratios.reward, info)
 
 
 #: η_Ẽ's behaviour diagnostics in ``ExpertRatios.info`` (for labelled data / absorbing states).

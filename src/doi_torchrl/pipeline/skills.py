@@ -1,25 +1,33 @@
-"""Stage 3 of the DOI pipeline: DOI as ratios only (no actor), η_z(s, a) for every transition
-of D_O; the skill policy is fitted to them afterwards (:mod:`doi_torchrl.pipeline.stages`)."""
+"""The skills of the recipe's stages 3-4: DOI's loss as ratios only (no actor,
+:func:`build_doi_loss`), η_z(s, a) for every transition of D_O (:func:`dataset_skill_log_weights`)
+and their report (:func:`skill_weight_report`), and the skill policy π(a|s, z) fitted to them
+afterwards (:func:`make_skill_actor`)."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 
-from doi_torchrl.config import DOIConfig, PresetConfig
+from doi_torchrl.config import DOIConfig, ExtractionConfig, PresetConfig
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
 from doi_torchrl.data.task_data import DOI_KEYS, TaskData, with_absorbing
 from doi_torchrl.metrics import eta_l1_distance, kl_estimate, weight_diagnostics
 from doi_torchrl.metrics.behavior import behavior_diagnostics
-from doi_torchrl.models import make_skill_discriminator, make_value_network
+from doi_torchrl.models import make_actor, make_skill_discriminator, make_value_network
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.functional import EXPERT_LOG_WEIGHT_FLOOR, normalize_log_weights
 from doi_torchrl.pipeline.expert import absorbing_mass, source_mass
 
-__all__ = ["build_doi_loss", "dataset_skill_log_weights", "skill_weight_report"]
+__all__ = [
+    "build_doi_loss",
+    "dataset_skill_log_weights",
+    "make_skill_actor",
+    "skill_weight_report",
+]
 
 
 def build_doi_loss(
@@ -90,3 +98,22 @@ def skill_weight_report(
     if not all(math.isfinite(x) for x in report["kl_estimate_dataset"]):
         raise FloatingPointError("non-finite whole-dataset KL estimate")
     return report
+
+
+def make_skill_actor(
+    data: TaskData, num_skills: int, hidden: Sequence[int], extraction: ExtractionConfig
+) -> torch.nn.Module:
+    """π(a|s, z), one network per skill on the task's ``policy_observation`` (default: all of
+    it), in ``eval()`` mode (no dropout: how it acts)."""
+    obs = data.policy_observation
+    obs_indices = None if obs is None else [int(i) for i in obs]
+    return make_actor(
+        data.obs_dim,
+        data.action_dim,
+        num_skills,
+        stats=data.observation_stats,
+        hidden=tuple(hidden),
+        obs_indices=obs_indices,
+        per_skill=True,
+        dropout=extraction.dropout,
+    ).eval()

@@ -158,6 +158,11 @@ class Task:
         return lines
 
 
+def multipliers(metrics: dict) -> list[float | None]:
+    """The run's σ(μ_z) per skill; ``None`` each for a run without DOI (the SMODICE baseline)."""
+    return metrics.get("multiplier") or [None] * len(metrics["per_skill"])
+
+
 #: ``name`` -> the :class:`Task` subclass registered under it.
 TASKS: dict[str, type[Task]] = {}
 

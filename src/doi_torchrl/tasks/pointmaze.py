@@ -30,7 +30,7 @@ from doi_torchrl.envs.pointmaze_eval import (
     write_pointmaze_videos,
 )
 from doi_torchrl.io import DirLock, remove_stale_staging_tree
-from doi_torchrl.tasks.base import Evaluation, TaskEvaluation, register
+from doi_torchrl.tasks.base import Evaluation, TaskEvaluation, multipliers, register
 from doi_torchrl.tasks.minari import MinariTask
 
 __all__ = ["PointMazeTask"]
@@ -191,11 +191,11 @@ class PointMazeTask(MinariTask):
             f"{metrics['return_pct_expert']:.1f}%"
         ]
         for s, phi, lam in zip(
-            metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
+            metrics["per_skill"], metrics["kl_estimate"], multipliers(metrics), strict=True
         ):
             lines.append(
                 f"skill {s['skill']}: success {s['success_rate']:.2f}  routes "
                 f"{shares(s['route_share'])}  return {s['return_pct_expert']:.1f}%  "
-                f"φ_z {phi:.2f}  σ(μ_z) {lam:.3f}"
+                f"φ_z {phi:.2f}  σ(μ_z) {'-' if lam is None else format(lam, '.3f')}"
             )
         return lines

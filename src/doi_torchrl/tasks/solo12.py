@@ -22,7 +22,14 @@ from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.envs import Solo12Env, TrotGait, render_rollout
 from doi_torchrl.evaluation import SF_KEYS, evaluate_skills, sf_feature_values
 from doi_torchrl.models import SkillConditionedPolicy
-from doi_torchrl.tasks.base import EXPERT_CACHE, Evaluation, Task, TaskEvaluation, register
+from doi_torchrl.tasks.base import (
+    EXPERT_CACHE,
+    Evaluation,
+    Task,
+    TaskEvaluation,
+    multipliers,
+    register,
+)
 
 __all__ = ["Solo12Task", "write_skill_videos"]
 
@@ -230,11 +237,11 @@ class Solo12Task(Task):
             "skill  return%  height(m)  v_x(m/s)  world v(m/s)  falls   φ_z    σ(μ_z)",
         ]
         for s, phi, lam in zip(
-            metrics["per_skill"], metrics["kl_estimate"], metrics["multiplier"], strict=True
+            metrics["per_skill"], metrics["kl_estimate"], multipliers(metrics), strict=True
         ):
             lines.append(
                 f"{s['skill']:>5}  {s['return_pct_expert']:7.1f}  {s['base_height']:9.3f}  "
                 f"{s['forward_velocity']:8.3f}  {s['world_velocity']:12.3f}  {s['falls']:5d}  "
-                f"{phi:5.2f}  {lam:6.3f}"
+                f"{phi:5.2f}  {'-' if lam is None else format(lam, '6.3f'):>6}"
             )
         return lines

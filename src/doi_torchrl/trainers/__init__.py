@@ -1,9 +1,9 @@
-"""DOI training loops: :class:`DOITrainer` (Algorithm 1), the pre-computation of the expert
-ratios (:func:`train_loss`, :func:`precompute_expert_log_weights`), :func:`extract_policy`
-(weighted BC) and what they share (:mod:`~doi_torchrl.trainers.loop`)."""
+"""What the recipes' training loops share: one update step (:func:`optimize`), the loop around
+an update closure (:func:`train_loop`), exact resume (:class:`Checkpoint`) and the
+whole-dataset expert log-weights (:func:`precompute_expert_log_weights`)."""
 
-from doi_torchrl.trainers.doi import DOITrainer
-from doi_torchrl.trainers.extraction import extract_policy
-from doi_torchrl.trainers.pretrain import precompute_expert_log_weights, train_loss
+from doi_torchrl.trainers.checkpoint import Checkpoint
+from doi_torchrl.trainers.loop import optimize, train_loop
+from doi_torchrl.trainers.pretrain import precompute_expert_log_weights
 
-__all__ = ["DOITrainer", "extract_policy", "precompute_expert_log_weights", "train_loss"]
+__all__ = ["Checkpoint", "optimize", "precompute_expert_log_weights", "train_loop"]

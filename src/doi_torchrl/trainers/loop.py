@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from doi_torchrl import threads
 from doi_torchrl.progress import progress_bar
 
-__all__ = ["train_loop"]
+__all__ = ["optimize", "train_loop"]
 
 Metrics = Mapping[str, torch.Tensor]
 

@@ -1,59 +1,15 @@
-"""Pre-computation for DOI: :func:`train_loss` (the state discriminator, SMODICE's value) and
-the whole-dataset ``expert_log_weight`` (:func:`precompute_expert_log_weights`)."""
+"""The whole-dataset ``expert_log_weight`` log η_Ẽ of a trained SMODICE value
+(:func:`precompute_expert_log_weights`), the input DOI's losses read."""
 
 from __future__ import annotations
-
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 
 from doi_torchrl.data.chunking import DEFAULT_CHUNK_SIZE
-from doi_torchrl.device import resolve_device
 from doi_torchrl.objectives.smodice import dataset_log_weights
-from doi_torchrl.trainers.loop import optimize, train_loop
 
-__all__ = ["precompute_expert_log_weights", "train_loss"]
-
-
-def train_loss(
-    loss: torch.nn.Module,
-    sampler: Any,
-    steps: int,
-    *,
-    lr: float = 3e-4,
-    weight_decay: float = 0.0,
-    logger: Any = None,
-    log_every: int = 100,
-    log_prefix: str = "train",
-    device: torch.device | str | None = None,
-    progress: bool = True,
-    desc: str = "train",
-) -> dict[str, list[float]]:
-    """Minimise the sum of the ``loss_*`` entries of ``loss(sampler.sample())`` with Adam for
-    ``steps`` steps on ``device`` (``None``/``"auto"``: CUDA when available); metrics are logged
-    (``{log_prefix}/{name}``) every ``log_every`` steps and at the last, and returned as a history.
-    """
-    device = resolve_device(device)
-    loss = loss.to(device)
-    params = [p for p in loss.parameters() if p.requires_grad]
-    if not params:
-        raise ValueError("train_loss: the loss has no trainable parameters")
-    optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-
-    def update(step: int) -> TensorDictBase:
-        out = loss(sampler.sample().to(device))
-        return optimize(out, [optimizer], who="train_loss", where=f"step {step}")
-
-    return train_loop(
-        update,
-        steps,
-        logger=logger,
-        prefix=log_prefix,
-        log_every=log_every,
-        desc=desc,
-        progress=progress,
-    )
+__all__ = ["precompute_expert_log_weights"]
 
 
 def precompute_expert_log_weights(

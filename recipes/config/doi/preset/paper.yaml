@@ -7,7 +7,7 @@ disc_hidden: [256, 256]
 state_disc_steps: 20000
 smodice_steps: 50000
 doi_iterations: 1000
-steps_per_phase: {value: 50, discriminator: 50, multiplier: 50, actor: 0}
+steps_per_phase: {value: 50, discriminator: 50, multiplier: 50}
 bc_steps: 50000
 lr: 3.0e-4
 skill_disc_lr: 1.0e-3

@@ -7,7 +7,7 @@ disc_hidden: [128, 128]
 state_disc_steps: 3000
 smodice_steps: 5000
 doi_iterations: 150
-steps_per_phase: {value: 20, discriminator: 20, multiplier: 20, actor: 0}
+steps_per_phase: {value: 20, discriminator: 20, multiplier: 20}
 bc_steps: 6000
 lr: 3.0e-4
 skill_disc_lr: 1.0e-3

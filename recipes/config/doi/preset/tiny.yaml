@@ -7,7 +7,7 @@ disc_hidden: [32, 32]
 state_disc_steps: 100
 smodice_steps: 150
 doi_iterations: 8
-steps_per_phase: {value: 5, discriminator: 5, multiplier: 5, actor: 0}
+steps_per_phase: {value: 5, discriminator: 5, multiplier: 5}
 bc_steps: 150
 lr: 3.0e-4
 skill_disc_lr: 1.0e-3

@@ -1,8 +1,9 @@
-"""DOITrainer (exact resume, logging, samplers) and the pre-computation loops."""
+"""The training loops' shared pieces: one update (``optimize``), the loop (``train_loop``: history,
+logging, per-skill scalars) and exact resume (``Checkpoint``), driven the way the recipe drives
+them (``support.tabular.alternate``, the recipe's DOI phases; a plain loop for c(s) and SMODICE)."""
 
 from __future__ import annotations
 
-import math
 import random
 import re
 
@@ -16,20 +17,14 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 from torchrl.record.loggers.csv import CSVLogger
 
-from doi_torchrl.data.sampling import SkillWeightedSampler
 from doi_torchrl.io import ReadBackError
 from doi_torchrl.objectives.doi import DOILoss
 from doi_torchrl.objectives.smodice import SMODICELoss
 from doi_torchrl.objectives.state_discriminator import StateDiscriminatorLoss
-from doi_torchrl.trainers import (
-    DOITrainer,
-    extract_policy,
-    precompute_expert_log_weights,
-    train_loss,
-)
+from doi_torchrl.trainers import Checkpoint, optimize, precompute_expert_log_weights, train_loop
 from doi_torchrl.trainers.loop import logged_scalars
 from support import tabular as tb
-from support.tabular import multimodal_doi_problem, tabular_doi_loss
+from support.tabular import alternate, multimodal_doi_problem, tabular_doi_loss
 
 
 @pytest.fixture(scope="module")
@@ -82,48 +77,64 @@ def _loss_with_actor(problem, seed: int, **kwargs) -> DOILoss:
     )
 
 
-def _trainer(problem, seed, tmp_path=None, **kw):
+LRS = {"value": 0.05, "discriminator": 0.05, "multiplier": 0.05, "actor": 0.05}
+
+
+def _run(problem, seed, iterations, checkpoint=None, **kw):
+    """``(loss, history)`` of alternating DOI with an actor on minibatches of 16."""
     loss = _loss_with_actor(problem, seed)
-    return DOITrainer(
-        loss,
-        MinibatchSampler(problem.td, 16, seed),
-        steps_per_phase=(2, 1, 1, 1),
-        lrs={"value": 0.05, "discriminator": 0.05, "multiplier": 0.05, "actor": 0.05},
-        checkpoint_dir=tmp_path,
-        device="cpu",
-        **kw,
+    sampler = MinibatchSampler(problem.td, 16, seed)
+    history = alternate(
+        loss, sampler, iterations, steps=(2, 1, 1, 1), lrs=LRS, checkpoint=checkpoint, **kw
     )
+    return loss, history
 
 
 def test_resume_repeats_an_uninterrupted_run_exactly(problem, tmp_path):
-    full = _trainer(problem, seed=0)
-    full.train(8, progress=False)
+    full_loss, full = _run(problem, 0, 8)
 
-    first = _trainer(problem, seed=0, tmp_path=tmp_path / "run")
-    first.train(4, progress=False)  # saves at the end of train()
-    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["checkpoint.pt"]
-    after_save = (random.random(), np.random.rand(), torch.rand(2))  # noqa: NPY002
-    # disturb every global RNG: the checkpoint must restore them
+    path = tmp_path / "run" / "checkpoint.pt"
+    _run(problem, 0, 4, checkpoint=path)  # saves at the end
+    assert sorted(p.name for p in path.parent.iterdir()) == ["checkpoint.pt"]
+    # disturb every global RNG and start from another init and sampler seed: the checkpoint
+    # restores all of them
     torch.manual_seed(1234), np.random.seed(1234), random.seed(1234)  # noqa: NPY002
-    resumed = _trainer(problem, seed=7, tmp_path=tmp_path / "run")  # other init and sampler seed
-    assert resumed.load_checkpoint()
-    after_load = (random.random(), np.random.rand(), torch.rand(2))  # noqa: NPY002
-    assert after_load[:2] == after_save[:2] and torch.equal(after_load[2], after_save[2])
-    resumed.load_checkpoint()  # the draws above must not shift the resumed run
-    assert resumed.iteration == 4
-    resumed.train(8, progress=False)
+    resumed_loss, resumed = _run(problem, 7, 8, checkpoint=path)
 
+    assert resumed["iteration"] == full["iteration"] == list(range(1, 9))
     for key in ("loss_value", "loss_discriminator", "loss_actor", "loss_multiplier", "eta_l1"):
-        assert resumed.history[key] == full.history[key], key
-    assert resumed.history["multiplier"] == full.history["multiplier"]
-    for a, b in zip(resumed.loss.parameters(), full.loss.parameters(), strict=True):
+        assert resumed[key] == full[key], key
+    assert resumed["multiplier"] == full["multiplier"]
+    for a, b in zip(resumed_loss.parameters(), full_loss.parameters(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_checkpoint_restores_the_global_rngs_it_saved(tmp_path):
+    net = nn.Linear(2, 1)
+    opt = torch.optim.Adam(net.parameters(), lr=0.1)
+    gen = torch.Generator().manual_seed(5)
+    state = Checkpoint(tmp_path / "c.pt", modules={"net": net}, optimizers={"net": opt})
+    state.generators["sampler"] = gen
+    state.history["step"] = [0, 1]
+    state.save(2)
+    after_save = (random.random(), np.random.rand(), torch.rand(2), torch.rand(2, generator=gen))  # noqa: NPY002
+    torch.manual_seed(1), np.random.seed(1), random.seed(1)  # noqa: NPY002
+    torch.rand(3, generator=gen)
+    again = Checkpoint(
+        tmp_path / "c.pt",
+        modules={"net": net},
+        optimizers={"net": opt},
+        generators={"sampler": gen},
+    )
+    assert again.load() and again.step == 2 and again.history == {"step": [0, 1]}
+    after_load = (random.random(), np.random.rand(), torch.rand(2), torch.rand(2, generator=gen))  # noqa: NPY002
+    assert after_load[:2] == after_save[:2]
+    assert torch.equal(after_load[2], after_save[2]) and torch.equal(after_load[3], after_save[3])
 
 
 def test_history_logger_and_per_skill_scalars(problem, tmp_path):
     logger = CSVLogger("doi", log_dir=str(tmp_path))
-    trainer = _trainer(problem, seed=0, logger=logger)
-    history = trainer.train(3, progress=False)
+    _, history = _run(problem, 0, 3, logger=logger)
     assert history["iteration"] == [1, 2, 3]
     assert np.array(history["multiplier"]).shape == (3, 3)
     assert np.array(history["kl_estimate"]).shape == (3, 3)
@@ -151,15 +162,10 @@ def test_per_skill_scalars_come_from_the_z_tensors(problem, tmp_path):
             probe = loss.compute(problem.td[:4], ("value",))
             assert "multiplier" in probe.keys() and "multiplier/0" not in probe.keys()
         logger = CSVLogger(name, log_dir=str(tmp_path))
-        trainer = DOITrainer(
-            loss,
-            MinibatchSampler(problem.td, 16, 0),
-            lrs={"value": 0.05, "discriminator": 0.05, "multiplier": 0.05, "actor": 0.05},
-            logger=logger,
-            log_every=2,
-            device="cpu",
+        sampler = MinibatchSampler(problem.td, 16, 0)
+        runs[name] = alternate(
+            loss, sampler, 5, steps=(1, 1, 1, 1), lrs=LRS, logger=logger, log_every=2
         )
-        runs[name] = trainer.train(5, progress=False)
         assert not [k for k in runs[name] if "/" in k]  # no split keys in the history
     assert runs["tensors"] == runs["split"]
     assert runs["tensors"]["iteration"] == [2, 4, 5]
@@ -188,61 +194,65 @@ def test_logged_scalars_split_z_tensors_and_keep_scalars():
 
 
 def test_corrupt_or_foreign_checkpoint_is_refused_with_its_path(problem, tmp_path):
-    run = tmp_path / "run"
-    trainer = _trainer(problem, seed=0, tmp_path=run)
-    assert not trainer.load_checkpoint()  # nothing saved yet: a fresh start
-    trainer.train(1, progress=False)
-    path = run / "checkpoint.pt"
+    path = tmp_path / "run" / "checkpoint.pt"
+    loss = _loss_with_actor(problem, 0)
+    opt = {"value": torch.optim.Adam(loss.module_parameters()["value"])}
+    state = Checkpoint(path, modules={"loss": loss}, optimizers=opt)
+    assert not state.load()  # nothing saved yet: a fresh start
+    state.save(1)
     path.write_bytes(path.read_bytes()[:100])  # truncated, as by a full disk
-    with pytest.raises(ReadBackError, match=re.escape(f"DOI checkpoint {str(path)!r} cannot be")):
-        _trainer(problem, seed=0, tmp_path=run).load_checkpoint()
-    torch.save({"loss": {}, "iteration": 3}, path)
+    with pytest.raises(ReadBackError, match=re.escape(f"checkpoint {str(path)!r} cannot be")):
+        state.load()
+    torch.save({"modules": {}, "step": 3}, path)
     with pytest.raises(ReadBackError, match=r"lacks \['optimizers', 'history', 'rng'"):
-        _trainer(problem, seed=0, tmp_path=run).load_checkpoint()
+        state.load()
+    state.save(1)  # another loop's optimisers: named, not loaded
+    other = Checkpoint(path, modules={"loss": loss}, optimizers={"actor": opt["value"]})
+    with pytest.raises(ReadBackError, match=r"optimizers \['actor'\] \(it holds \['value'\]\)"):
+        other.load()
     assert path.is_file()  # refused, not deleted
 
 
-def test_replay_buffer_sampler_simultaneous_mode_and_fixed_multiplier(problem):
+def test_replay_buffer_sampler_and_fixed_multiplier(problem):
+    """Any ``sample()`` source drives the phases (a TorchRL replay buffer here); a fixed
+    multiplier has no phase of its own and stays at its value."""
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(problem.td.shape[0]), batch_size=16)
     rb.extend(problem.td)
     loss = tabular_doi_loss(problem, 3, 0, epsilon=1.0, fixed_multiplier=0.5)
-    trainer = DOITrainer(loss, rb, mode="simultaneous", steps_per_phase=(2, 0, 0, 0), device="cpu")
-    assert set(trainer.optimizers) == {"value", "discriminator"}
+    assert {k for k, p in loss.module_parameters().items() if p} == {"value", "discriminator"}
     before = [p.detach().clone() for p in loss.parameters()]
-    trainer.train(2, progress=False)
+    history = alternate(loss, rb, 2, steps=(2, 1, 1, 0))
     assert all(not torch.equal(a, b) for a, b in zip(before, loss.parameters(), strict=True))
-    assert trainer.history["multiplier"][-1] == [0.5, 0.5, 0.5]
-    trainer.load_state_dict(trainer.state_dict())  # buffers are not put in the state
+    assert history["multiplier"][-1] == [0.5, 0.5, 0.5]
+    assert "loss_multiplier" not in history
 
 
 def test_non_finite_loss_is_reported(problem):
     td = problem.td.clone()
     td["expert_log_weight"][0] = float("nan")
     # the loss refuses the batch itself, naming the key ...
-    trainer = DOITrainer(
-        tabular_doi_loss(problem, 3, 0, epsilon=1.0), MinibatchSampler(td, 30, 0), device="cpu"
-    )
-    with pytest.raises(ValueError, match=r"'expert_log_weight' has \d+ non-finite rows of 30"):
-        trainer.train(1, progress=False)
-    # ... and with that check off, the trainer still stops at the non-finite loss
-    loss = tabular_doi_loss(problem, 3, 0, epsilon=1.0, check_finite=False)
-    trainer = DOITrainer(loss, MinibatchSampler(td, 30, 0), device="cpu")
-    with pytest.raises(FloatingPointError, match="loss_value"):
-        trainer.train(1, progress=False)
-
-
-def test_bad_arguments(problem):
     loss = tabular_doi_loss(problem, 3, 0, epsilon=1.0)
-    with pytest.raises(TypeError, match="sample"):
-        DOITrainer(loss, object())
-    with pytest.raises(ValueError, match="steps_per_phase"):
-        DOITrainer(loss, MinibatchSampler(problem.td, 4, 0), steps_per_phase=(1, 1))
-    with pytest.raises(ValueError, match="lr groups"):
-        DOITrainer(loss, MinibatchSampler(problem.td, 4, 0), lrs={"critic": 1.0})
+    with pytest.raises(ValueError, match=r"'expert_log_weight' has \d+ non-finite rows of 30"):
+        alternate(loss, MinibatchSampler(td, 30, 0), 1)
+    # ... and with that check off, the update still stops at the non-finite loss, naming it
+    loss = tabular_doi_loss(problem, 3, 0, epsilon=1.0, check_finite=False)
+    with pytest.raises(FloatingPointError, match="DOI: loss_value is nan at iteration 1"):
+        alternate(loss, MinibatchSampler(td, 30, 0), 1)
+
+
+def _fit(loss, sampler, steps: int, lr: float) -> dict:
+    """A plain loop, as the recipe fits c(s) and SMODICE's V_E."""
+    optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+
+    def update(step):
+        return optimize(loss(sampler.sample()), [optimizer], who="fit", where=f"step {step}")
+
+    return train_loop(update, steps, progress=False)
 
 
 def test_smodice_pretraining_and_expert_log_weights(problem):
-    """train_loss on SMODICE's full batch recovers the exact expert ratios; they get stored."""
+    """SMODICE's V_E fitted on its full batch recovers the exact expert ratios; they get
+    stored."""
     mdp = problem.mdp
     reward = tb.smodice_reward(tb.multimodal_expert(mdp), problem.d_o)
     td = tb.transitions_tensordict(mdp, reward=reward)
@@ -254,7 +264,7 @@ def test_smodice_pretraining_and_expert_log_weights(problem):
         def sample(self):
             return td
 
-    hist = train_loss(loss, Full(), 800, lr=0.05, progress=False, device="cpu")
+    hist = _fit(loss, Full(), 800, lr=0.05)
     assert hist["loss_value"][-1] < hist["loss_value"][0]
     log_w = precompute_expert_log_weights(loss, td, chunk_size=7, device="cpu")
     assert log_w.shape == (td.shape[0], 1) and "expert_log_weight" in td.keys()
@@ -275,13 +285,13 @@ def test_state_discriminator_pretraining_learns_the_log_ratio():
 
     disc = TensorDictModule(nn.Linear(1, 1), ["x"], ["logit"])
     loss = StateDiscriminatorLoss(disc, gradient_penalty=0.0)
-    hist = train_loss(loss, Pairs(), 300, lr=0.05, progress=False, device="cpu")
+    hist = _fit(loss, Pairs(), 300, lr=0.05)
     assert hist["step"] == [0, 100, 200, 299]  # every log_every steps from 0, and the last
     assert hist["accuracy"][-1] > 0.8
     assert float(disc.module.weight.detach()) > 0.5  # the logit grows toward the expert mean
 
 
-def test_train_loss_refuses_a_non_finite_loss_naming_entry_and_step():
+def test_an_update_refuses_a_non_finite_loss_naming_entry_and_step():
     class Diverges(nn.Module):
         def __init__(self):
             super().__init__()
@@ -297,36 +307,5 @@ def test_train_loss_refuses_a_non_finite_loss_naming_entry_and_step():
         def sample(self):
             return TensorDict({}, [])
 
-    with pytest.raises(FloatingPointError, match="train_loss: loss_value is inf at step 2"):
-        train_loss(Diverges(), Empty(), 5, progress=False, device="cpu")
-
-
-def test_extract_policy_logs_and_fits_the_weighted_skills(problem, tmp_path):
-    """Weight-proportional BC puts each skill's policy on the actions its weights favour."""
-    s, a = problem.mdp.num_states, problem.mdp.num_actions
-    torch.manual_seed(0)
-    actor = ProbabilisticActor(
-        TensorDictModule(TableActor(s, 2, a), ["observation", "skill"], ["logits"]),
-        in_keys=["logits"],
-        out_keys=["action"],
-        distribution_class=OneHotCategorical,
-    )
-    td = problem.td
-    action = td["action_index"]
-    # skill 0 only on action 0, skill 1 only on the other actions
-    log_w = torch.stack([(action == 0).float(), (action != 0).float()], -1).log()
-    sampler = SkillWeightedSampler(td, log_w, 32, keys=["observation", "action"], seed=0)
-    logger = CSVLogger("bc", log_dir=str(tmp_path))
-    hist = extract_policy(actor, sampler, 120, lr=0.1, progress=False, logger=logger, log_every=50)
-    assert hist["step"] == [0, 50, 100, 119] and list(hist) == ["step", "loss_actor", "lr"]
-    # the rate anneals from lr to 0 over the steps (cosine)
-    cosine = [0.05 * (1 + math.cos(math.pi * k / 120)) for k in (0, 50, 100, 119)]
-    assert hist["lr"] == pytest.approx(cosine)
-    assert hist["loss_actor"][-1] < hist["loss_actor"][0]
-    logged = tmp_path / "bc" / "scalars" / "extraction"
-    assert sorted(p.name for p in logged.iterdir()) == ["loss_actor.csv", "lr.csv"]
-    with torch.no_grad():
-        obs = td["observation"][:1].expand(2, -1)
-        logits = actor.module[0](TensorDict({"observation": obs, "skill": torch.eye(2)}, [2]))
-        best = logits["logits"].argmax(-1)
-    assert best[0] == 0 and best[1] != 0
+    with pytest.raises(FloatingPointError, match="fit: loss_value is inf at step 2"):
+        _fit(Diverges(), Empty(), 5, lr=0.1)
