@@ -127,9 +127,9 @@ def _number(value: Any, path: Path, key: str) -> float:
 
 def load_wandb_run(files_dir: str | os.PathLike) -> RunRecord | None:
     """Read a W&B run's ``files/``: the final scalars from ``wandb-summary.json`` (one scalar
-        per skill, ``<key>/<z>``, gathered into ``[Z]`` lists), the settings from ``config.yaml``,
-        the curves from ``history.json`` when saved. ``None`` when the config is not a DOI run's (the
-    SMODICE baseline's is not)."""
+    per skill, ``<key>/<z>``, gathered into ``[Z]`` lists), the settings from ``config.yaml``,
+    the curves from ``history.json`` when saved. ``None`` when the config is not a DOI run's
+    (the SMODICE baseline's is not)."""
     files_dir = Path(files_dir)
     summary_file, config_file = files_dir / "wandb-summary.json", files_dir / "config.yaml"
     config = _wandb_config(config_file)

@@ -217,6 +217,7 @@ def build_task_data(
     expert_path: Any = None,
     offline_path: Any = None,
     absorbing_states: bool = False,
+    policy_observation: Sequence[int] | None = None,
 ) -> TaskData:
     """The working copy of ``expert`` (D_E) and ``offline`` (D_O) with the projected features.
 
@@ -224,6 +225,7 @@ def build_task_data(
     ``expert_path`` / ``offline_path``: where the datasets were read (named in errors).
     ``absorbing_states``: where D_O has terminated transitions, augment it (and a terminating
     D_E) with absorbing states (module docstring); without terminations nothing changes.
+    ``policy_observation``: the flat-observation indices the policy reads (``None``: all).
     Refuses (naming the key and the files) feature keys missing from or shaped differently in
     the two datasets and flat observations of different widths. D_O without ``"source"`` is
     one source named ``"offline"``.
@@ -292,6 +294,7 @@ def build_task_data(
         expert_path=expert_path,
         offline_path=offline_path,
         num_transitions=n,
+        policy_observation=policy_observation,
     )
 
 

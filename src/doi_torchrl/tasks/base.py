@@ -120,8 +120,8 @@ class Task:
             expert_path=self.expert_path,
             offline_path=self.offline_path,
             absorbing_states=absorbing_states,
+            policy_observation=self.policy_observation,
         )
-        data.policy_observation = self.policy_observation
         self.stats(data)
         return data
 
