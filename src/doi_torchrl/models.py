@@ -4,6 +4,7 @@ input inside, so the statistics travel with every saved or exported policy."""
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 
@@ -49,6 +50,30 @@ def mlp(in_features: int, out_features: int, hidden: Sequence[int] = (256, 256))
         num_cells=list(hidden),
         activation_class=nn.ReLU,
     )
+
+
+@functools.cache
+def _bernoulli_is_uniform_threshold() -> bool:
+    """Whether this torch's CPU ``bernoulli_(q)`` draws ``rand(float64) < q`` (its default
+    kernel; the MKL one, used on Intel CPUs, draws its own stream). Probed once, on a private
+    generator."""
+    gen = torch.Generator().manual_seed(0)
+    mask = torch.empty(1024).bernoulli_(0.5, generator=gen)
+    gen.manual_seed(0)
+    uniform = torch.rand(1024, generator=gen, dtype=torch.float64)
+    return torch.equal(mask, (uniform < 0.5).float())
+
+
+def dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """``nn.functional.dropout(x, p, training=True)``, the same draws and the same result. On
+    the CPU, where ``bernoulli_`` is a threshold on uniform doubles, the mask is drawn as those
+    doubles (``torch.rand``, cheaper than ``bernoulli_``), then scaled and applied as ``dropout``
+    does: ``x * (mask / (1 - p))``."""
+    if x.device.type != "cpu" or not _bernoulli_is_uniform_threshold():
+        return nn.functional.dropout(x, p, training=True)
+    keep = 1.0 - p
+    noise = (torch.rand(x.shape, dtype=torch.float64) < keep).to(x.dtype)
+    return x * noise.div_(keep)
 
 
 class SkillEnsembleMLP(nn.Module):
@@ -113,7 +138,7 @@ class SkillEnsembleMLP(nn.Module):
         """ReLU, then dropout in training mode."""
         h = torch.relu(h)
         if self.dropout and self.training:
-            h = nn.functional.dropout(h, self.dropout, training=True)
+            h = dropout(h, self.dropout)
         return h
 
     def _forward_every_member(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:

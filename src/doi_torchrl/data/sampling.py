@@ -12,44 +12,29 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
-from torchrl.data.replay_buffers.samplers import Sampler
 
 from doi_torchrl.device import resolve_device
 
-__all__ = ["PairedSampler", "SkillWeightedSampler", "TransitionSampler"]
+__all__ = ["PairedSampler", "SkillWeightedSampler", "TransitionSampler", "take_rows"]
 
 
-class _SubsetSampler(Sampler):
-    """A TorchRL sampler drawing uniformly, with replacement, from fixed row indices."""
-
-    def __init__(self, indices: torch.Tensor) -> None:
-        super().__init__()
-        self.indices = torch.as_tensor(indices, dtype=torch.int64).reshape(-1)
-
-    def sample(self, storage: Any, batch_size: int) -> tuple[torch.Tensor, dict]:
-        pick = torch.randint(self.indices.numel(), (batch_size,), generator=self._rng)
-        return self.indices[pick], {}
-
-    def _empty(self) -> None: ...
-
-    def dumps(self, path: Any) -> None: ...
-
-    def loads(self, path: Any) -> None: ...
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None: ...
+def take_rows(td: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+    """``td[index]`` for a 1-D int64 ``index``: the same rows, keys and order, gathered with one
+    ``index_select`` per leaf (a plain row copy, cheaper than advanced indexing)."""
+    return td.apply(lambda x: x.index_select(0, index), batch_size=index.shape)
 
 
 class TransitionSampler:
     """Batches ``[B]`` of uniformly drawn transitions, with an independently drawn ``"initial"``
     sub-batch ``[B]`` of episode-start rows.
 
+    The draws are those of a TorchRL ``TensorDictReplayBuffer`` over a ``TensorStorage`` of
+    ``td`` with a ``RandomSampler`` and ``generator`` (``torch.randint(0, N, (B,))``), then, for
+    ``"initial"``, ``torch.randint(K, (B,))`` into the K episode starts, both from the one
+    generator; only the sampled rows are read (:func:`take_rows`).
+
     Args:
-        td: the dataset's TensorDict (batch ``[N]``), wrapped in TorchRL's ``TensorStorage``
-            without a copy: only the sampled rows are read.
+        td: the dataset's TensorDict (batch ``[N]``, possibly memory-mapped), not copied.
         batch_size: B.
         initial_indices: row indices of the episode starts (``is_init``).
         initial_keys: the keys copied into ``"initial"``.
@@ -82,28 +67,22 @@ class TransitionSampler:
             seed = int(torch.randint(0, 2**62, (), dtype=torch.int64))
         self.generator = torch.Generator().manual_seed(seed)
         self.storage_td = td if keys is None else td.select(*keys, strict=True)
-        self._buffer = TensorDictReplayBuffer(
-            storage=TensorStorage(self.storage_td),
-            sampler=RandomSampler(),
-            batch_size=batch_size,
-            generator=self.generator,
-        )
-        self._initial: TensorDictReplayBuffer | None = None
+        self._initial_td: TensorDictBase | None = None
         if with_initial:
             if initial_indices is None or len(initial_indices) == 0:
                 raise ValueError("with_initial=True needs episode-start rows (is_init)")
-            self._initial = TensorDictReplayBuffer(
-                storage=TensorStorage(td.select(*initial_keys, strict=True)),
-                sampler=_SubsetSampler(initial_indices),
-                batch_size=batch_size,
-                generator=self.generator,
-            )
+            self._initial_td = td.select(*initial_keys, strict=True)
+            self._initial_rows = torch.as_tensor(initial_indices, dtype=torch.int64).reshape(-1)
 
     def sample(self) -> TensorDictBase:
         """One batch ``[B]`` on ``self.device``."""
-        batch = self._buffer.sample()
-        if self._initial is not None:
-            batch.set("initial", self._initial.sample().exclude("index"))
+        size, gen = (self.batch_size,), self.generator
+        index = torch.randint(0, self.storage_td.shape[0], size, generator=gen)
+        batch = take_rows(self.storage_td, index)
+        batch.set("index", index)
+        if self._initial_td is not None:
+            pick = torch.randint(self._initial_rows.numel(), size, generator=gen)
+            batch.set("initial", take_rows(self._initial_td, self._initial_rows[pick]))
         return batch.to(self.device, non_blocking=True)
 
 
@@ -169,6 +148,10 @@ class SkillWeightedSampler:
         self.weights = torch.softmax(log_w, dim=0) * log_w.shape[0]
         cdf = torch.cumsum(self.weights.T.double(), dim=1)  # [Z, N], computed once
         self.cdf = (cdf / cdf[:, -1:]).contiguous()
+        # every batch's skill-major one-hot and unit weights (copied into each batch)
+        skills = torch.arange(self.num_skills).repeat_interleave(self.per_skill)
+        self._skill = torch.nn.functional.one_hot(skills, self.num_skills).float()
+        self._weight = torch.ones(skills.shape[0], 1)
 
     def sample(self) -> TensorDictBase:
         """A batch ``[B]`` with the actor's keys, a one-hot ``"skill"`` ``[B, Z]`` and a
@@ -177,11 +160,9 @@ class SkillWeightedSampler:
         u = torch.rand(z_count, per_skill, generator=self.generator, dtype=torch.float64)
         # inverse CDF: the first row whose CDF exceeds u, so rows of weight 0 are never drawn
         rows = torch.searchsorted(self.cdf, u, right=True).clamp_max(self.cdf.shape[1] - 1)
-        rows = rows.reshape(-1)
-        skills = torch.arange(z_count).repeat_interleave(per_skill)
-        batch = self.data[rows].clone()
-        batch.set("skill", torch.nn.functional.one_hot(skills, z_count).float())
-        batch.set("weight", torch.ones(rows.shape[0], 1))
+        batch = take_rows(self.data, rows.reshape(-1))
+        batch.set("skill", self._skill.clone())
+        batch.set("weight", self._weight.clone())
         return batch.to(self.device)
 
     def state_dict(self) -> dict[str, Any]:

@@ -97,7 +97,9 @@ def check_finite_batch(
 
     Only floating-point tensors present in ``tensordict`` are checked. In ``log_keys``
     (log-weights) ``-inf`` is allowed and only NaN/+inf are refused. A row is a leading-dimension
-    slice. One flag per key is read back; the counts only for a batch that fails.
+    slice. One reduction per key and one read-back decide a clean batch: a sum is finite
+    unless an entry is NaN/inf (an overflowing sum of finite entries only sends the batch on to
+    the exact per-row counts, which find nothing to refuse); the counts are read only then.
     """
     log_keys = {prefixed((), k) for k in log_keys}
     tensors = []
@@ -110,9 +112,10 @@ def check_finite_batch(
         return
     # x < inf is False for NaN and +inf and True for -inf (a log-weight of weight 0)
     flags = [
-        (x < math.inf).all() if is_log else torch.isfinite(x).all() for _, x, is_log in tensors
+        torch.where((x < math.inf).all(), 0.0, math.nan) if is_log else x.sum()
+        for _, x, is_log in tensors
     ]
-    if bool(torch.stack(flags).all()):
+    if bool(torch.isfinite(torch.stack(flags)).all()):
         return
     checked: list[tuple[NestedKey, int, bool]] = []
     counts: list[torch.Tensor] = []
