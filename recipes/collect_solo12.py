@@ -12,15 +12,12 @@ and prints a per-source table. Configuration: ``recipes/config/collect_solo12.ya
 from __future__ import annotations
 
 import os
-import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 
 from doi_torchrl.collect import collect_datasets
 from doi_torchrl.io import DirLock

@@ -18,6 +18,6 @@ def data_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def recipe():
-    """``recipes/doi.py``, the code ``recipes/doi_solo12.py`` runs, imported as a module; runs
-    compose ``doi_solo12``'s config."""
+    """``recipes/doi.py`` (which ``recipes/doi_solo12.py`` links to), imported as a module; runs
+    compose its config ``doi``."""
     return load_recipe()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -26,7 +27,7 @@ import torch
 
 import doi_torchrl.config  # noqa: F401  (registers the recipes' structured configs with Hydra)
 from doi_torchrl.config import ConfigError
-from doi_torchrl.io import ReadBackError
+from doi_torchrl.io import LockedError, ReadBackError
 from support.recipes import (
     DOI_RECIPE,
     FAST,
@@ -399,7 +400,9 @@ def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None
 
 
 # ------------------------------------------------------------------------- two processes
-def test_second_run_into_a_held_out_dir_is_refused_and_the_first_finishes(data_dir, tmp_path):
+def test_second_run_into_a_held_out_dir_is_refused_and_the_first_finishes(
+    recipe, data_dir, tmp_path
+):
     """While a run works in out_dir, a second run there (the same config, or overwrite=true with
     another) fails at once naming the folder and the holder; the first finishes untouched. The
     first is paused (SIGSTOP) while the second tries, so it cannot finish in between: a paused
@@ -409,21 +412,11 @@ def test_second_run_into_a_held_out_dir_is_refused_and_the_first_finishes(data_d
     try:
         wait_for(out_dir / "config.json", first)
         first.send_signal(signal.SIGSTOP)
-        second = [f"data_dir={data_dir}", f"out_dir={out_dir}", *FAST]
+        second = tiny_overrides(data_dir, out_dir, "logger=none", *FAST)
+        message = f"run folder '{out_dir}' is in use by another running process (pid {first.pid})"
         for extra in ([], ["overwrite=true", "epsilon=2"]):  # the same config, then overwrite
-            proc = subprocess.run(
-                [sys.executable, str(RECIPE), "preset=tiny", "logger=none", *second, *extra],
-                cwd=tmp_path,
-                env=recipe_env(tmp_path),
-                capture_output=True,
-                text=True,
-                timeout=120,
-            )
-            assert proc.returncode != 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-            message = (
-                f"run folder '{out_dir}' is in use by another running process (pid {first.pid})"
-            )
-            assert message in proc.stdout + proc.stderr, proc.stdout[-2000:] + proc.stderr[-2000:]
+            with pytest.raises(LockedError, match=re.escape(message)):  # this process tries
+                recipe.run(compose_cfg([*second, *extra]))
             assert json.loads((out_dir / "config.json").read_text())["epsilon"] == 1.0
         first.send_signal(signal.SIGCONT)
         output, _ = first.communicate(timeout=600)

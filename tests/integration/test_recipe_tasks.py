@@ -57,7 +57,7 @@ def minari_args(expert: str, offline: str, out_dir: Path) -> list[str]:
     ]
 
 
-def test_minari_task_end_to_end(minari_pair, tmp_path):
+def test_minari_task_end_to_end(recipe, minari_pair, tmp_path, monkeypatch, capsys):
     from doi_torchrl.data import from_minari
     from doi_torchrl.models import load_policy
 
@@ -111,44 +111,59 @@ def test_minari_task_end_to_end(minari_pair, tmp_path):
     assert len(caches) == 1
     assert not list(root.rglob("expert_ratios*"))
 
-    # the same command again: the run is finished, its files are kept as they are
+    # the same config again (in this process): the run is finished, its files are kept as they
+    # are; another config in the same out_dir is refused, naming the key
+    monkeypatch.chdir(tmp_path)
     written = (out_dir / "metrics.json").read_bytes()
-    again = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
-    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
-    assert "is finished: its metrics.json and exports are kept" in again.stdout
+    in_process(recipe, root, monkeypatch, *minari_args(expert_id, offline_id, out_dir))
+    assert "is finished: its metrics.json and exports are kept" in capsys.readouterr().out
     assert (out_dir / "metrics.json").read_bytes() == written
-    # another config in the same out_dir is refused, naming the key
-    other = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir), "epsilon=2")
-    assert other.returncode != 0 and "epsilon" in other.stdout + other.stderr
+    with pytest.raises(FileExistsError, match="epsilon"):
+        in_process(
+            recipe, root, monkeypatch, *minari_args(expert_id, offline_id, out_dir), "epsilon=2"
+        )
 
 
-def test_minari_task_refusals(minari_pair, tmp_path):
+def in_process(recipe, root: Path, monkeypatch, *args: str) -> dict:
+    """The recipe run in this process (as ``run_doi`` runs it, without starting Python)."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return recipe.run(compose_doi(["preset=tiny", "logger=none", "progress=false", *args]))
+
+
+def compose_doi(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name="doi", overrides=overrides)
+
+
+def test_minari_task_refusals(recipe, minari_pair, tmp_path, monkeypatch):
     root, expert_id, offline_id = minari_pair
+    monkeypatch.chdir(tmp_path)
     out_dir = tmp_path / "run"
-    # a task=minari without its datasets: Hydra names the missing key, nothing is written
-    proc = run_doi(tmp_path, root, "task=minari", f"out_dir={out_dir}")
-    assert proc.returncode != 0 and "task.offline" in proc.stdout + proc.stderr
+    # a task=minari without its datasets: the config names the missing key, nothing is written
+    with pytest.raises(ConfigError, match="task.offline must name a dataset"):
+        in_process(recipe, root, monkeypatch, "task=minari", f"out_dir={out_dir}")
     assert not out_dir.exists()
     # an id that is not in the local store is refused by name; nothing is downloaded
-    proc = run_doi(
-        tmp_path,
-        root,
-        "task=minari",
-        "task.offline=none/missing-v0",
-        f"task.expert={expert_id}",
-        f"out_dir={out_dir}",
-        *MINARI_FAST,
-    )
-    assert proc.returncode != 0
-    assert "none/missing-v0" in proc.stderr and "not in the local Minari store" in proc.stderr
+    with pytest.raises(Exception, match="none/missing-v0.*not in the local Minari store"):
+        in_process(
+            recipe,
+            root,
+            monkeypatch,
+            "task=minari",
+            "task.offline=none/missing-v0",
+            f"task.expert={expert_id}",
+            f"out_dir={out_dir}",
+            *MINARI_FAST,
+        )
     # a feature key the data does not have
-    proc = run_doi(
-        tmp_path,
-        root,
-        *minari_args(expert_id, offline_id, tmp_path / "run2"),
-        "task.skill_features=[no_such_key]",
-    )
-    assert proc.returncode != 0 and "no_such_key" in proc.stderr
+    with pytest.raises(Exception, match="no_such_key"):
+        in_process(
+            recipe,
+            root,
+            monkeypatch,
+            *minari_args(expert_id, offline_id, tmp_path / "run2"),
+            "task.skill_features=[no_such_key]",
+        )
 
 
 def test_feature_spec_forms():
@@ -162,7 +177,7 @@ def test_feature_spec_forms():
         feature_spec(["velocity"], "task.skill_features", keys)
 
 
-def test_task_name_is_checked(tmp_path):
+def test_task_name_is_checked(recipe, tmp_path):
     """An unknown task is refused before anything is written, naming the registered ones."""
     from doi_torchrl.tasks import TASKS, task_class
 
@@ -170,14 +185,8 @@ def test_task_name_is_checked(tmp_path):
     with pytest.raises(ConfigError, match="task.name must be one of minari | pointmaze | solo12"):
         task_class("maze9")
     out = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, str(DOI), "task.name=maze9", "preset=tiny", f"out_dir={out}"],
-        capture_output=True,
-        text=True,
-        env=recipe_env(tmp_path),
-        timeout=300,
-    )
-    assert proc.returncode != 0 and "task.name must be one of" in proc.stderr
+    with pytest.raises(ConfigError, match="task.name must be one of"):
+        recipe.run(compose_doi(["task.name=maze9", "preset=tiny", f"out_dir={out}"]))
     assert not out.exists()
 
 
@@ -203,14 +212,9 @@ def test_doi_solo12_is_the_recipe_and_keeps_solo12_signatures():
     assert "task" not in solo and "method" not in solo and "logger" not in solo
     assert smodice["method"] == "smodice" and smodice["num_skills"] == 1 and "task" not in smodice
     assert maze["task"]["name"] == "pointmaze" and "method" not in maze
-    assert str(doi.default_out_dir(validate_config(compose_solo(base)))).startswith(
+    assert str(doi.default_out_dir(validate_config(compose_doi(base)))).startswith(
         "outputs/doi_solo12/tiny/eps1.0-z3-"
     )
-
-
-def compose_solo(overrides):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(config_name="doi", overrides=overrides)
 
 
 def test_minari_default_out_dir_names_the_datasets():
@@ -269,11 +273,12 @@ def test_pointmaze_task_end_to_end(tmp_path):
     assert card["obs_dim"] == 8
 
 
-def test_pointmaze_collection_waits_for_the_data_cache_lock(tmp_path):
+def test_pointmaze_collection_waits_for_the_data_cache_lock(tmp_path, monkeypatch, capsys):
     """A job that finds another one collecting into the same store waits for it, then reads
     its datasets instead of collecting again."""
     from doi_torchrl.collect.pointmaze import dataset_ids
     from doi_torchrl.io import DirLock
+    from doi_torchrl.tasks.pointmaze import ensure_pointmaze_datasets
 
     root = tmp_path / "store"
     namespace = root / "doi_torchrl" / "pointmaze"
@@ -303,12 +308,11 @@ def test_pointmaze_collection_waits_for_the_data_cache_lock(tmp_path):
     assert proc.returncode == 0, err[-3000:]
     assert "collecting the PointMaze datasets (tiny, seed 3)" in out
     assert str(dataset_ids("tiny", 3)) in out
-    # a second job finds them and collects nothing
-    again = subprocess.run(
-        [sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True
-    )
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "collecting" not in again.stdout and str(dataset_ids("tiny", 3)) in again.stdout
+    # a second job (this process) finds them and collects nothing
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    capsys.readouterr()
+    assert ensure_pointmaze_datasets("tiny", 3) == dataset_ids("tiny", 3)
+    assert "collecting" not in capsys.readouterr().out
 
 
 def test_pointmaze_quick_calibration_leaves_other_tasks_and_presets_alone():

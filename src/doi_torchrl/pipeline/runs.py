@@ -2,10 +2,11 @@
 
 :func:`open_run_dir` refuses a non-empty folder holding no run unless ``overwrite``, takes the
 folder's OS lock (:class:`doi_torchrl.io.DirLock`: a second run fails at once naming the holder's
-pid) and compares ``config.json`` (:func:`run_signature`) with the new one: the same resumes;
-another replaces a run without progress (no checkpoint, no ``metrics.json``) and is refused
-otherwise unless ``overwrite``, as is an unreadable ``config.json``. Replacing removes only what
-the project writes (:data:`_RUN_ENTRIES`); a user's other files stay.
+pid) and compares ``config.json`` (the recipe's run signature: its resolved config minus the
+keys that leave results alone) with the new one: the same resumes; another replaces a run
+without progress (no checkpoint, no ``metrics.json``) and is refused otherwise unless
+``overwrite``, as is an unreadable ``config.json``. Replacing removes only what the project
+writes (:data:`_RUN_ENTRIES`); a user's other files stay.
 """
 
 from __future__ import annotations
@@ -16,10 +17,9 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from omegaconf import OmegaConf
 from torchrl.record.loggers import CSVLogger, WandbLogger
 
-from doi_torchrl.config import NON_RESULT_KEYS, RunConfig
+from doi_torchrl.config import RunConfig
 from doi_torchrl.data import DatasetError
 from doi_torchrl.data.stamp import dataset_root, dataset_stamp, stamp_changes
 from doi_torchrl.device import resolve_device  # noqa: F401  (re-exported for the recipes)
@@ -40,7 +40,6 @@ __all__ = [
     "make_logger",
     "open_run_dir",
     "resolve_device",
-    "run_signature",
     "wandb_configured",
 ]
 
@@ -60,12 +59,6 @@ _RUN_ENTRIES = (
     "wandb",
     "config.json",
 )
-
-
-def run_signature(cfg: Any) -> dict:
-    """The resolved config minus :data:`NON_RESULT_KEYS`: what ``config.json`` records."""
-    resolved = cfg if isinstance(cfg, dict) else OmegaConf.to_container(cfg, resolve=True)
-    return {k: v for k, v in resolved.items() if k not in NON_RESULT_KEYS}
 
 
 def _user_entries(out_dir: Path) -> list[str]:
