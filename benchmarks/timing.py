@@ -26,10 +26,15 @@ def median_ms(step: Callable[[], object], reps: int, warmup: int, device: torch.
     return 1e3 * statistics.median(times)
 
 
-def parse_benchmark_args(description: str) -> tuple[argparse.Namespace, torch.device]:
+def parse_benchmark_args(
+    description: str, extra: Callable[[argparse.ArgumentParser], None] | None = None
+) -> tuple[argparse.Namespace, torch.device]:
     """The benchmarks' common options: ``--quick`` (fewer repetitions), ``--device`` (CUDA when
-    present) and ``--threads`` (torch threads, 0: the default), applied before returning."""
+    present) and ``--threads`` (torch threads, 0: the default), applied before returning;
+    ``extra(parser)`` adds a benchmark's own."""
     parser = argparse.ArgumentParser(description=description)
+    if extra is not None:
+        extra(parser)
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")

@@ -37,6 +37,7 @@ import dataclasses
 import os
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import hydra
@@ -92,6 +93,7 @@ from doi_torchrl.tasks.base import Evaluation
 from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import (
     Checkpoint,
+    compiled,
     optimize,
     precompute_expert_log_weights,
     train_loop,
@@ -151,11 +153,14 @@ def make_task(cfg: DOIRecipeConfig, device) -> Task:
 
 def run_signature(dict_cfg: DictConfig) -> dict:
     """What ``config.json`` records: the resolved config minus the keys that leave the results
-    alone; SOLO12's DOI runs without ``task`` and ``method``, as they had before both existed."""
+    alone; SOLO12's DOI runs without ``task`` and ``method``, and eager runs without ``compile``,
+    as they had before these existed."""
     resolved = OmegaConf.to_container(dict_cfg, resolve=True)
     signature = {k: v for k, v in resolved.items() if k not in NON_RESULT_KEYS}
     if signature.get("method") == "doi":
         signature.pop("method")
+    if signature.get("compile") is False:
+        signature.pop("compile")
     if signature.get("task", {}).get("name") == "solo12":
         signature.pop("task")
     return signature
@@ -208,6 +213,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
         gradient_penalty=GRADIENT_PENALTY,
         device=device,
         cache_dir=task.cache_dir,
+        compile=cfg.compile,
     )
     ratios = cache.load() or cache.save(
         fit_expert_ratios(
@@ -218,6 +224,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
             device=device,
             logger=logger,
             progress=cfg.progress,
+            compile=cfg.compile,
         )
     )
     data.offline_td.set(EXPERT_LOG_WEIGHT, ratios.log_weights)
@@ -238,6 +245,7 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
             progress=cfg.progress,
             checkpoint=checkpoint,
             resume=resumed,
+            compile=cfg.compile,
         )
         log_eta = dataset_skill_log_weights(loss, data.offline_td, device=device)
         lap("doi")
@@ -290,10 +298,13 @@ def fit_expert_ratios(
     device: torch.device | str = "cpu",
     logger=None,
     progress: bool = True,
+    compile: bool = False,
 ) -> ExpertRatios:
     """Stages 1-2: c(s), expert vs offline states on ``"expert_features"`` (WGAN-GP penalty),
     then SMODICE's V_E (KL dual, eq. 11) on R_E = logit c(s); returns whole-dataset log η_Ẽ.
-    Sizes are ``P``'s, the networks and samplers seeded from ``seed``."""
+    Sizes are ``P``'s, the networks and samplers seeded from ``seed``; ``compile``: SMODICE's
+    loss (forward and backward) through ``torch.compile`` (c(s) stays eager: its gradient
+    penalty's double backward does not compile, and the rest gains nothing)."""
     td = data.offline_td
     torch.manual_seed(seed)
 
@@ -309,7 +320,8 @@ def fit_expert_ratios(
             td, P.batch_size, keys=feats, with_initial=False, seed=seed + 1, device=device
         ),
     )
-    disc_optim = torch.optim.Adam(disc_loss.parameters(), lr=P.lr)
+    # foreach: the multi-tensor Adam, on the CPU the same numbers as the default loop, fewer calls
+    disc_optim = torch.optim.Adam(disc_loss.parameters(), lr=P.lr, foreach=True)
 
     def disc_update(step: int):
         out = disc_loss(pairs.sample())
@@ -346,10 +358,14 @@ def fit_expert_ratios(
         seed=seed + 2,
         device=device,
     )
-    smodice_optim = torch.optim.Adam(smodice.parameters(), lr=P.lr, weight_decay=VALUE_WEIGHT_DECAY)
+    smodice_optim = torch.optim.Adam(
+        smodice.parameters(), lr=P.lr, weight_decay=VALUE_WEIGHT_DECAY, foreach=True
+    )
+
+    smodice_forward = compiled(smodice, enabled=compile, what="SMODICE")
 
     def smodice_update(step: int):
-        out = smodice(sampler.sample())
+        out = smodice_forward(sampler.sample())
         return optimize(out, [smodice_optim], who="SMODICE", where=f"step {step}")
 
     smodice_history = train_loop(
@@ -385,12 +401,14 @@ def fit_doi(
     progress: bool = True,
     checkpoint: Path,
     resume: bool = False,
+    compile: bool = False,
 ) -> tuple[DOILoss, dict[str, list]]:
     """Stage 3, Algorithm 1, on ``data.offline_td`` with its ``expert_log_weight``: each
     iteration runs a few Adam steps of each phase on fresh batches (V_z: eq. 11 with R_z of
     eq. 14; q(z|s): Lemma 3.3; μ_z: the KL constraint), saving ``checkpoint`` every
     ``P.checkpoint_every`` iterations and at the end; with ``resume``, continues from it
-    exactly. Returns the loss and the history."""
+    exactly; ``compile``: each phase's loss through ``torch.compile``. Returns the loss and the
+    history."""
     loss = build_doi_loss(data, doi, P, gamma=gamma, seed=seed).to(device)
     sampler = TransitionSampler(
         data.offline_td,
@@ -404,12 +422,19 @@ def fit_doi(
     rates = {"value": P.lr, "discriminator": P.skill_disc_lr, "multiplier": P.multiplier_lr}
     optimizers = {  # one Adam per phase with parameters (a fixed multiplier has none)
         term: torch.optim.Adam(
-            params, lr=rates[term], weight_decay=VALUE_WEIGHT_DECAY if term == "value" else 0.0
+            params,
+            lr=rates[term],
+            weight_decay=VALUE_WEIGHT_DECAY if term == "value" else 0.0,
+            foreach=True,
         )
         for term, params in loss.module_parameters().items()
         if params
     }
     phases = [(t, getattr(P.steps_per_phase, t)) for t in TERMS if t in optimizers]
+    phase_loss = {  # the loss of one phase's terms
+        term: compiled(partial(loss.compute, terms=(term,)), enabled=compile, what=f"DOI {term}")
+        for term, _ in phases
+    }
     state = Checkpoint(
         checkpoint,
         modules={"loss": loss},
@@ -426,7 +451,7 @@ def fit_doi(
         for term, steps in phases:
             for _ in range(steps):
                 out = optimize(
-                    loss.compute(sampler.sample(), (term,)),
+                    phase_loss[term](sampler.sample()),
                     [optimizers[term]],
                     who="DOI",
                     where=f"iteration {step + 1}",
@@ -485,7 +510,7 @@ def fit_policy(
     """Stage 4, Lemma 3.2: weighted BC of a fresh π(a|s, z) (one network per skill, dropout
     while fitting) on the fixed log-weights ``[N, Z]`` of D_O's transitions (the s_abs rows
     after them are not transitions), with fused Adam cosine-annealed from ``preset.lr`` to 0;
-    returns the actor in ``eval()`` mode."""
+    returns the actor in ``eval()`` mode (eager: compiled, its dropout makes a step slower)."""
     transitions = data.transitions_td
     torch.manual_seed(seed)
     actor = make_skill_actor(data, log_weights.shape[1], P.hidden, extraction).to(device)

@@ -91,6 +91,9 @@ class RunConfig:
     out_dir: str | None = None  # the run folder (null: a default path from the config)
     overwrite: bool = False  # replace what the project wrote in out_dir by another config's run
     progress: bool = True  # tqdm progress bars
+    # torch.compile SMODICE's and the DOI phases' losses (forward and backward; c(s) and BC stay
+    # eager): the same updates up to float rounding, after a warm-up that compiles each one
+    compile: bool = False
 
     def errors(self) -> list[str]:
         errors = []

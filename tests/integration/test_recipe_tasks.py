@@ -200,7 +200,8 @@ def _load(path: Path, name: str):
 def test_doi_solo12_is_the_recipe_and_keeps_solo12_signatures():
     """``recipes/doi_solo12.py`` is ``recipes/doi.py`` (a link: one file, its default task
     SOLO12); a SOLO12 DOI run's config.json holds neither ``task`` nor ``method`` (so run
-    folders made before either existed resume), other tasks and SMODICE record theirs."""
+    folders made before either existed resume), other tasks and SMODICE record theirs; an
+    eager run holds no ``compile``, a compiled one records it."""
     alias = REPO / "recipes" / "doi_solo12.py"
     assert alias.is_symlink() and alias.resolve() == DOI.resolve()
     doi = _load(DOI, "doi_recipe_tasks")
@@ -209,7 +210,9 @@ def test_doi_solo12_is_the_recipe_and_keeps_solo12_signatures():
         solo = doi.run_signature(compose(config_name="doi", overrides=base))
         smodice = doi.run_signature(compose(config_name="doi", overrides=[*base, "method=smodice"]))
         maze = doi.run_signature(compose(config_name="doi", overrides=[*base, "task=pointmaze"]))
+        compiled = doi.run_signature(compose(config_name="doi", overrides=[*base, "compile=true"]))
     assert "task" not in solo and "method" not in solo and "logger" not in solo
+    assert "compile" not in solo and compiled == {**solo, "compile": True}
     assert smodice["method"] == "smodice" and smodice["num_skills"] == 1 and "task" not in smodice
     assert maze["task"]["name"] == "pointmaze" and "method" not in maze
     assert str(doi.default_out_dir(validate_config(compose_doi(base)))).startswith(

@@ -312,6 +312,23 @@ def test_expert_ratios_on_absorbing_states_and_their_cache(tmp_path, recipe_modu
     torch.testing.assert_close(cached.log_weights, r_on.log_weights)
 
 
+def test_compiled_ratios_have_their_own_cache_entry(tmp_path):
+    """Compiled SMODICE rounds otherwise than eager: its ratios are cached apart."""
+    data = _task_data(False)
+    eager = _cache(data, tmp_path).path
+    compiled = ExpertRatioCache(
+        data,
+        _PRESET,
+        gamma=0.9,
+        seed=0,
+        gradient_penalty=10.0,
+        device="cpu",
+        cache_dir=tmp_path,
+        compile=True,
+    ).path
+    assert compiled != eager and compiled.parent == eager.parent
+
+
 def test_the_cache_key_holds_the_datasets_content(tmp_path):
     """Two datasets with the same card but other file contents get their own cache entries."""
     folders = []

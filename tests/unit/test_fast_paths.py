@@ -1,7 +1,8 @@
 """The per-step fast paths give bit-identical results to the ways they replace: the samplers'
 batches (TorchRL's ``TensorDictReplayBuffer``, advanced indexing, per-batch one-hot) and the
-per-skill networks' dropout (``nn.functional.dropout``), compared with ``torch.equal``; the losses'
-finite check accepts and refuses the batches it did."""
+per-skill networks' dropout (``nn.functional.dropout``), the multi-tensor Adam (the default
+loop), compared with ``torch.equal``; the losses' finite check accepts and refuses the batches it
+did."""
 
 from __future__ import annotations
 
@@ -248,3 +249,25 @@ def test_finite_check_accepts_and_refuses_as_before(key, value):
     else:
         with pytest.raises(ValueError, match=r"who: batch key .* has 1 non-finite rows of 8"):
             check_finite_batch("who", td, keys, log_keys=log_keys)
+
+
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-4])
+def test_foreach_adam_takes_the_default_steps(weight_decay):
+    """The recipe's Adam (``foreach=True``) moves the parameters exactly as the CPU default."""
+    nets = []
+    for foreach in (None, True):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(7, 32), torch.nn.ReLU(), torch.nn.Linear(32, 3))
+        opt = torch.optim.Adam(
+            net.parameters(), lr=1e-2, weight_decay=weight_decay, foreach=foreach
+        )
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(25):
+            x = torch.randn(64, 7, generator=gen)
+            loss = net(x).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        nets.append(net)
+    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert torch.equal(a, b)

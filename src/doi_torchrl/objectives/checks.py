@@ -100,6 +100,8 @@ def check_finite_batch(
     slice. One reduction per key and one read-back decide a clean batch: a sum is finite
     unless an entry is NaN/inf (an overflowing sum of finite entries only sends the batch on to
     the exact per-row counts, which find nothing to refuse); the counts are read only then.
+    Under ``torch.compile`` the check is one assertion per key in the graph (no read-back):
+    a ``RuntimeError`` with the same message, without the counts.
     """
     log_keys = {prefixed((), k) for k in log_keys}
     tensors = []
@@ -109,6 +111,12 @@ def check_finite_batch(
             continue
         tensors.append((key, x, prefixed((), key) in log_keys))
     if not tensors:
+        return
+    if torch.compiler.is_compiling():  # no read-back inside a compiled graph: an assert per key
+        for key, x, is_log in tensors:
+            ok = (x < math.inf).all() if is_log else torch.isfinite(x).all()
+            what = "NaN/+inf" if is_log else "NaN/inf"
+            torch._assert_async(ok, f"{who}: batch key {key!r} has non-finite rows ({what})")
         return
     # x < inf is False for NaN and +inf and True for -inf (a log-weight of weight 0)
     flags = [

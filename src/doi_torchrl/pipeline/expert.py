@@ -117,7 +117,8 @@ class ExpertRatioCache:
     """The file ``cache_dir/expert_ratios-<key>.pt`` holding a dataset pair's
     :class:`ExpertRatios`, keyed by every setting they depend on (``preset``'s sizes, γ, the
     seed, the gradient penalty, the expert features' statistics, absorbing states; not ε), the
-    data's content and the numerics (device, thread count); ``cache_dir=None``: no cache.
+    data's content and the numerics (device, thread count, ``compile``); ``cache_dir=None``: no
+    cache.
     Ratios computed while the thread policy changed the thread count are not saved."""
 
     def __init__(
@@ -130,6 +131,7 @@ class ExpertRatioCache:
         gradient_penalty: float,
         device: torch.device | str,
         cache_dir: str | os.PathLike | None,
+        compile: bool = False,
     ) -> None:
         settings = dict(
             batch_size=preset.batch_size,
@@ -147,6 +149,8 @@ class ExpertRatioCache:
             settings["absorbing_states"] = True
         # sums depend on the device and thread count: read only ratios computed as this run would
         settings["numerics"] = numerics_signature(device)
+        if compile:  # compiled kernels round otherwise (eager runs keep their cached ratios)
+            settings["compile"] = True
         self.data = data
         self.path = None
         if cache_dir is not None:

@@ -1,7 +1,8 @@
-"""What every trainer shares: :func:`optimize` (one update step) and :func:`train_loop`
+"""What every trainer shares: :func:`optimize` (one update step), :func:`train_loop`
 (progress bar, logging, history, the thread governor's tick) around a trainer's ``update``
-closure. ``loss_*`` entries are minimised; every other entry is metadata, a 0-d tensor or a
-``[Z]`` one logged as the scalars ``name/<z>``.
+closure, and :func:`compiled` (``torch.compile`` of a loss, with an eager fallback).
+``loss_*`` entries are minimised; every other entry is metadata, a 0-d tensor or a ``[Z]`` one
+logged as the scalars ``name/<z>``.
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from torch._dynamo.exc import TorchDynamoException
 
 from doi_torchrl import threads
 from doi_torchrl.progress import progress_bar
 
-__all__ = ["optimize", "train_loop"]
+__all__ = ["compiled", "optimize", "train_loop"]
 
 Metrics = Mapping[str, torch.Tensor]
 
@@ -47,6 +49,29 @@ def optimize(
         for optimizer in optimizers:
             optimizer.step()
     return out.detach()
+
+
+def compiled(fn: Callable, *, enabled: bool, what: str) -> Callable:
+    """``torch.compile(fn)`` when ``enabled``, else ``fn`` itself. For a loss's forward this
+    compiles its backward too (AOTAutograd); the optimiser step stays eager. Where compiling fails
+    (no C++ compiler for inductor's CPU kernels, an operation it cannot trace), the call says
+    why in one line and ``fn`` runs eagerly from then on."""
+    if not enabled:
+        return fn
+    current = [torch.compile(fn)]
+
+    def call(*args, **kwargs):
+        if current[0] is not fn:
+            try:
+                return current[0](*args, **kwargs)
+            except TorchDynamoException as err:
+                lines = str(err).strip().splitlines()
+                reason = lines[0] if lines else type(err).__name__
+                print(f"{what}: torch.compile failed ({reason}); running it eagerly")
+                current[0] = fn
+        return fn(*args, **kwargs)
+
+    return call
 
 
 def logged_scalars(metrics: Metrics) -> dict[str, float]:
