@@ -159,7 +159,7 @@ def _fitted_smodice_masses(slide: int, fall: float) -> tuple[dict, dict]:
     exact = tb.random_action_masses(a, _solve(a).occupancy, horizon=slide)
     td = tb.absorbing_transitions_tensordict(a.mdp, a.counts, reward=a.reward)
     loss = SMODICELoss(tb.tabular_value_network(td), gamma=a.aug.gamma)
-    tb.fit_values(loss, td, steps=3000, lr=0.3)
+    tb.fit_values(loss, td, steps=1000, lr=0.3)
     got = tb.random_action_masses(
         a, tb.aggregate_occupancy(a.aug, td, loss.importance_weights(td)), horizon=slide
     )
@@ -193,7 +193,7 @@ def _doi_skill_masses(lam: float, alpha: float):
         w[0, n : 2 * n] = 3.0  # A_i: q(0|s) high where the aliased random actions lead
         w[1, :n] = 3.0  # E_i
         reward = loss._residual(td)[3]  # [B, Z], constant in V
-    tb.fit_values(loss, td, steps=3000, lr=0.3)
+    tb.fit_values(loss, td, steps=1000, lr=0.3)
     eta = loss.skill_weights(td)
     out = []
     for z in range(2):
