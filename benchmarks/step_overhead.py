@@ -23,17 +23,20 @@ from __future__ import annotations
 import json
 import math
 import statistics
+import sys
+from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict
 from timing import median_ms, parse_benchmark_args
-from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
-from torchrl.data.replay_buffers.samplers import Sampler
 
 from doi_torchrl.data.sampling import SkillWeightedSampler, TransitionSampler
 from doi_torchrl.models import dropout
 from doi_torchrl.objectives.checks import check_finite_batch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the replaced way
+from support.replay_reference import replay_buffer_sampler  # noqa: E402
 
 ROWS, OBS, ACT, FEAT, BATCH = 40_386, 50, 12, 20, 512
 DOI_KEYS = [
@@ -46,29 +49,6 @@ DOI_KEYS = [
     ("next", "absorbing"),
 ]
 INITIAL_KEYS = ["observation", "absorbing"]
-
-
-class _Subset(Sampler):
-    """The replaced sampler of the ``"initial"`` rows (uniform over fixed row indices)."""
-
-    def __init__(self, indices: torch.Tensor) -> None:
-        super().__init__()
-        self.indices = indices
-
-    def sample(self, storage: Any, batch_size: int) -> tuple[torch.Tensor, dict]:
-        pick = torch.randint(self.indices.numel(), (batch_size,), generator=self._rng)
-        return self.indices[pick], {}
-
-    def _empty(self) -> None: ...
-
-    def dumps(self, path: Any) -> None: ...
-
-    def loads(self, path: Any) -> None: ...
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None: ...
 
 
 def make_data() -> tuple[TensorDict, torch.Tensor]:
@@ -96,25 +76,9 @@ def transition_pair(td: TensorDict, starts: torch.Tensor):
     new = TransitionSampler(
         td, BATCH, keys=DOI_KEYS, initial_indices=starts, initial_keys=INITIAL_KEYS, seed=0
     )
-    gen = torch.Generator().manual_seed(0)
-    main = TensorDictReplayBuffer(
-        storage=TensorStorage(td.select(*DOI_KEYS)),
-        sampler=RandomSampler(),
-        batch_size=BATCH,
-        generator=gen,
+    old = replay_buffer_sampler(
+        td, BATCH, seed=0, keys=DOI_KEYS, initial=starts, initial_keys=INITIAL_KEYS
     )
-    initial = TensorDictReplayBuffer(
-        storage=TensorStorage(td.select(*INITIAL_KEYS)),
-        sampler=_Subset(starts),
-        batch_size=BATCH,
-        generator=gen,
-    )
-
-    def old():
-        batch = main.sample()
-        batch.set("initial", initial.sample().exclude("index"))
-        return batch
-
     return old, new.sample
 
 

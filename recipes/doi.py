@@ -510,7 +510,7 @@ def fit_policy(
     """Stage 4, Lemma 3.2: weighted BC of a fresh π(a|s, z) (one network per skill, dropout
     while fitting) on the fixed log-weights ``[N, Z]`` of D_O's transitions (the s_abs rows
     after them are not transitions), with fused Adam cosine-annealed from ``preset.lr`` to 0;
-    returns the actor in ``eval()`` mode (eager: compiled, its dropout makes a step slower)."""
+    returns the actor in ``eval()`` mode. Never compiled: with dropout a compiled step is slower."""
     transitions = data.transitions_td
     torch.manual_seed(seed)
     actor = make_skill_actor(data, log_weights.shape[1], P.hidden, extraction).to(device)

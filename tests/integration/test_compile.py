@@ -54,6 +54,21 @@ def _task_data():
     return build_task_data(expert, offline, [("pos", None)], [("vel", [0, 2])])
 
 
+def _fit_doi(recipe, data, preset, tmp_path, *, compile: bool):
+    """The recipe's DOI stage (|Z| = 2, seed 0) on ``data``: the loss and whole-dataset log η_z."""
+    loss, _ = recipe.fit_doi(
+        data,
+        DOIConfig(num_skills=2),
+        preset,
+        gamma=0.9,
+        seed=0,
+        progress=False,
+        checkpoint=tmp_path / f"doi-{compile}.pt",
+        compile=compile,
+    )
+    return loss, dataset_skill_log_weights(loss, data.offline_td)
+
+
 def test_a_compiled_doi_phase_takes_the_eager_steps(recipe, tmp_path):
     """The value phase (V_z on eq. 11 with the reward of eq. 14), compiled and eager from the
     same seed on the same expert log-weights: the same V_z and log η_z up to rounding."""
@@ -69,17 +84,7 @@ def test_a_compiled_doi_phase_takes_the_eager_steps(recipe, tmp_path):
                 "steps_per_phase": SimpleNamespace(value=3, discriminator=0, multiplier=0),
             }
         )
-        loss, _ = recipe.fit_doi(
-            data,
-            DOIConfig(num_skills=2),
-            value_only,
-            gamma=0.9,
-            seed=0,
-            progress=False,
-            checkpoint=tmp_path / f"doi-{compile}.pt",
-            compile=compile,
-        )
-        log_eta = dataset_skill_log_weights(loss, data.offline_td)
+        loss, log_eta = _fit_doi(recipe, data, value_only, tmp_path, compile=compile)
         results[compile] = (loss.state_dict(), log_eta)
     (state0, eta0), (state1, eta1) = results[False], results[True]
     for key in state0:
@@ -99,17 +104,7 @@ def test_every_compiled_stage_takes_the_eager_updates(recipe, tmp_path):
             data, PRESET, gamma=0.9, seed=0, progress=False, compile=compile
         )
         data.offline_td.set(EXPERT_LOG_WEIGHT, ratios.log_weights)
-        loss, _ = recipe.fit_doi(
-            data,
-            DOIConfig(num_skills=2),
-            PRESET,
-            gamma=0.9,
-            seed=0,
-            progress=False,
-            checkpoint=tmp_path / f"doi-{compile}.pt",
-            compile=compile,
-        )
-        log_eta = dataset_skill_log_weights(loss, data.offline_td)
+        _, log_eta = _fit_doi(recipe, data, PRESET, tmp_path, compile=compile)
         actor = recipe.fit_policy(data, log_eta, PRESET, ExtractionConfig(), seed=0, progress=False)
         results[compile] = (ratios.log_weights, ratios.reward, log_eta, actor.state_dict())
     (w0, r0, eta0, pi0), (w1, r1, eta1, pi1) = results[False], results[True]

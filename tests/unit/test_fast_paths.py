@@ -7,17 +7,15 @@ did."""
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import pytest
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
-from torchrl.data.replay_buffers.samplers import Sampler
 
 from doi_torchrl.data.sampling import SkillWeightedSampler, TransitionSampler, take_rows
 from doi_torchrl.models import SkillEnsembleMLP, dropout
 from doi_torchrl.objectives.checks import check_finite_batch
+from support.replay_reference import replay_buffer_sampler
 
 N, B = 997, 64
 
@@ -42,51 +40,12 @@ def _data(n: int = N) -> TensorDict:
     )
 
 
-class _Subset(Sampler):
-    """The replaced sampler of the ``"initial"`` rows: uniform over fixed row indices."""
-
-    def __init__(self, indices: torch.Tensor) -> None:
-        super().__init__()
-        self.indices = indices
-
-    def sample(self, storage: Any, batch_size: int) -> tuple[torch.Tensor, dict]:
-        pick = torch.randint(self.indices.numel(), (batch_size,), generator=self._rng)
-        return self.indices[pick], {}
-
-    def _empty(self) -> None: ...
-
-    def dumps(self, path: Any) -> None: ...
-
-    def loads(self, path: Any) -> None: ...
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None: ...
-
-
 def _replay_buffer_batches(td, steps, *, seed, keys=None, initial=None, initial_keys=()):
     """The batches ``TransitionSampler`` drew through TorchRL's replay buffers."""
-    gen = torch.Generator().manual_seed(seed)
-    data = td if keys is None else td.select(*keys, strict=True)
-    main = TensorDictReplayBuffer(
-        storage=TensorStorage(data), sampler=RandomSampler(), batch_size=B, generator=gen
+    sample = replay_buffer_sampler(
+        td, B, seed=seed, keys=keys, initial=initial, initial_keys=initial_keys
     )
-    starts = None
-    if initial is not None:
-        starts = TensorDictReplayBuffer(
-            storage=TensorStorage(td.select(*initial_keys, strict=True)),
-            sampler=_Subset(initial),
-            batch_size=B,
-            generator=gen,
-        )
-    out = []
-    for _ in range(steps):
-        batch = main.sample()
-        if starts is not None:
-            batch.set("initial", starts.sample().exclude("index"))
-        out.append(batch)
-    return out
+    return [sample() for _ in range(steps)]
 
 
 def _assert_same(a: TensorDictBase, b: TensorDictBase) -> None:
