@@ -4,6 +4,7 @@ input inside, so the statistics travel with every saved or exported policy."""
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 from collections.abc import Sequence
@@ -140,6 +141,18 @@ class SkillEnsembleMLP(nn.Module):
         if self.dropout and self.training:
             h = dropout(h, self.dropout)
         return h
+
+    def member(self, index: int) -> nn.Sequential:
+        """Member ``index`` alone, as a plain ReLU MLP (``nn.Linear`` layers holding copies of its
+        weights, evaluation mode: no dropout): what one skill's deployed policy runs."""
+        layers: list[nn.Module] = []
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            linear = nn.Linear(w.shape[1], w.shape[2])
+            with torch.no_grad():
+                linear.weight.copy_(w[index].T)
+                linear.bias.copy_(b[index])
+            layers += [linear] if i == len(self.weights) - 1 else [linear, nn.ReLU()]
+        return nn.Sequential(*layers).eval()
 
     def _forward_every_member(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """Every row through every member, each keeping its skill's output (also soft skills)."""
@@ -354,23 +367,36 @@ def _check_observation(observation: torch.Tensor, obs_dim: int, what: str) -> No
 
 class DeployablePolicy(nn.Module):
     """``observation [B, obs_dim] -> action``, for ``torch.export``: the actor's deterministic
-    action for one fixed skill, normalisation included. The program casts the observation to
-    float32 and raises ``RuntimeError`` on NaN or inf; eagerly a wrong shape is refused too."""
+    action for one fixed skill, normalisation included. With one network per skill it holds and
+    runs that skill's network alone (copied out of the batched ensemble: 1/Z of the actor's
+    weights and arithmetic). The program casts the observation to float32 and raises
+    ``RuntimeError`` on NaN or inf; eagerly a wrong shape is refused too."""
 
     def __init__(self, actor: ProbabilisticActor, skill: int, num_skills: int) -> None:
         super().__init__()
         try:
-            self.net = actor.module[0].module
+            net = actor.module[0].module
         except (AttributeError, IndexError, TypeError):
-            self.net = None
-        if not isinstance(self.net, _SkillActorNet):
+            net = None
+        if not isinstance(net, _SkillActorNet):
             raise TypeError(
                 f"DeployablePolicy expects an actor built by make_actor, got {type(actor).__name__}"
             )
-        self.obs_dim = self.net.obs_dim
+        if not 0 <= int(skill) < num_skills:
+            raise ValueError(f"DeployablePolicy: skill {skill} outside 0..{num_skills - 1}")
+        self.obs_dim = net.obs_dim
         self.skill_index = int(skill)
-        onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
-        self.register_buffer("skill", onehot)
+        self.register_buffer("obs_indices", net.obs_indices.clone())
+        self.standardize = copy.deepcopy(net.standardize)
+        self.params = copy.deepcopy(net.params)
+        if net.per_skill:  # this skill's own network
+            self.body = net.body.member(self.skill_index)
+            self.register_buffer("skill", None)
+        else:  # the shared network, reading [s, one-hot z]
+            self.body = copy.deepcopy(net.body)
+            onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
+            self.register_buffer("skill", onehot)
+        self.eval()
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         what = f"policy of skill {self.skill_index}"
@@ -382,8 +408,11 @@ class DeployablePolicy(nn.Module):
             f"{what}: the observation holds NaN or inf; expected finite [B, {self.obs_dim}] "
             "float32 values",
         )
-        skill = self.skill.expand(*observation.shape[:-1], self.skill.shape[-1])
-        return self.net.deterministic_action(observation, skill)
+        x = self.standardize(observation.index_select(-1, self.obs_indices))
+        if self.skill is not None:
+            x = torch.cat([x, self.skill.expand(*x.shape[:-1], self.skill.shape[-1])], dim=-1)
+        loc, _ = self.params(self.body(x))
+        return torch.tanh(loc)
 
 
 class ExportedPolicy(nn.Module):

@@ -13,14 +13,45 @@ from doi_torchrl.pipeline import export_policies
 OBS, ACT, Z = 6, 3, 2
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+@pytest.fixture(scope="module", params=["per_skill", "shared"])
+def exported(request, tmp_path_factory):
+    """Both actor kinds: one network per skill (the recipes' skill policies, with dropout in
+    training) and one network reading [s, one-hot z]."""
     torch.manual_seed(0)
     stats = (torch.randn(OBS), torch.rand(OBS) + 0.5)
-    actor = make_actor(OBS, ACT, Z, stats=stats, hidden=(16,))
+    if request.param == "per_skill":
+        actor = make_actor(OBS, ACT, Z, stats=stats, hidden=(16, 8), per_skill=True, dropout=0.3)
+    else:
+        actor = make_actor(OBS, ACT, Z, stats=stats, hidden=(16,))
     out = tmp_path_factory.mktemp("policies")
     paths = export_policies(actor, Z, OBS, out, {"observation_keys": ["observation"]})
     return actor, paths, out
+
+
+def test_exported_program_acts_as_the_actor_acts_deterministically(exported):
+    """Each skill's program gives the actor's own deterministic action tanh(loc) for that skill
+    (the actor in training mode still: dropout is never part of acting)."""
+    actor, paths, _ = exported
+    net = actor.module[0].module
+    obs = torch.randn(5, OBS)
+    for z, path in enumerate(paths):
+        skill = torch.nn.functional.one_hot(torch.full((5,), z), Z).float()
+        with torch.no_grad():
+            net.eval()
+            expected = net.deterministic_action(obs, skill)
+            net.train()
+        program = torch.export.load(str(path)).module()
+        torch.testing.assert_close(program(obs), expected, rtol=1e-6, atol=1e-6)
+
+
+def test_a_per_skill_program_holds_its_skills_network_alone(tmp_path):
+    """With one network per skill, a skill's program stores 1/Z of the actor's parameters."""
+    actor = make_actor(OBS, ACT, 3, hidden=(16, 8), per_skill=True)
+    (path, *_) = export_policies(actor, 3, OBS, tmp_path, {})
+    program = torch.export.load(str(path))
+    stored = sum(program.state_dict[n].numel() for n in program.graph_signature.parameters)
+    body = actor.module[0].module.body
+    assert stored == sum(p.numel() for p in body.parameters()) // 3
 
 
 def test_exported_program_matches_the_actor_and_casts_float64(exported):

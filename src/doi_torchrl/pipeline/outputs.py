@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -85,7 +84,7 @@ def export_policies(
     example = torch.zeros(2, obs_dim)  # float32
     batch = {0: torch.export.Dim.DYNAMIC}  # any batch size
     for z in range(num_skills):
-        module = copy.deepcopy(DeployablePolicy(actor, z, num_skills)).to("cpu").eval()
+        module = DeployablePolicy(actor, z, num_skills).to("cpu")  # holds copies
         program = torch.export.export(module, (example,), dynamic_shapes=(batch,))
         path = out_dir / f"skill_{z}.pt2"
         atomic_save_program(program, path)
