@@ -201,12 +201,28 @@ def test_dm_control_env_step() -> None:
 def test_render_rollout_frames(tmp_path) -> None:
     from doi_torchrl.envs import render_rollout
 
-    env = Solo12Env(num_envs=1, device="cpu", seed=0)
+    env = Solo12Env(num_envs=2, device="cpu", seed=0)
+    paths = [tmp_path / "walk0.mp4", tmp_path / "walk1.mp4"]
     frames = render_rollout(
-        env, TrotGait(), tmp_path / "walk.mp4", max_steps=6, width=64, height=48, every=2
+        env, TrotGait(), paths, max_steps=6, indices=(0, 1), width=64, height=48, every=2
     )
-    assert frames.shape == (4, 48, 64, 3)
-    assert (tmp_path / "walk.mp4").exists() or (tmp_path / "walk.gif").exists()
+    assert [f.shape for f in frames] == [(4, 48, 64, 3)] * 2  # the reset's frame, then 3
+    assert not np.array_equal(frames[0][0], frames[1][0])  # two envs, two initial states
+    for path in paths:
+        assert path.exists() or path.with_suffix(".gif").exists()
+    # env 0's episode ends at step 3 (a fall): its video stops there, env 1's goes on
+    env = Solo12Env(num_envs=2, device="cpu", seed=0)
+    step = env.step
+
+    def falls_at_3(td):
+        td = step(td)
+        if int(td["next", "step_count"][0]) == 3:
+            td["next", "done"][0] = True
+        return td
+
+    env.step = falls_at_3
+    frames = render_rollout(env, TrotGait(), max_steps=6, indices=(0, 1), width=64, height=48)
+    assert [len(f) for f in frames] == [4, 7]
 
 
 @pytest.mark.slow

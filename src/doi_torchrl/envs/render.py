@@ -121,33 +121,45 @@ def write_video(
 def render_rollout(
     env: Any,
     policy: Any,
-    path: str | os.PathLike | None = None,
+    paths: Sequence[str | os.PathLike] | None = None,
     *,
     max_steps: int | None = None,
-    index: int = 0,
+    indices: Sequence[int] = (0,),
     width: int = 320,
     height: int = 240,
     every: int = 1,
-) -> np.ndarray:
-    """Roll ``policy`` out in ``env`` (a :class:`~doi_torchrl.envs.Solo12Env`) from a reset
-    until env ``index``'s episode ends or ``max_steps`` (default: the episode length), render env
-    ``index`` every ``every`` steps and return the frames ``[T, H, W, 3]`` uint8; with ``path``,
-    also write them (:func:`write_video`, at the real-time frame rate)."""
+) -> list[np.ndarray]:
+    """Roll ``policy`` out in ``env`` (a batched :class:`~doi_torchrl.envs.Solo12Env`) from one
+    reset for at most ``max_steps`` (default: the episode length), rendering each env of
+    ``indices`` every ``every`` steps until its own episode ends; returns one frame array
+    ``[T, H, W, 3]`` uint8 per index (one renderer serves them all). With ``paths`` (one per
+    index), also writes them (:func:`write_video`, at the real-time frame rate)."""
     cfg = env.config
     max_steps = cfg.episode_length if max_steps is None else max_steps
-    frames = []
+    indices = [int(i) for i in indices]
+    if paths is not None and len(paths) != len(indices):
+        raise ValueError(f"render_rollout: {len(paths)} paths for {len(indices)} env indices")
+    frames: list[list[np.ndarray]] = [[] for _ in indices]
+    live = list(range(len(indices)))  # positions whose episode has not ended
+
+    def snap() -> None:
+        for k in live:
+            frames[k].append(env.render(index=indices[k], width=width, height=height))
+
     with torch.no_grad():
         td = env.reset()
-        frames.append(env.render(index=index, width=width, height=height))
+        snap()
         for t in range(max_steps):
             td = policy(td)
             td = env.step(td)
             if (t + 1) % every == 0:
-                frames.append(env.render(index=index, width=width, height=height))
-            if bool(td["next", "done"][index]):
+                snap()
+            done = td["next", "done"].reshape(-1)
+            live = [k for k in live if not bool(done[indices[k]])]
+            if not live:
                 break
             td = step_mdp(td)
-    frames = np.stack(frames)
-    if path is not None:
-        write_video(frames, path, fps=1.0 / (cfg.control_dt * every))
-    return frames
+    out = [np.stack(f) for f in frames]
+    for video, path in zip(out, paths or [], strict=False):
+        write_video(video, path, fps=1.0 / (cfg.control_dt * every))
+    return out

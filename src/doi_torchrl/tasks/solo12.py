@@ -117,20 +117,21 @@ def expert_cache_dir(data_dir: Path) -> Path:
 def write_skill_videos(
     make_env, actor, num_skills: int, out_dir: str | os.PathLike, *, steps: int, seed: int = 0
 ) -> list[Path]:
-    """One MP4 per skill (a 1-env ``Solo12Env``, tracking camera), a frame every 2 control steps
-    (25 fps at SOLO12's 50 Hz control: rendering costs about 12 ms a frame on a CPU)."""
+    """One MP4 per skill (skill z drives env z of one batched ``Solo12Env``, tracking camera), a
+    frame every 2 control steps (25 fps at SOLO12's 50 Hz control: rendering costs about 12 ms a
+    frame on a CPU)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for z in range(num_skills):  # videos only: not a training hot path
-        env = make_env(1, seed + z)
-        policy = SkillConditionedPolicy(actor, torch.tensor([z], device=env.device), num_skills)
-        path = out_dir / f"skill_{z}.mp4"
+    env = make_env(num_skills, seed)
+    skills = torch.arange(num_skills, device=env.device)
+    policy = SkillConditionedPolicy(actor, skills, num_skills)
+    paths = [out_dir / f"skill_{z}.mp4" for z in range(num_skills)]
+    try:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            render_rollout(env, policy, path, max_steps=steps, every=2)
+            render_rollout(env, policy, paths, max_steps=steps, indices=range(num_skills), every=2)
+    finally:
         env.close()
-        paths.append(path if path.exists() else path.with_suffix(".gif"))
-    return paths
+    return [path if path.exists() else path.with_suffix(".gif") for path in paths]
 
 
 # --------------------------------------------------------------------------- the task
