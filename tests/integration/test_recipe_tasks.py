@@ -319,19 +319,34 @@ def test_pointmaze_collection_waits_for_the_data_cache_lock(tmp_path, monkeypatc
 
 
 def test_pointmaze_quick_calibration_leaves_other_tasks_and_presets_alone():
+    """``task=pointmaze preset=quick`` takes ``task_preset/pointmaze_quick.yaml`` over the quick
+    preset; the command line wins over both; every other task and preset keeps its preset
+    file's sizes and the extraction's defaults."""
+    from omegaconf import OmegaConf
+
+    from doi_torchrl.config import ExtractionConfig
+
     def composed(*overrides):
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
             return compose(config_name="doi", overrides=list(overrides))
 
+    sizes = ("state_disc_steps", "smodice_steps", "doi_iterations", "bc_steps")
+    calibration = OmegaConf.load(CONFIG_DIR / "task_preset" / "pointmaze_quick.yaml")
     maze = composed("task=pointmaze")
-    assert (maze.preset.state_disc_steps, maze.preset.smodice_steps) == (2000, 4000)
-    assert (maze.preset.doi_iterations, maze.preset.bc_steps) == (120, 3000)
-    assert (maze.extraction.temperature, maze.extraction.dropout) == (0.5, 0.0)
+    for key, value in calibration.preset.items():
+        assert maze.preset[key] == value, key
+    for key, value in calibration.extraction.items():
+        assert maze.extraction[key] == value, key
+    assert any(
+        maze.preset[k] != OmegaConf.load(CONFIG_DIR / "preset" / "quick.yaml")[k] for k in sizes
+    )
     # the command line still wins; other presets and tasks keep their own sizes
     assert composed("task=pointmaze", "preset.bc_steps=7").preset.bc_steps == 7
+    defaults = ExtractionConfig()
     for cfg in (composed("task=pointmaze", "preset=tiny"), composed("task=solo12"), composed()):
-        preset = {"tiny": (100, 8, 150), "quick": (3000, 150, 6000)}[cfg.preset.name]
-        assert (cfg.preset.state_disc_steps, cfg.preset.doi_iterations, cfg.preset.bc_steps) == (
-            preset
+        preset = OmegaConf.load(CONFIG_DIR / "preset" / f"{cfg.preset.name}.yaml")
+        assert [cfg.preset[k] for k in sizes] == [preset[k] for k in sizes], cfg.preset.name
+        assert (cfg.extraction.temperature, cfg.extraction.dropout) == (
+            defaults.temperature,
+            defaults.dropout,
         )
-        assert (cfg.extraction.temperature, cfg.extraction.dropout) == (1.0, 0.3)

@@ -4,11 +4,12 @@ data_preset: quick
 batch_size: 512
 hidden: [256, 256]
 disc_hidden: [128, 128]
-state_disc_steps: 3000
-smodice_steps: 5000
+# c(s), SMODICE and BC steps: the fewest that met every per-run target (docs/RESULTS.md, "Time")
+state_disc_steps: 2000
+smodice_steps: 3000
 doi_iterations: 150
 steps_per_phase: {value: 20, discriminator: 20, multiplier: 20}
-bc_steps: 6000
+bc_steps: 4000
 lr: 3.0e-4
 skill_disc_lr: 1.0e-3
 multiplier_lr: 1.0e-2
