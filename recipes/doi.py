@@ -105,6 +105,8 @@ setup_console()  # in a log file: one line per warning (before @hydra.main, whic
 GRADIENT_PENALTY = 10.0
 #: Adam's weight decay on V_E and V_z: the official SMODICE optimiser's.
 VALUE_WEIGHT_DECAY = 1e-4
+#: c(s), SMODICE and weighted BC save their loop's state after every tenth of their steps
+CHECKPOINTS_PER_STAGE = 10
 
 
 def task_name(cfg: DOIRecipeConfig | DictConfig) -> str:
@@ -225,6 +227,8 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
             logger=logger,
             progress=cfg.progress,
             compile=cfg.compile,
+            checkpoints=out_dir / "checkpoints",
+            resume=resumed,
         )
     )
     data.offline_td.set(EXPERT_LOG_WEIGHT, ratios.log_weights)
@@ -267,6 +271,8 @@ def _run(cfg: DOIRecipeConfig, out_dir: Path, resumed: bool, signature: dict, de
             device=device,
             logger=logger,
             progress=cfg.progress,
+            checkpoint=out_dir / "checkpoints" / "policy_fit.pt",
+            resume=resumed,
         )
         atomic_save_torch(actor.state_dict(), policy_file)
     lap("policy_extraction")
@@ -299,12 +305,16 @@ def fit_expert_ratios(
     logger=None,
     progress: bool = True,
     compile: bool = False,
+    checkpoints: Path | None = None,
+    resume: bool = False,
 ) -> ExpertRatios:
     """Stages 1-2: c(s), expert vs offline states on ``"expert_features"`` (WGAN-GP penalty),
     then SMODICE's V_E (KL dual, eq. 11) on R_E = logit c(s); returns whole-dataset log η_Ẽ.
     Sizes are ``P``'s, the networks and samplers seeded from ``seed``; ``compile``: SMODICE's
     loss (forward and backward) through ``torch.compile`` (c(s) stays eager: its gradient
-    penalty's double backward does not compile, and the rest gains nothing)."""
+    penalty's double backward does not compile, and the rest gains nothing). With
+    ``checkpoints`` (a folder), each loop saves its state there every tenth of its steps
+    (``state_discriminator.pt``, ``smodice.pt``); with ``resume``, continues from them exactly."""
     td = data.offline_td
     torch.manual_seed(seed)
 
@@ -322,6 +332,15 @@ def fit_expert_ratios(
     )
     # foreach: the multi-tensor Adam, on the CPU the same numbers as the default loop, fewer calls
     disc_optim = torch.optim.Adam(disc_loss.parameters(), lr=P.lr, foreach=True)
+    disc_resume = checkpointed(
+        checkpoints and checkpoints / "state_discriminator.pt",
+        resume,
+        "state discriminator",
+        P.state_disc_steps,
+        modules={"loss": disc_loss},
+        optimizers={"discriminator": disc_optim},
+        generators={"expert": pairs.expert.generator, "offline": pairs.offline.generator},
+    )
 
     def disc_update(step: int):
         out = disc_loss(pairs.sample())
@@ -334,6 +353,7 @@ def fit_expert_ratios(
         prefix="state_discriminator",
         desc="state discriminator",
         progress=progress,
+        **disc_resume,
     )
     reward = expert_reward(disc, td, device)
     td.set(("next", "smodice_reward"), reward)  # R_E(s) of the transition's first state
@@ -363,6 +383,15 @@ def fit_expert_ratios(
     )
 
     smodice_forward = compiled(smodice, enabled=compile, what="SMODICE")
+    smodice_resume = checkpointed(
+        checkpoints and checkpoints / "smodice.pt",
+        resume,
+        "SMODICE",
+        P.smodice_steps,
+        modules={"loss": smodice},
+        optimizers={"value": smodice_optim},
+        generators={"sampler": sampler.generator},
+    )
 
     def smodice_update(step: int):
         out = smodice_forward(sampler.sample())
@@ -375,6 +404,7 @@ def fit_expert_ratios(
         prefix="smodice",
         desc="SMODICE",
         progress=progress,
+        **smodice_resume,
     )
     log_weights = precompute_expert_log_weights(
         smodice, td.select(*keys), device=device, write=False
@@ -506,11 +536,15 @@ def fit_policy(
     device: torch.device | str = "cpu",
     logger=None,
     progress: bool = True,
+    checkpoint: Path | None = None,
+    resume: bool = False,
 ) -> torch.nn.Module:
     """Stage 4, Lemma 3.2: weighted BC of a fresh π(a|s, z) (one network per skill, dropout
     while fitting) on the fixed log-weights ``[N, Z]`` of D_O's transitions (the s_abs rows
     after them are not transitions), with fused Adam cosine-annealed from ``preset.lr`` to 0;
-    returns the actor in ``eval()`` mode. Never compiled: with dropout a compiled step is slower."""
+    returns the actor in ``eval()`` mode. Never compiled: with dropout a compiled step is slower.
+    With ``checkpoint``, saves the fit's state there every tenth of its steps; with ``resume``,
+    continues from it exactly."""
     transitions = data.transitions_td
     torch.manual_seed(seed)
     actor = make_skill_actor(data, log_weights.shape[1], P.hidden, extraction).to(device)
@@ -527,6 +561,16 @@ def fit_policy(
     bc_loss = WeightedBCLoss(actor).to(device)
     optimizer = torch.optim.Adam(bc_loss.parameters(), lr=P.lr, fused=True)  # 3x faster on CPU
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(P.bc_steps, 1))
+    bc_resume = checkpointed(
+        checkpoint,
+        resume,
+        "policy extraction",
+        P.bc_steps,
+        modules={"actor": actor},
+        optimizers={"actor": optimizer},
+        schedulers={"actor": schedule},
+        generators={"sampler": sampler.generator},
+    )
 
     def bc_update(step: int) -> dict[str, torch.Tensor]:
         rate = optimizer.param_groups[0]["lr"]  # this step's learning rate
@@ -542,8 +586,28 @@ def fit_policy(
         prefix="extraction",
         desc="policy extraction",
         progress=progress,
+        **bc_resume,
     )
     return actor.eval()
+
+
+def checkpointed(path: Path | None, resume: bool, what: str, steps: int, **state) -> dict:
+    """:func:`train_loop`'s ``start``, ``history`` and ``after_step`` for a stage loop whose
+    :class:`Checkpoint` (``state``: its modules, optimisers, schedulers, generators) is saved to
+    ``path`` after every ``steps // CHECKPOINTS_PER_STAGE`` steps and after the last, and loaded
+    first when ``resume``; without ``path``, none (the loop starts at 0 and saves nothing)."""
+    if path is None:
+        return {}
+    checkpoint = Checkpoint(path, **state)
+    if resume and checkpoint.load():
+        print(f"{what} resumed at step {checkpoint.step}/{steps}")
+    every = max(1, steps // CHECKPOINTS_PER_STAGE)
+
+    def save(number: int) -> None:  # number: the step just done, from 0
+        if (number + 1) % every == 0 or number + 1 == steps:
+            checkpoint.save(number + 1)
+
+    return {"start": checkpoint.step, "history": checkpoint.history, "after_step": save}
 
 
 # ------------------------------------------------------------------------------- the outputs

@@ -212,6 +212,73 @@ def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeyp
     assert trained == []
 
 
+@pytest.mark.parametrize(
+    "stage, kill_at, saved",
+    [  # the tiny preset's 100 c(s), 150 SMODICE and 150 BC steps save every 10 / 15 / 15
+        ("state discriminator", 35, 30),
+        ("SMODICE", 50, 45),
+        ("policy extraction", 100, 90),
+    ],
+)
+def test_a_run_killed_in_a_stage_resumes_that_stage_where_it_stopped(
+    recipe, data_dir, tiny_run, tmp_path, monkeypatch, capsys, stage, kill_at, saved
+):
+    """Killed in c(s), SMODICE or weighted BC (the expert ratios computed, not read from the
+    cache): the rerun continues that stage from its last checkpoint, repeats no step of it or of
+    a stage before, and ends with exactly the uninterrupted run's metrics and history."""
+
+    class Uncached(recipe.ExpertRatioCache):  # the ratios are computed by the run itself
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.path = None  # (what a cache without a folder does: nothing read or written)
+
+    monkeypatch.setattr(recipe, "ExpertRatioCache", Uncached)
+    out_dir = tmp_path / "run"
+    cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none"))
+    trained: dict[str, list[int]] = {}
+    loop = recipe.train_loop
+
+    def watched(die: bool):
+        def train_loop(update, steps, **kwargs):
+            desc = kwargs.get("desc")
+
+            def one_step(step):
+                if die and desc == stage and step == kill_at:
+                    raise _Interrupted
+                trained.setdefault(desc, []).append(step)
+                return update(step)
+
+            return loop(one_step, steps, **kwargs)
+
+        return train_loop
+
+    monkeypatch.setattr(recipe, "train_loop", watched(die=True))
+    with pytest.raises(_Interrupted):
+        recipe.run(cfg)
+    assert not (out_dir / "metrics.json").exists()
+
+    trained.clear()
+    monkeypatch.setattr(recipe, "train_loop", watched(die=False))
+    capsys.readouterr()
+    metrics = recipe.run(cfg)
+    printed = capsys.readouterr().out
+    preset = cfg.preset
+    steps = {
+        "state discriminator": preset.state_disc_steps,
+        "SMODICE": preset.smodice_steps,
+        "policy extraction": preset.bc_steps,
+    }
+    assert f"{stage} resumed at step {saved}/{steps[stage]}" in printed
+    assert trained[stage] == list(range(saved, steps[stage]))
+    order = list(steps)
+    for before in order[: order.index(stage)]:  # finished stages: loaded, not retrained
+        assert trained.get(before, []) == [], before
+    reference_dir, reference = tiny_run
+    assert without_times(metrics) == without_times(reference)
+    history = json.loads((out_dir / "history.json").read_text())
+    assert history == json.loads((reference_dir / "history.json").read_text())
+
+
 class _Stop(Exception):
     """Raised by the first stage after the recipe prepared its out_dir: nothing else happens."""
 

@@ -132,6 +132,50 @@ def test_checkpoint_restores_the_global_rngs_it_saved(tmp_path):
     assert torch.equal(after_load[2], after_save[2]) and torch.equal(after_load[3], after_save[3])
 
 
+def test_checkpoint_keeps_a_learning_rate_schedule_and_refuses_one_it_lacks(tmp_path):
+    """A cosine schedule resumed from a checkpoint continues at the saved step's rate; a file
+    saved without the schedule is refused, naming what it lacks."""
+
+    def cosine():
+        net = nn.Linear(2, 1)
+        opt = torch.optim.Adam(net.parameters(), lr=0.1)
+        return net, opt, torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=10)
+
+    net, opt, schedule = cosine()
+    for _ in range(4):
+        opt.step()
+        schedule.step()
+    parts = {"modules": {"net": net}, "optimizers": {"net": opt}}
+    Checkpoint(tmp_path / "c.pt", **parts, schedulers={"net": schedule}).save(4)
+    rates = []
+    for _ in range(3):
+        opt.step()
+        schedule.step()
+        rates.append(opt.param_groups[0]["lr"])
+
+    net, opt, schedule = cosine()  # a fresh process's objects
+    again = Checkpoint(
+        tmp_path / "c.pt",
+        modules={"net": net},
+        optimizers={"net": opt},
+        schedulers={"net": schedule},
+    )
+    assert again.load() and again.step == 4
+    resumed = []
+    for _ in range(3):
+        opt.step()
+        schedule.step()
+        resumed.append(opt.param_groups[0]["lr"])
+    assert resumed == rates
+
+    Checkpoint(tmp_path / "plain.pt", **parts).save(1)
+    lacking = Checkpoint(tmp_path / "plain.pt", **parts, schedulers={"net": schedule})
+    with pytest.raises(
+        ReadBackError, match=r"lacks \[\"schedulers \['net'\] \(it holds \[\]\)\"\]"
+    ):
+        lacking.load()
+
+
 def test_history_logger_and_per_skill_scalars(problem, tmp_path):
     logger = CSVLogger("doi", log_dir=str(tmp_path))
     _, history = _run(problem, 0, 3, logger=logger)

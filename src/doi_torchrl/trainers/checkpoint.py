@@ -17,10 +17,10 @@ _KEYS = ("modules", "optimizers", "step", "history", "rng")
 
 
 class Checkpoint:
-    """The state of a loop's ``modules`` and ``optimizers``, the step it reached (:attr:`step`),
-    its :attr:`history`, the global RNGs (torch's, NumPy's, Python's: TorchRL's
-    ``GlobalRNGState``) and its own ``generators`` (a sampler's), saved atomically to ``path``:
-    a loop resumed from it repeats an uninterrupted one exactly.
+    """The state of a loop's ``modules``, ``optimizers`` and learning-rate ``schedulers``, the
+    step it reached (:attr:`step`), its :attr:`history`, the global RNGs (torch's, NumPy's,
+    Python's: TorchRL's ``GlobalRNGState``) and its own ``generators`` (a sampler's), saved
+    atomically to ``path``: a loop resumed from it repeats an uninterrupted one exactly.
 
     Example:
         >>> import tempfile
@@ -40,10 +40,12 @@ class Checkpoint:
         *,
         modules: Mapping[str, torch.nn.Module],
         optimizers: Mapping[str, torch.optim.Optimizer],
+        schedulers: Mapping[str, torch.optim.lr_scheduler.LRScheduler] | None = None,
         generators: Mapping[str, torch.Generator] | None = None,
     ) -> None:
         self.path = Path(path)
         self.modules, self.optimizers = dict(modules), dict(optimizers)
+        self.schedulers = dict(schedulers or {})
         self.generators = dict(generators or {})
         self.step = 0
         self.history: dict[str, list] = {}
@@ -54,6 +56,7 @@ class Checkpoint:
         state = {
             "modules": {k: m.state_dict() for k, m in self.modules.items()},
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "schedulers": {k: s.state_dict() for k, s in self.schedulers.items()},
             "step": self.step,
             "history": self.history,
             "rng": {
@@ -75,6 +78,7 @@ class Checkpoint:
         for key, mine in (
             ("modules", self.modules),
             ("optimizers", self.optimizers),
+            ("schedulers", self.schedulers),
             ("generators", self.generators),
         ):
             saved = state.get("rng", {}) if key == "generators" else state
@@ -89,6 +93,8 @@ class Checkpoint:
             module.load_state_dict(state["modules"][key])
         for key, optimizer in self.optimizers.items():
             optimizer.load_state_dict(state["optimizers"][key])
+        for key, scheduler in self.schedulers.items():
+            scheduler.load_state_dict(state["schedulers"][key])
         self.step = int(state["step"])
         self.history = {k: list(v) for k, v in state["history"].items()}
         global_rng = dict(state["rng"]["global"])
