@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -22,6 +23,7 @@ from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.envs import Solo12Env, TrotGait, render_rollout
 from doi_torchrl.evaluation import SF_KEYS, evaluate_skills, sf_feature_values
 from doi_torchrl.models import SkillConditionedPolicy
+from doi_torchrl.plotting import pyplot, save_figure
 from doi_torchrl.tasks.base import (
     EXPERT_CACHE,
     Evaluation,
@@ -31,7 +33,7 @@ from doi_torchrl.tasks.base import (
     register,
 )
 
-__all__ = ["Solo12Task", "write_skill_videos"]
+__all__ = ["Solo12Task", "plot_skill_frames", "write_skill_videos"]
 
 
 def default_data_dir(preset: str, seed: int) -> Path:
@@ -116,10 +118,10 @@ def expert_cache_dir(data_dir: Path) -> Path:
 
 def write_skill_videos(
     make_env, actor, num_skills: int, out_dir: str | os.PathLike, *, steps: int, seed: int = 0
-) -> list[Path]:
+) -> tuple[list[Path], list[np.ndarray]]:
     """One MP4 per skill (skill z drives env z of one batched ``Solo12Env``, tracking camera), a
     frame every 2 control steps (25 fps at SOLO12's 50 Hz control: rendering costs about 12 ms a
-    frame on a CPU)."""
+    frame on a CPU); returns the files written and each skill's frames ``[T, H, W, 3]``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     env = make_env(num_skills, seed)
@@ -128,10 +130,30 @@ def write_skill_videos(
     paths = [out_dir / f"skill_{z}.mp4" for z in range(num_skills)]
     try:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            render_rollout(env, policy, paths, max_steps=steps, indices=range(num_skills), every=2)
+            frames = render_rollout(
+                env, policy, paths, max_steps=steps, indices=range(num_skills), every=2
+            )
     finally:
         env.close()
-    return [path if path.exists() else path.with_suffix(".gif") for path in paths]
+    return [path if path.exists() else path.with_suffix(".gif") for path in paths], frames
+
+
+def plot_skill_frames(
+    frames: Sequence[np.ndarray], per_skill: Sequence[dict], path: str | os.PathLike
+) -> Path:
+    """Each skill's video frame at the middle of its video, side by side, titled with the
+    skill's mean base height and return over the evaluation (``per_skill``)."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 2.8), squeeze=False)
+    for ax, video, skill in zip(axes[0], frames, per_skill, strict=True):
+        ax.imshow(video[len(video) // 2])
+        ax.set_title(
+            f"skill {skill['skill']}: {100 * skill['base_height']:.1f} cm, "
+            f"{skill['return_pct_expert']:.0f}%",
+            fontsize=9,
+        )
+        ax.axis("off")
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------- the task
@@ -216,7 +238,7 @@ class Solo12Task(Task):
     def pictures(self, data, actor, num_skills: int, out_dir: Path, evaluation):
         if self.evaluation.video_steps <= 0:
             return {}, {}
-        paths = write_skill_videos(
+        paths, frames = write_skill_videos(
             self.make_env,
             actor,
             num_skills,
@@ -224,7 +246,10 @@ class Solo12Task(Task):
             steps=self.evaluation.video_steps,
             seed=self.evaluation.video_seed,
         )
-        return {}, {f"video/skill_{z}": p for z, p in enumerate(paths)}
+        skills = plot_skill_frames(
+            frames, evaluation.metrics["per_skill"], out_dir / "plots" / "skills.png"
+        )
+        return {"skills": skills}, {f"video/skill_{z}": p for z, p in enumerate(paths)}
 
     def summary_lines(self, metrics: dict) -> list[str]:
         """Diversity, return, per-skill body statistics, φ_z, σ(μ_z)."""
