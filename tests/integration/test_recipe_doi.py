@@ -28,6 +28,7 @@ import torch
 import doi_torchrl.config  # noqa: F401  (registers the recipes' structured configs with Hydra)
 from doi_torchrl.config import ConfigError
 from doi_torchrl.io import LockedError, ReadBackError
+from doi_torchrl.trainers import train_loop
 from support.recipes import (
     DOI_RECIPE,
     FAST,
@@ -158,6 +159,29 @@ def test_absorbing_states_off_leaves_terminations_at_value_zero(recipe, data_dir
     assert json.loads((out_dir / "config.json").read_text())["absorbing_states"] is False
 
 
+def watched_loops(recipe, trained: dict[str, list[int]], *, stage: str, kill_at: int):
+    """``watched(die)``: a stand-in for the recipe's ``train_loop`` that records each loop's
+    steps (0-based) in ``trained[desc]`` and, with ``die``, raises :class:`_Interrupted` (a
+    kill) at step ``kill_at`` of the loop named ``stage``."""
+    loop = train_loop
+
+    def watched(die: bool):
+        def watched_loop(update, steps, **kwargs):
+            desc = kwargs.get("desc")
+
+            def one_step(step):
+                if die and desc == stage and step == kill_at:
+                    raise _Interrupted
+                trained.setdefault(desc, []).append(step)
+                return update(step)
+
+            return loop(one_step, steps, **kwargs)
+
+        return watched_loop
+
+    return watched
+
+
 def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeypatch, capsys):
     """Kill a run mid-DOI (after the iteration-4 checkpoint, two iterations later); the rerun of
     the same config continues from iteration 4, trains only the 4 missing iterations, and ends
@@ -165,24 +189,8 @@ def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeyp
     out_dir = tmp_path / "run"
     cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none"))
     kill_at = TINY_CHECKPOINT_EVERY + 2  # the 0-based step of the iteration that dies
-    trained: list[int] = []
-    loop = recipe.train_loop
-
-    def watched(die: bool):
-        def train_loop(update, steps, **kwargs):  # the DOI loop's iterations, watched
-            if kwargs.get("desc") != "DOI":
-                return loop(update, steps, **kwargs)
-
-            def iteration(step):
-                if die and step == kill_at:
-                    raise _Interrupted
-                trained.append(step + 1)
-                return update(step)
-
-            return loop(iteration, steps, **kwargs)
-
-        return train_loop
-
+    trained: dict[str, list[int]] = {}
+    watched = watched_loops(recipe, trained, stage="DOI", kill_at=kill_at)
     monkeypatch.setattr(recipe, "train_loop", watched(die=True))
     with pytest.raises(_Interrupted):
         recipe.run(cfg)
@@ -198,7 +206,7 @@ def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeyp
     printed = capsys.readouterr().out
     assert f"resuming the run in {out_dir}" in printed
     assert f"DOI resumed at iteration {TINY_CHECKPOINT_EVERY}/{TINY_ITERATIONS}" in printed
-    assert trained == list(range(TINY_CHECKPOINT_EVERY + 1, TINY_ITERATIONS + 1))
+    assert trained["DOI"] == list(range(TINY_CHECKPOINT_EVERY, TINY_ITERATIONS))  # 0-based
     history = json.loads((out_dir / "history.json").read_text())
     assert history["iteration"] == list(range(1, TINY_ITERATIONS + 1))
 
@@ -211,7 +219,7 @@ def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeyp
     (out_dir / "metrics.json").unlink()
     shutil.rmtree(out_dir / "plots")
     assert without_times(recipe.run(cfg)) == without_times(reference)
-    assert trained == []
+    assert trained == {}
 
 
 @pytest.mark.parametrize(
@@ -238,22 +246,7 @@ def test_a_run_killed_in_a_stage_resumes_that_stage_where_it_stopped(
     out_dir = tmp_path / "run"
     cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none"))
     trained: dict[str, list[int]] = {}
-    loop = recipe.train_loop
-
-    def watched(die: bool):
-        def train_loop(update, steps, **kwargs):
-            desc = kwargs.get("desc")
-
-            def one_step(step):
-                if die and desc == stage and step == kill_at:
-                    raise _Interrupted
-                trained.setdefault(desc, []).append(step)
-                return update(step)
-
-            return loop(one_step, steps, **kwargs)
-
-        return train_loop
-
+    watched = watched_loops(recipe, trained, stage=stage, kill_at=kill_at)
     monkeypatch.setattr(recipe, "train_loop", watched(die=True))
     with pytest.raises(_Interrupted):
         recipe.run(cfg)
