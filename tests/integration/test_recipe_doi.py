@@ -222,20 +222,13 @@ def test_resume_after_interruption(recipe, data_dir, tiny_run, tmp_path, monkeyp
     assert trained == {}
 
 
-@pytest.mark.parametrize(
-    "stage, kill_at, saved",
-    [  # the tiny preset's 100 c(s), 150 SMODICE and 150 BC steps save every 10 / 15 / 15
-        ("state discriminator", 35, 30),
-        ("SMODICE", 50, 45),
-        ("policy extraction", 100, 90),
-    ],
-)
-def test_a_run_killed_in_a_stage_resumes_that_stage_where_it_stopped(
-    recipe, data_dir, tiny_run, tmp_path, monkeypatch, capsys, stage, kill_at, saved
+def test_a_run_killed_in_each_stage_resumes_that_stage_where_it_stopped(
+    recipe, data_dir, tiny_run, tmp_path, monkeypatch, capsys
 ):
-    """Killed in c(s), SMODICE or weighted BC (the expert ratios computed, not read from the
-    cache): the rerun continues that stage from its last checkpoint, repeats no step of it or of
-    a stage before, and ends with exactly the uninterrupted run's metrics and history."""
+    """One run killed in c(s), then on rerun in SMODICE, then in weighted BC (the expert ratios
+    computed, not read from the cache): each rerun continues the stage it died in from that
+    stage's last checkpoint and repeats no step of it or of a stage before, and the last ends
+    with exactly the uninterrupted run's metrics and history."""
 
     class Uncached(recipe.ExpertRatioCache):  # the ratios are computed by the run itself
         def __init__(self, *args, **kwargs):
@@ -245,29 +238,38 @@ def test_a_run_killed_in_a_stage_resumes_that_stage_where_it_stopped(
     monkeypatch.setattr(recipe, "ExpertRatioCache", Uncached)
     out_dir = tmp_path / "run"
     cfg = compose_cfg(tiny_overrides(data_dir, out_dir, "logger=none"))
-    trained: dict[str, list[int]] = {}
-    watched = watched_loops(recipe, trained, stage=stage, kill_at=kill_at)
-    monkeypatch.setattr(recipe, "train_loop", watched(die=True))
-    with pytest.raises(_Interrupted):
-        recipe.run(cfg)
-    assert not (out_dir / "metrics.json").exists()
-
-    trained.clear()
-    monkeypatch.setattr(recipe, "train_loop", watched(die=False))
-    capsys.readouterr()
-    metrics = recipe.run(cfg)
-    printed = capsys.readouterr().out
-    preset = cfg.preset
+    P = cfg.preset
     steps = {
-        "state discriminator": preset.state_disc_steps,
-        "SMODICE": preset.smodice_steps,
-        "policy extraction": preset.bc_steps,
+        "state discriminator": P.state_disc_steps,
+        "SMODICE": P.smodice_steps,
+        "DOI": P.doi_iterations,
+        "policy extraction": P.bc_steps,
     }
-    assert f"{stage} resumed at step {saved}/{steps[stage]}" in printed
-    assert trained[stage] == list(range(saved, steps[stage]))
-    order = list(steps)
-    for before in order[: order.index(stage)]:  # finished stages: loaded, not retrained
-        assert trained.get(before, []) == [], before
+    # (stage killed, its step, the step its last checkpoint holds): the tiny preset's 100 c(s),
+    # 150 SMODICE and 150 BC steps save every 10 / 15 / 15 steps
+    kills = [("state discriminator", 35, 30), ("SMODICE", 50, 45), ("policy extraction", 100, 90)]
+    resumed_from = None
+    for stage, kill_at, saved in [*kills, (None, None, None)]:
+        trained: dict[str, list[int]] = {}
+        watched = watched_loops(recipe, trained, stage=stage, kill_at=kill_at)
+        monkeypatch.setattr(recipe, "train_loop", watched(die=stage is not None))
+        capsys.readouterr()
+        if stage is not None:
+            with pytest.raises(_Interrupted):
+                recipe.run(cfg)
+            assert not (out_dir / "metrics.json").exists()
+        else:
+            metrics = recipe.run(cfg)
+        printed = capsys.readouterr().out
+        if resumed_from is not None:  # the stage the previous attempt died in
+            died, step = resumed_from
+            assert f"{died} resumed at step {step}/{steps[died]}" in printed
+            assert trained[died][0] == step
+            order = list(steps)
+            for before in order[: order.index(died)]:  # finished: loaded, not retrained
+                assert trained.get(before, []) == [], (died, before)
+        resumed_from = (stage, saved)
+    assert trained["policy extraction"] == list(range(90, P.bc_steps))
     reference_dir, reference = tiny_run
     assert without_times(metrics) == without_times(reference)
     history = json.loads((out_dir / "history.json").read_text())
@@ -620,7 +622,8 @@ def test_smodice_baseline_is_the_recipe_with_one_policy_and_resumes_it(
     assert first["method"] == "smodice" and first["num_skills"] == 1
     assert first["epsilon"] == 0.0 and "multiplier" not in first
     assert first["eta_l1_distance"] == 0.0 and first["kl_estimate"] == [0.0]
-    assert sorted(p.name for p in (out_dir / "checkpoints").iterdir()) == ["policy.pt"]
+    saved = {p.name for p in (out_dir / "checkpoints").iterdir()}
+    assert "checkpoint.pt" not in saved and {"policy_fit.pt", "policy.pt"} <= saved  # no DOI
     assert not (out_dir / "history.json").exists()
     assert "SMODICE on SOLO12: one policy on η_Ẽ" in capsys.readouterr().out
     policy = out_dir / "checkpoints" / "policy.pt"
