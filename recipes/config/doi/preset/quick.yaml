@@ -4,7 +4,7 @@ data_preset: quick
 batch_size: 512
 hidden: [256, 256]
 disc_hidden: [128, 128]
-# c(s), SMODICE and BC steps: the fewest that met every per-run target (docs/RESULTS.md, "Time")
+# c(s), SMODICE and BC steps: measured against every per-run target (docs/RESULTS.md, "Quick preset sizes")
 state_disc_steps: 2000
 smodice_steps: 3000
 doi_iterations: 150
