@@ -333,7 +333,7 @@ def fit_expert_ratios(
     # foreach: the multi-tensor Adam, on the CPU the same numbers as the default loop, fewer calls
     disc_optim = torch.optim.Adam(disc_loss.parameters(), lr=P.lr, foreach=True)
     disc_resume = checkpointed(
-        checkpoints and checkpoints / "state_discriminator.pt",
+        None if checkpoints is None else checkpoints / "state_discriminator.pt",
         resume,
         "state discriminator",
         P.state_disc_steps,
@@ -384,7 +384,7 @@ def fit_expert_ratios(
 
     smodice_forward = compiled(smodice, enabled=compile, what="SMODICE")
     smodice_resume = checkpointed(
-        checkpoints and checkpoints / "smodice.pt",
+        None if checkpoints is None else checkpoints / "smodice.pt",
         resume,
         "SMODICE",
         P.smodice_steps,
@@ -465,14 +465,17 @@ def fit_doi(
         term: compiled(partial(loss.compute, terms=(term,)), enabled=compile, what=f"DOI {term}")
         for term, _ in phases
     }
-    state = Checkpoint(
+    doi_resume = checkpointed(
         checkpoint,
+        resume,
+        "DOI",
+        P.doi_iterations,
+        every=P.checkpoint_every,
+        unit="iteration",
         modules={"loss": loss},
         optimizers=optimizers,
         generators={"sampler": sampler.generator},
     )
-    if resume and state.load():
-        print(f"DOI resumed at iteration {state.step}/{P.doi_iterations}")
 
     def doi_iteration(step: int) -> dict[str, torch.Tensor]:
         """One iteration; its metrics: the metadata (φ_z, λ_z, η ℓ1, ...) of its first step,
@@ -494,27 +497,20 @@ def fit_doi(
                 metrics[f"loss_{term}"] = out.get(f"loss_{term}")
         return metrics
 
-    def save(iteration: int) -> None:
-        if iteration % P.checkpoint_every == 0:
-            state.save(iteration)
-
-    train_loop(
+    history = train_loop(
         doi_iteration,
         P.doi_iterations,
-        start=state.step,
         first=1,
         count="iteration",
-        history=state.history,
         logger=logger,
         prefix="train",
         log_every=1,
         desc="DOI",
         progress=progress,
         postfix=doi_postfix,
-        after_step=save,
+        **doi_resume,
     )
-    state.save(P.doi_iterations)
-    return loss, state.history
+    return loss, history
 
 
 def doi_postfix(metrics: dict[str, torch.Tensor]) -> dict[str, str]:
@@ -591,21 +587,31 @@ def fit_policy(
     return actor.eval()
 
 
-def checkpointed(path: Path | None, resume: bool, what: str, steps: int, **state) -> dict:
+def checkpointed(
+    path: Path | None,
+    resume: bool,
+    what: str,
+    steps: int,
+    *,
+    every: int | None = None,
+    unit: str = "step",
+    **state,
+) -> dict:
     """:func:`train_loop`'s ``start``, ``history`` and ``after_step`` for a stage loop whose
     :class:`Checkpoint` (``state``: its modules, optimisers, schedulers, generators) is saved to
-    ``path`` after every ``steps // CHECKPOINTS_PER_STAGE`` steps and after the last, and loaded
-    first when ``resume``; without ``path``, none (the loop starts at 0 and saves nothing)."""
+    ``path`` after every ``every`` steps (default ``steps // CHECKPOINTS_PER_STAGE``) and after
+    the last, and loaded first when ``resume`` (``"<what> resumed at <unit> <k>/<steps>"``);
+    without ``path``, none (the loop starts at 0 and saves nothing)."""
     if path is None:
         return {}
     checkpoint = Checkpoint(path, **state)
     if resume and checkpoint.load():
-        print(f"{what} resumed at step {checkpoint.step}/{steps}")
-    every = max(1, steps // CHECKPOINTS_PER_STAGE)
+        print(f"{what} resumed at {unit} {checkpoint.step}/{steps}")
+    every = max(1, steps // CHECKPOINTS_PER_STAGE if every is None else every)
 
-    def save(number: int) -> None:  # number: the step just done, from 0
-        if (number + 1) % every == 0 or number + 1 == steps:
-            checkpoint.save(number + 1)
+    def save(done: int) -> None:
+        if done % every == 0 or done == steps:
+            checkpoint.save(done)
 
     return {"start": checkpoint.step, "history": checkpoint.history, "after_step": save}
 

@@ -106,8 +106,8 @@ def train_loop(
     numbering steps ``step + first``. Every ``log_every``-th number and the last step append the
     number to ``history[count]`` and each metric to ``history[name]`` (a float, or a list for
     ``[Z]``), log ``f"{prefix}/{name}"`` scalars and set the bar's ``postfix(metrics)``;
-    ``after_step(number)`` runs after every step, and so does :func:`doi_torchrl.threads.tick`.
-    Returns ``history``."""
+    ``after_step(done)`` runs after every step with the count of steps done (``step + 1``), and
+    so does :func:`doi_torchrl.threads.tick`. Returns ``history``."""
     history = {} if history is None else history
     history.setdefault(count, [])
     log_every = max(1, int(log_every))
@@ -132,7 +132,7 @@ def train_loop(
                     bar.set_postfix(postfix(metrics), refresh=False)
             bar.update(1)
             if after_step is not None:
-                after_step(number)
+                after_step(step + 1)
     finally:
         bar.close()
     return history
