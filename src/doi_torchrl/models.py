@@ -142,17 +142,15 @@ class SkillEnsembleMLP(nn.Module):
             h = dropout(h, self.dropout)
         return h
 
-    def member(self, index: int) -> nn.Sequential:
-        """Member ``index`` alone, as a plain ReLU MLP (``nn.Linear`` layers holding copies of its
-        weights, evaluation mode: no dropout): what one skill's deployed policy runs."""
-        layers: list[nn.Module] = []
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            linear = nn.Linear(w.shape[1], w.shape[2])
-            with torch.no_grad():
-                linear.weight.copy_(w[index].T)
-                linear.bias.copy_(b[index])
-            layers += [linear] if i == len(self.weights) - 1 else [linear, nn.ReLU()]
-        return nn.Sequential(*layers).eval()
+    def member(self, index: int) -> SkillEnsembleMLP:
+        """Member ``index`` alone: a one-member ensemble holding copies of its weights (and its
+        dropout rate), what one skill's deployed policy runs (with the one-hot ``[[1.0]]``)."""
+        single = copy.deepcopy(self)
+        with torch.no_grad():
+            for params in (single.weights, single.biases):
+                for i, p in enumerate(params):
+                    params[i] = nn.Parameter(p[index : index + 1].clone())
+        return single
 
     def _forward_every_member(self, x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """Every row through every member, each keeping its skill's output (also soft skills)."""
@@ -386,16 +384,13 @@ class DeployablePolicy(nn.Module):
             raise ValueError(f"DeployablePolicy: skill {skill} outside 0..{num_skills - 1}")
         self.obs_dim = net.obs_dim
         self.skill_index = int(skill)
-        self.register_buffer("obs_indices", net.obs_indices.clone())
-        self.standardize = copy.deepcopy(net.standardize)
-        self.params = copy.deepcopy(net.params)
-        if net.per_skill:  # this skill's own network
-            self.body = net.body.member(self.skill_index)
-            self.register_buffer("skill", None)
+        self.net = copy.deepcopy(net)
+        if net.per_skill:  # this skill's own network alone, a one-member ensemble
+            self.net.body = net.body.member(self.skill_index)
+            onehot = torch.ones(1)
         else:  # the shared network, reading [s, one-hot z]
-            self.body = copy.deepcopy(net.body)
             onehot = nn.functional.one_hot(torch.tensor(skill), num_skills).float()
-            self.register_buffer("skill", onehot)
+        self.register_buffer("skill", onehot)
         self.eval()
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
@@ -408,11 +403,8 @@ class DeployablePolicy(nn.Module):
             f"{what}: the observation holds NaN or inf; expected finite [B, {self.obs_dim}] "
             "float32 values",
         )
-        x = self.standardize(observation.index_select(-1, self.obs_indices))
-        if self.skill is not None:
-            x = torch.cat([x, self.skill.expand(*x.shape[:-1], self.skill.shape[-1])], dim=-1)
-        loc, _ = self.params(self.body(x))
-        return torch.tanh(loc)
+        skill = self.skill.expand(*observation.shape[:-1], self.skill.shape[-1])
+        return self.net.deterministic_action(observation, skill)
 
 
 class ExportedPolicy(nn.Module):

@@ -160,6 +160,7 @@ def render_rollout(
                 break
             td = step_mdp(td)
     out = [np.stack(f) for f in frames]
-    for video, path in zip(out, paths or [], strict=False):
-        write_video(video, path, fps=1.0 / (cfg.control_dt * every))
+    if paths is not None:
+        for video, path in zip(out, paths, strict=True):
+            write_video(video, path, fps=1.0 / (cfg.control_dt * every))
     return out
