@@ -1,5 +1,6 @@
 """A user's ``data_dir`` is read, never replaced; the project's cache folder is refreshed only
-after saying why; killed collections leave nothing behind; jobs sharing a cache collect once.
+after saying why; killed collections leave nothing behind. (Jobs sharing an empty cache collect
+once: the joblib sweep test of ``tests/integration/test_recipe_doi.py``.)
 
 Each test works as a user meets the case: real collections on disk, real subprocesses where a
 kill or a second job is involved.
@@ -175,31 +176,3 @@ def test_sigkilled_collection_staging_is_removed_by_the_next_run(tmp_path):
     assert staged, "a killed collection leaves its staging folder"
     collect_datasets(target, SMALL, seed=0, progress=False, verbose=False, plots=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
-
-
-def test_two_jobs_on_an_empty_cache_collect_once(tmp_path):
-    cache = tmp_path / "cache"
-    script = textwrap.dedent(
-        f"""
-        import hashlib
-        from doi_torchrl.collect import CollectPreset, ensure_datasets
-        from doi_torchrl.data import OfflineDataset
-        _, offline = ensure_datasets({os.fspath(cache)!r}, {SMALL_ARGS}, seed=0,
-                                     progress=False, cache=True)
-        obs = OfflineDataset.load(offline).td["observation"].contiguous().numpy()
-        print("HASH", hashlib.sha256(obs.tobytes()).hexdigest())
-        """
-    )
-    jobs = [
-        subprocess.Popen(
-            [sys.executable, "-c", script], env=_env(), stdout=subprocess.PIPE, text=True
-        )
-        for _ in range(2)
-    ]
-    outs = [job.communicate(timeout=300)[0] for job in jobs]
-    assert [job.returncode for job in jobs] == [0, 0], outs
-    collected = [o for o in outs if "collecting the datasets in" in o]
-    reused = [o for o in outs if "using cached datasets in" in o]
-    assert len(collected) == 1 and len(reused) == 1, outs
-    hashes = {line for o in outs for line in o.splitlines() if line.startswith("HASH")}
-    assert len(hashes) == 1, outs

@@ -5,8 +5,9 @@ before anything is written, recovery from failed, killed and damaged runs.
 The tiny datasets are collected once per session (:func:`tiny_data_dir`) and passed as
 ``data_dir`` to every run, so the expert-ratio cache beside them is also shared: only the first
 run trains c(s) and the SMODICE value. Runs are in-process (the config composed with Hydra's
-compose API, the recipe's ``run(cfg)`` called directly) except the real Hydra multirun, which is
-a subprocess. W&B never touches the network: WANDB_MODE=offline throughout.
+compose API, the recipe's ``run(cfg)`` called directly) except the real Hydra multirun and the
+runs that are killed, paused or refused on the command line, which are subprocesses. W&B never
+touches the network: WANDB_MODE=offline throughout.
 """
 
 from __future__ import annotations
@@ -372,62 +373,14 @@ def test_config_of_the_wrong_type_names_the_key(override, key):
     assert f"full_key: {key}" in str(info.value.__cause__), str(info.value.__cause__)
 
 
-def test_hydra_multirun(data_dir, tmp_path):
-    """``-m epsilon=0,2``: one job directory per value, each a complete run of its own ε, in a
-    sweep folder named after the overrides; the same command again skips the finished job and
-    resumes the unfinished one (an interrupted sweep), in the same folders."""
-    cmd = [
-        sys.executable,
-        str(RECIPE),
-        "-m",
-        "epsilon=0,2",
-        "preset=tiny",
-        f"data_dir={data_dir}",
-        "logger=none",
-        "progress=false",
-        *FAST,
-    ]
-
-    def sweep() -> subprocess.CompletedProcess:
-        proc = subprocess.run(
-            cmd, cwd=tmp_path, env=recipe_env(tmp_path), capture_output=True, text=True, timeout=600
-        )
-        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-        return proc
-
-    sweep()
-    (sweep_dir,) = (tmp_path / "multirun" / "doi_solo12").iterdir()
-    assert sweep_dir.name.startswith("data_dir=") and "-epsilon=0,2-" in sweep_dir.name
-    jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir())
-    assert [p.name for p in jobs] == ["epsilon=0", "epsilon=2"]  # the swept key's values
-    for job, epsilon in zip(jobs, (0, 2), strict=True):
-        metrics = json.loads((job / "metrics.json").read_text())
-        assert metrics["epsilon"] == epsilon
-        assert json.loads((job / "config.json").read_text())["epsilon"] == epsilon
-        assert len(metrics["per_skill"]) == NUM_SKILLS
-        assert_finite(metrics)
-        assert (job / "policies" / "policies.json").is_file()
-    # the jobs ran from tmp_path without writing there (hydra.run.dir and job.chdir)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["multirun", "wandb-dir"]
-
-    # interrupted before the second job finished: the same command resumes the sweep
-    kept = [(jobs[0] / f).stat().st_mtime_ns for f in ("metrics.json", "policies/skill_0.pt2")]
-    (jobs[1] / "metrics.json").unlink()
-    again = sweep()
-    assert list((tmp_path / "multirun" / "doi_solo12").iterdir()) == [sweep_dir]
-    assert again.stdout.count("is finished: its metrics.json and exports are kept") == 1
-    assert f"resuming the run in {jobs[1].relative_to(tmp_path)}" in again.stdout
-    assert [
-        (jobs[0] / f).stat().st_mtime_ns for f in ("metrics.json", "policies/skill_0.pt2")
-    ] == kept
-    assert json.loads((jobs[1] / "metrics.json").read_text())["epsilon"] == 2
-
-
-def test_joblib_launcher_runs_the_jobs_side_by_side(tmp_path):
-    """``hydra/launcher=joblib hydra.launcher.n_jobs=2``: the two jobs of ``seed=0,1`` run at the
+def test_joblib_sweep_runs_its_jobs_side_by_side_and_resumes_in_the_same_folders(tmp_path):
+    """``-m hydra/launcher=joblib hydra.launcher.n_jobs=2 seed=0,1``: the two jobs run at the
     same time in two worker processes, each with at most its share of the cores (cores ÷ 2), and
     on an empty data cache only one of them collects while the other waits for its lock
-    (:func:`conftest.check_seed_sweep`)."""
+    (:func:`conftest.check_seed_sweep`). Each job folder is a complete run of its seed in a sweep
+    folder named after the task overrides alone, so the sweep run again, even by another
+    launcher (here Hydra's basic one, a job at a time), skips the finished job and resumes the
+    unfinished one (an interrupted sweep), in the same folders."""
     from doi_torchrl.threads import available_cores
 
     launcher = ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
@@ -435,7 +388,38 @@ def test_joblib_launcher_runs_the_jobs_side_by_side(tmp_path):
     assert returncode == 0, output[-4000:]
     assert "Joblib.Parallel(n_jobs=2,backend=loky" in output, output[-4000:]
     # the thread policy saw the launcher's two jobs in each worker
-    check_seed_sweep(tmp_path, output, pid, jobs=2, max_threads=max(1, available_cores() // 2))
+    jobs = check_seed_sweep(
+        tmp_path, output, pid, jobs=2, max_threads=max(1, available_cores() // 2)
+    )
+    sweep_dir = jobs[0].parent
+    assert sweep_dir.name.startswith("data_dir=")  # the overrides, cut to a length with a hash
+    for job in jobs:
+        metrics = json.loads((job / "metrics.json").read_text())
+        assert len(metrics["per_skill"]) == NUM_SKILLS
+        assert_finite(metrics)
+        assert (job / "policies" / "policies.json").is_file()
+    # the jobs ran from tmp_path writing nothing there (hydra.run.dir and job.chdir) but the
+    # sweep, the data they were given and the expert ratios' cache beside a user's data_dir
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "data",
+        "multirun",
+        "outputs",
+        "wandb-dir",
+    ]
+    assert [p.name for p in (tmp_path / "outputs").iterdir()] == ["cache"]
+
+    # interrupted before the second job finished: the sweep again resumes it
+    kept = [(jobs[0] / f).stat().st_mtime_ns for f in ("metrics.json", "policies/skill_0.pt2")]
+    (jobs[1] / "metrics.json").unlink()
+    pid, returncode, again = run_seed_sweep(tmp_path, DOI_RECIPE, [])
+    assert returncode == 0, again[-4000:]
+    assert list((tmp_path / "multirun" / "doi_solo12").iterdir()) == [sweep_dir]
+    assert again.count("is finished: its metrics.json and exports are kept") == 1, again[-4000:]
+    assert f"resuming the run in {jobs[1].relative_to(tmp_path)}" in again, again[-4000:]
+    assert [
+        (jobs[0] / f).stat().st_mtime_ns for f in ("metrics.json", "policies/skill_0.pt2")
+    ] == kept
+    assert json.loads((jobs[1] / "metrics.json").read_text())["seed"] == 1
 
 
 # ------------------------------------------------------------------------- run folders

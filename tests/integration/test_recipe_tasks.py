@@ -1,5 +1,7 @@
-"""``recipes/doi.py task=<name>``: the generic recipe on local Minari datasets (a real
-subprocess, end to end) and on SOLO12, which ``recipes/doi_solo12.py`` (a link to it) runs.
+"""``recipes/doi.py task=<name>``: the generic recipe on local Minari datasets and on the
+PointMaze task, end to end in this process (the config composed as the command line composes
+it; the command line itself is tested on SOLO12, ``tests/integration/test_recipe_doi.py``), and
+on SOLO12, which ``recipes/doi_solo12.py`` (a link to it) runs.
 
 The Minari datasets are a tiny PointMaze D_E / D_O pair written into a temporary Minari store
 (``MINARI_DATASETS_PATH``) by :func:`doi_torchrl.collect.pointmaze.collect_pointmaze`.
@@ -12,6 +14,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -38,12 +41,6 @@ MINARI_FAST = [
 ]
 
 
-def run_doi(cwd: Path, root: Path, *args: str) -> subprocess.CompletedProcess:
-    env = {**recipe_env(cwd), "MINARI_DATASETS_PATH": str(root)}
-    cmd = [sys.executable, str(DOI), "preset=tiny", "logger=none", "progress=false", *args]
-    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-
-
 def minari_args(expert: str, offline: str, out_dir: Path) -> list[str]:
     return [
         "task=minari",
@@ -63,8 +60,9 @@ def test_minari_task_end_to_end(recipe, minari_pair, tmp_path, monkeypatch, caps
 
     root, expert_id, offline_id = minari_pair
     out_dir = tmp_path / "run"
-    proc = run_doi(tmp_path, root, *minari_args(expert_id, offline_id, out_dir))
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    monkeypatch.chdir(tmp_path)  # where the expert-ratio cache of Minari data goes
+    in_process(recipe, root, monkeypatch, *minari_args(expert_id, offline_id, out_dir))
+    capsys.readouterr()
     metrics = json.loads((out_dir / "metrics.json").read_text())
     for key in (
         "epsilon",
@@ -111,9 +109,8 @@ def test_minari_task_end_to_end(recipe, minari_pair, tmp_path, monkeypatch, caps
     assert len(caches) == 1
     assert not list(root.rglob("expert_ratios*"))
 
-    # the same config again (in this process): the run is finished, its files are kept as they
-    # are; another config in the same out_dir is refused, naming the key
-    monkeypatch.chdir(tmp_path)
+    # the same config again: the run is finished, its files are kept as they are; another
+    # config in the same out_dir is refused, naming the key
     written = (out_dir / "metrics.json").read_bytes()
     in_process(recipe, root, monkeypatch, *minari_args(expert_id, offline_id, out_dir))
     assert "is finished: its metrics.json and exports are kept" in capsys.readouterr().out
@@ -125,7 +122,8 @@ def test_minari_task_end_to_end(recipe, minari_pair, tmp_path, monkeypatch, caps
 
 
 def in_process(recipe, root: Path, monkeypatch, *args: str) -> dict:
-    """The recipe run in this process (as ``run_doi`` runs it, without starting Python)."""
+    """The recipe run in this process on the Minari store ``root``, with the command line's
+    config (``preset=tiny logger=none progress=false *args``)."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
     return recipe.run(compose_doi(["preset=tiny", "logger=none", "progress=false", *args]))
 
@@ -233,16 +231,22 @@ def test_minari_default_out_dir_names_the_datasets():
 
 
 # ------------------------------------------------------------------------- task=pointmaze
-def test_pointmaze_task_end_to_end(tmp_path):
+def test_pointmaze_task_end_to_end(recipe, tmp_path, monkeypatch, capsys):
     """An empty Minari store: the run collects the tiny maze datasets into it, then trains,
     evaluates every skill and the scripted expert and draws their trajectories."""
     root = tmp_path / "store"
     out_dir = tmp_path / "run"
-    proc = run_doi(
-        tmp_path, root, "task=pointmaze", "num_skills=2", f"out_dir={out_dir}", *MINARI_FAST
+    monkeypatch.chdir(tmp_path)
+    in_process(
+        recipe,
+        root,
+        monkeypatch,
+        "task=pointmaze",
+        "num_skills=2",
+        f"out_dir={out_dir}",
+        *MINARI_FAST,
     )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "collecting the PointMaze datasets (tiny, seed 0)" in proc.stdout
+    assert "collecting the PointMaze datasets (tiny, seed 0)" in capsys.readouterr().out
     assert sorted(p.name for p in (root / "doi_torchrl" / "pointmaze").iterdir() if p.is_dir()) == [
         "tiny-seed0-expert-v0",
         "tiny-seed0-offline-v0",
@@ -302,9 +306,11 @@ def test_pointmaze_collection_waits_for_the_data_cache_lock(tmp_path, monkeypatc
             text=True,
         )
         assert proc.stdout.readline() == "imported\n"
-        with pytest.raises(subprocess.TimeoutExpired):
-            proc.wait(timeout=5)  # blocked on the lock (a tiny collection takes about 1 s)
-        assert not (namespace / "tiny-seed3-expert-v0").exists()
+        # blocked on the lock: it says so and waits, collecting nothing while the lock is held
+        waiting = proc.stdout.readline()
+        assert f"(pid {os.getpid()}): waiting for it" in waiting, waiting
+        time.sleep(0.5)
+        assert proc.poll() is None and not (namespace / "tiny-seed3-expert-v0").exists()
     finally:
         lock.release()
     out, err = proc.communicate(timeout=120)

@@ -4,7 +4,7 @@ sweeps interrupted and rerun, and refusals that come before any training, naming
 The runs are ``recipes/doi.py`` on a tiny PointMaze D_E / D_O pair written into a Minari store
 of the module's own (copied per test where a test changes it): called in-process (the config
 composed as ``@hydra.main`` would). A Hydra multirun rerun is a real subprocess in
-``tests/integration/test_recipe_doi.py`` (test_hydra_multirun).
+``tests/integration/test_recipe_doi.py`` (its joblib sweep test).
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def test_offline_data_without_env_is_refused_before_training(minari_pair, tmp_pa
 # -------------------------------------------------------------------------------- sweeps
 def test_sweep_names_do_not_depend_on_override_order(monkeypatch):
     """(A sweep rerun with the same command: ``tests/integration/test_recipe_doi.py``,
-    test_hydra_multirun.)"""
+    its joblib sweep test.)"""
     from doi_torchrl.config import SWEEP_KEYS_ENV, SWEEP_NAME_ENV, job_dirname, sweep_name
 
     monkeypatch.delenv(SWEEP_NAME_ENV, raising=False)

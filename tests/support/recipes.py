@@ -6,6 +6,7 @@ checked the same way whatever Hydra launcher runs it (:func:`run_seed_sweep`,
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 import os
 import re
@@ -127,8 +128,8 @@ def seed_sweep_overrides(data_dir: Path) -> list[str]:
 def run_seed_sweep(
     cwd: Path, recipe: Path, launcher: list[str], env: dict[str, str] | None = None
 ) -> tuple[int, int, str]:
-    """``recipe -m <launcher> seed=0,1 ...`` from ``cwd`` on an empty data cache
-    (``cwd/data``), the thread policy left to decide (no ``OMP_NUM_THREADS``):
+    """``recipe -m <launcher> seed=0,1 ...`` from ``cwd`` on the data cache ``cwd/data`` (empty
+    on a sweep's first run), the thread policy left to decide (no ``OMP_NUM_THREADS``):
     ``(launcher pid, return code, output)``. The launcher runs in a session of its own, which
     is killed after it ends (a launcher's job left running, e.g. a submitit job whose
     launcher timed out, goes with it)."""
@@ -170,7 +171,8 @@ def check_seed_sweep(
       (``metrics.json``, written last).
     * The thread policy of each job (``output`` holds the jobs' output) saw ``jobs`` parallel
       jobs and this machine's cores, and gave torch 1 to ``max_threads`` threads.
-    * One job collected the empty data cache, the other waited for its lock and read it.
+    * One job collected the empty data cache, the other waited for its lock and read it: both
+      trained on the same datasets, file by file (``datasets.json``).
     """
     from doi_torchrl.config import SWEEP_KEYS_ENV, SWEEP_NAME_ENV, sweep_name
     from doi_torchrl.metrics import RunMetrics
@@ -200,4 +202,6 @@ def check_seed_sweep(
         assert 1 <= int(threads) <= max_threads, policy
     assert output.count("collecting the datasets in") == 1, output[-4000:]
     assert output.count("using cached datasets in") == 1, output[-4000:]
+    stamps = [json.loads((job / "datasets.json").read_text()) for job in jobs_dirs]
+    assert stamps[0] == stamps[1] and set(stamps[0]) == {"D_E", "D_O"}, stamps
     return jobs_dirs
