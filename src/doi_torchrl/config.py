@@ -23,8 +23,10 @@ __all__ = [
     "ConfigError",
     "DOIRecipeConfig",
     "DataConfig",
+    "ExpertRecipeConfig",
     "ExtractionConfig",
     "PresetConfig",
+    "SACConfig",
     "TaskConfig",
     "note_multirun",
     "ray_runtime_env",
@@ -373,6 +375,63 @@ class DOIRecipeConfig(RunConfig, DataConfig, ExpertRatioConfig, DOIConfig):
         return errors
 
 
+# ------------------------------------------------------------------------ experts (SAC)
+@dataclass
+class SACConfig:
+    """``recipes/train_expert.py``'s soft actor-critic (TorchRL's ``SACLoss``, two critics, a
+    learnt temperature): what is collected, how often it is updated, the networks. A preset of
+    ``recipes/config/train_expert/preset/`` sets them all."""
+
+    name: str = "full"  # the preset's name (in metrics.json and the default out_dir)
+    total_frames: int = 300_000  # env steps collected in all
+    init_random_frames: int = 10_000  # the first env steps act uniformly at random, no update
+    frames_per_batch: int = 1_000  # env steps collected between two rounds of updates
+    utd_ratio: float = 1.0  # updates per collected env step
+    batch_size: int = 256  # transitions per update
+    buffer_size: int = 1_000_000  # replay buffer capacity in transitions (the oldest go first)
+    hidden: list[int] = field(default_factory=lambda: [256, 256])  # actor's and critics' widths
+    lr: float = 3.0e-4  # Adam's, for the actor, the critics and the temperature
+    gamma: float = 0.99  # discount of the critics' targets
+    target_update: float = 0.995  # Polyak coefficient of the target critics (SoftUpdate's eps)
+    eval_every: int = 10_000  # env steps between two evaluations (and one at the end)
+    eval_episodes: int = 5  # deterministic episodes per evaluation
+    checkpoint_every: int = 25_000  # env steps between two checkpoints (and one at the end)
+
+    def errors(self) -> list[str]:
+        counts = ("total_frames", "frames_per_batch", "batch_size", "buffer_size")
+        counts += ("eval_every", "eval_episodes", "checkpoint_every")
+        errors = _positive_ints(self, counts, 1, "sac.")
+        errors += _positive_ints(self, ("init_random_frames",), 0, "sac.")
+        if not (_is_number(self.utd_ratio) and self.utd_ratio > 0):
+            errors.append(f"sac.utd_ratio must be a number > 0, got {self.utd_ratio!r}")
+        if not self.hidden or any(int(h) < 1 for h in self.hidden):
+            errors.append(f"sac.hidden must list widths >= 1, got {list(self.hidden)!r}")
+        for name, low, high in (("lr", 0, 1), ("gamma", 0, 1), ("target_update", 0, 1)):
+            value = getattr(self, name)
+            if not (_is_number(value) and low < value < high):
+                errors.append(f"sac.{name} must lie in ({low}, {high}), got {value!r}")
+        if self.total_frames % self.frames_per_batch:
+            errors.append(
+                f"sac.total_frames ({self.total_frames}) must be a multiple of "
+                f"sac.frames_per_batch ({self.frames_per_batch})"
+            )
+        return errors
+
+
+@dataclass
+class ExpertRecipeConfig(RunConfig):
+    """``recipes/train_expert.py``: a state-based expert for a locomotion env, trained by SAC."""
+
+    env: str = "Hopper-v5"  # a Gymnasium locomotion env of doi_torchrl.envs.locomotion
+    sac: SACConfig = field(default_factory=SACConfig)
+
+    def __post_init__(self) -> None:
+        _refuse(self.errors())
+
+    def errors(self) -> list[str]:
+        return RunConfig.errors(self) + self.sac.errors()  # env: checked by the recipe's env table
+
+
 #: Carry a multirun's folder name and its swept keys (comma-separated) from the sweeper, which
 #: computes them first, to its jobs (same process, or launcher workers inheriting the environment).
 SWEEP_NAME_ENV = "DOI_TORCHRL_SWEEP_NAME"
@@ -460,6 +519,7 @@ _register("doi_job_dirname", job_dirname, replace=True)
 
 _store = ConfigStore.instance()
 _store.store(name="doi_schema", node=DOIRecipeConfig)
+_store.store(name="train_expert_schema", node=ExpertRecipeConfig)
 
 
 def validate_config(cfg: Any, schema: type | None = None) -> Any:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 from torchrl.checkpoint import GlobalRNGState
@@ -17,7 +18,8 @@ _KEYS = ("modules", "optimizers", "step", "history", "rng")
 
 
 class Checkpoint:
-    """The state of a loop's ``modules``, ``optimizers`` and learning-rate ``schedulers``, the
+    """The state of a loop's ``modules`` (anything with ``state_dict`` / ``load_state_dict``: a
+    network, a loss, a TorchRL replay buffer), ``optimizers`` and learning-rate ``schedulers``, the
     step it reached (:attr:`step`), its :attr:`history`, the global RNGs (torch's, NumPy's,
     Python's: TorchRL's ``GlobalRNGState``) and its own ``generators`` (a sampler's), saved
     atomically to ``path``: a loop resumed from it repeats an uninterrupted one exactly.
@@ -38,7 +40,7 @@ class Checkpoint:
         self,
         path: str | os.PathLike,
         *,
-        modules: Mapping[str, torch.nn.Module],
+        modules: Mapping[str, torch.nn.Module | Any],
         optimizers: Mapping[str, torch.optim.Optimizer],
         schedulers: Mapping[str, torch.optim.lr_scheduler.LRScheduler] | None = None,
         generators: Mapping[str, torch.Generator] | None = None,
