@@ -36,12 +36,13 @@ from doi_torchrl import threads
 from doi_torchrl.config import NON_RESULT_KEYS, ConfigError, ExpertRecipeConfig, validate_config
 from doi_torchrl.envs.locomotion import LOCOMOTION_ENVS, make_locomotion_env
 from doi_torchrl.io import atomic_write_json, read_json
+from doi_torchrl.models import save_expert
 from doi_torchrl.pipeline.runs import close_logger, make_logger, open_run_dir, resolve_device
 from doi_torchrl.plotting import pyplot, save_figure
 from doi_torchrl.progress import progress_bar, setup_console
 from doi_torchrl.threads import apply_thread_policy
 from doi_torchrl.trainers import Checkpoint, optimize
-from doi_torchrl.trainers.sac import evaluate_returns, make_sac_agent, make_sac_loss, save_expert
+from doi_torchrl.trainers.sac import evaluate_returns, make_sac_agent, make_sac_loss
 
 setup_console()  # in a log file: one line per warning (before @hydra.main, which may warn)
 

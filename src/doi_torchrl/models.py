@@ -7,23 +7,29 @@ from __future__ import annotations
 import copy
 import functools
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data import Bounded
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
 
-from doi_torchrl.io import ReadBackError
+from doi_torchrl.io import ReadBackError, atomic_save_torch, load_torch
 
 __all__ = [
+    "load_expert",
     "load_policy",
     "make_actor",
+    "make_expert_actor",
     "make_skill_discriminator",
     "make_state_discriminator",
     "make_value_network",
+    "save_expert",
 ]
 
 
@@ -434,3 +440,60 @@ def load_policy(path) -> ExportedPolicy:
     except Exception as err:  # a corrupt or truncated archive: name the file
         raise ReadBackError(f"exported policy {os.fspath(path)!r} cannot be read: {err}") from err
     return ExportedPolicy(program, os.fspath(path))
+
+
+# --------------------------------------------------------------------- locomotion experts
+def make_expert_actor(
+    obs_dim: int, low: torch.Tensor, high: torch.Tensor, hidden: Sequence[int] = (256, 256)
+) -> ProbabilisticActor:
+    """A locomotion expert's actor: ``"observation" -> "action"``, a tanh-Gaussian within
+    ``[low, high]`` whose mean and scale an MLP of widths ``hidden`` gives (SAC's actor,
+    ``recipes/train_expert.py``; no standardisation: Gymnasium's observations as they are)."""
+    act_dim = low.shape[-1]
+    net = nn.Sequential(
+        mlp(obs_dim, 2 * act_dim, hidden),
+        NormalParamExtractor(),  # [loc, scale]: scale by a biased softplus, as TorchRL's SAC
+    )
+    return ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=Bounded(low, high, shape=low.shape),
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": low, "high": high},
+        default_interaction_type=InteractionType.RANDOM,
+        return_log_prob=False,
+    )
+
+
+def save_expert(
+    actor: ProbabilisticActor, path: str | os.PathLike, info: Mapping[str, Any]
+) -> Path:
+    """A :func:`make_expert_actor` actor's weights, widths and bounds and ``info`` (its env, its
+    return) in one file (:func:`load_expert`), written atomically."""
+    space = actor.spec["action"].space
+    net = actor.module[0].module  # the MLP and the [loc, scale] split
+    linears = [m for m in net[0] if isinstance(m, nn.Linear)]
+    state = {
+        "hidden": [m.out_features for m in linears[:-1]],
+        "obs_dim": linears[0].in_features,
+        "low": space.low.cpu(),
+        "high": space.high.cpu(),
+        "weights": {k: v.cpu() for k, v in net.state_dict().items()},
+        "info": dict(info),
+    }
+    return atomic_save_torch(state, path)
+
+
+def load_expert(path: str | os.PathLike) -> tuple[ProbabilisticActor, dict]:
+    """``(actor, info)`` from :func:`save_expert`'s file, on the CPU; a file of anything else
+    is refused, naming it."""
+    state = load_torch(path, "expert", map_location="cpu", weights_only=True)
+    keys = {"hidden", "obs_dim", "low", "high", "weights", "info"}
+    if not isinstance(state, Mapping) or not keys <= set(state):
+        raise ReadBackError(
+            f"expert {os.fspath(path)!r} lacks {sorted(keys - set(state or {}))}: it is not a "
+            "file written by save_expert (recipes/train_expert.py)"
+        )
+    actor = make_expert_actor(int(state["obs_dim"]), state["low"], state["high"], state["hidden"])
+    actor.module[0].module.load_state_dict(state["weights"])
+    return actor, dict(state["info"])

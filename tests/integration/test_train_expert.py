@@ -14,8 +14,9 @@ from tensordict import TensorDict
 from doi_torchrl.config import ConfigError
 from doi_torchrl.envs.locomotion import LOCOMOTION_ENVS, make_locomotion_env
 from doi_torchrl.io import ReadBackError
+from doi_torchrl.models import load_expert
 from doi_torchrl.trainers import Checkpoint
-from doi_torchrl.trainers.sac import evaluate_returns, load_expert
+from doi_torchrl.trainers.sac import evaluate_returns
 from support.recipes import REPO, load_recipe
 
 pytest.importorskip("gymnasium.envs.mujoco")
