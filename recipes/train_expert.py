@@ -11,7 +11,8 @@ steps, each collected batch is followed by ``utd_ratio`` updates per step (the c
 ``update`` below); every ``eval_every`` steps the actor's mode plays ``eval_episodes`` episodes.
 
 Writes into out_dir (default ``outputs/experts/<env>/<preset>-s<seed>``): ``expert.pt`` (the
-actor, :func:`doi_torchrl.trainers.sac.load_expert`), ``metrics.json`` (the final evaluation,
+actor, :func:`doi_torchrl.models.load_expert`), ``medium.pt`` (the actor evaluated nearest half
+the final return, for D4RL-style "medium" data), ``metrics.json`` (the final evaluation,
 its D4RL-normalised score, the time), ``history.json`` and ``plots/training.png`` (the learning
 curve), ``checkpoints/sac.pt``. One run works in an out_dir at a time; the same config again
 resumes from the last checkpoint (networks, optimiser, temperature, replay buffer, RNGs; the
@@ -36,7 +37,7 @@ from doi_torchrl import threads
 from doi_torchrl.config import NON_RESULT_KEYS, ConfigError, ExpertRecipeConfig, validate_config
 from doi_torchrl.envs.locomotion import LOCOMOTION_ENVS, make_locomotion_env
 from doi_torchrl.io import atomic_write_json, read_json
-from doi_torchrl.models import save_expert
+from doi_torchrl.models import load_expert, save_expert
 from doi_torchrl.pipeline.runs import close_logger, make_logger, open_run_dir, resolve_device
 from doi_torchrl.plotting import pyplot, save_figure
 from doi_torchrl.progress import progress_bar, setup_console
@@ -48,6 +49,8 @@ setup_console()  # in a log file: one line per warning (before @hydra.main, whic
 
 #: The evaluation env's seed: the run's plus this (the training env has the run's own).
 EVAL_SEED_OFFSET = 10_000
+#: ``medium.pt`` is the evaluated actor whose return is nearest this share of the final one.
+MEDIUM_SHARE = 0.5
 
 
 def default_out_dir(cfg: ExpertRecipeConfig) -> Path:
@@ -132,6 +135,8 @@ def train(cfg: ExpertRecipeConfig, out_dir: Path, resumed: bool, device, logger)
                 mean = sum(returns) / len(returns)
                 history["eval_frames"].append(frames)
                 history["eval_return"].append(mean)
+                info = {"env": cfg.env, "frames": frames, "eval_return": mean}
+                save_expert(actor, snapshot(out_dir, frames), info)  # medium.pt picks one
                 bar.set_postfix({"eval return": f"{mean:.0f}"}, refresh=False)
                 if logger is not None:
                     logger.log_scalar("eval/return", mean, step=frames)
@@ -151,11 +156,22 @@ def train(cfg: ExpertRecipeConfig, out_dir: Path, resumed: bool, device, logger)
     return write_outputs(cfg, out_dir, actor, history, time.perf_counter() - t0, logger)
 
 
+def snapshot(out_dir: Path, frames: int) -> Path:
+    """The actor as evaluated after ``frames`` env steps."""
+    return out_dir / "checkpoints" / "actors" / f"{frames}.pt"
+
+
 def write_outputs(cfg, out_dir: Path, actor, history: dict, seconds: float, logger) -> dict:
     reference = LOCOMOTION_ENVS[cfg.env]
     final = history["eval_return"][-1]
     info = {"env": cfg.env, "frames": cfg.sac.total_frames, "eval_return": final}
     save_expert(actor, out_dir / "expert.pt", info)
+    # the medium policy (D4RL's "medium" data): the evaluated actor whose return is nearest
+    # MEDIUM_SHARE of the expert's
+    evals = list(zip(history["eval_frames"], history["eval_return"], strict=True))
+    frames, medium_return = min(evals, key=lambda e: abs(e[1] - MEDIUM_SHARE * final))
+    medium, medium_info = load_expert(snapshot(out_dir, frames))
+    save_expert(medium, out_dir / "medium.pt", medium_info)
     atomic_write_json(history, out_dir / "history.json")
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -178,6 +194,7 @@ def write_outputs(cfg, out_dir: Path, actor, history: dict, seconds: float, logg
         "normalised_score": reference.normalised(final),
         "reference_returns": {"random": reference.random, "expert": reference.expert},
         "best_eval_return": max(history["eval_return"]),
+        "medium": {"frames": frames, "eval_return": medium_return},
         "time_s": round(seconds, 1),
     }
     atomic_write_json(metrics, out_dir / "metrics.json")

@@ -291,10 +291,11 @@ class PresetConfig:
 # ----------------------------------------------------------------------------- recipes
 @dataclass
 class TaskConfig:
-    """The task ``recipes/doi.py`` runs (``task=solo12 | minari | pointmaze``, ``task.<key>=``):
-    ``solo12`` reads the top-level ``data_dir``, ``data_seed``, ``expert_features`` and
-    ``skill_features``, ``minari`` the keys below, ``pointmaze`` ``data_seed`` and
-    ``preset.data_preset``."""
+    """The task ``recipes/doi.py`` runs (``task=solo12 | minari | pointmaze | locomotion``,
+    ``task.<key>=``): ``solo12`` reads the top-level ``data_dir``, ``data_seed``,
+    ``expert_features`` and ``skill_features``, ``minari`` the keys below, ``pointmaze``
+    ``data_seed`` and ``preset.data_preset``, ``locomotion`` those two, ``env`` and
+    ``expert_policy``."""
 
     name: str = "solo12"  # which task (doi_torchrl.tasks.TASKS)
     offline: str | None = None  # minari: id of D_O in the local Minari store (transitions)
@@ -308,8 +309,11 @@ class TaskConfig:
     policy_observation: list[int] | None = None
     success_key: str = "success"  # minari: the env's info entry that says the episode succeeded
     # minari: the Gymnasium env id to evaluate in (null: the env D_O's Minari metadata records;
-    # data written without an env spec record none)
+    # data written without an env spec record none); locomotion: the env (Hopper-v5, ...)
     env: str | None = None
+    # locomotion: the expert file (recipes/train_expert.py's expert.pt) that collects the
+    # datasets when they are not in the store yet (null: the one shipped for task.env)
+    expert_policy: str | None = None
 
     def errors(self) -> list[str]:  # (the name: doi_torchrl.tasks.task_class)
         errors = []

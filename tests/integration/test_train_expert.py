@@ -73,6 +73,12 @@ def test_a_tiny_run_writes_the_expert_its_curve_and_its_score(trained):
     assert td["action"].shape == (5, 3) and td["action"].abs().max() <= 1.0
     env = make_locomotion_env("Hopper-v5", seed=10_000)  # recipes/train_expert.py's eval seed
     assert evaluate_returns(env, actor, 2)[1] == pytest.approx(metrics["eval_return"], rel=1e-5)
+    # medium.pt: the evaluated actor nearest half the final return
+    half = [abs(r - metrics["eval_return"] / 2) for r in history["eval_return"]]
+    nearest = history["eval_frames"][half.index(min(half))]
+    assert metrics["medium"]["frames"] == nearest
+    _, medium = load_expert(out_dir / "medium.pt")
+    assert medium == {"env": "Hopper-v5", **metrics["medium"]}
 
 
 def test_the_same_config_again_keeps_a_finished_run(recipe, trained, capsys):

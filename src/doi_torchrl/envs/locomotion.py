@@ -10,6 +10,7 @@ and ``RewardSum`` (the episode return, ``episode_reward``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from torchrl.envs import (
@@ -22,10 +23,27 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
-__all__ = ["LOCOMOTION_ENVS", "EPISODE_STEPS", "ReferenceReturns", "make_locomotion_env"]
+__all__ = [
+    "EPISODE_STEPS",
+    "LOCOMOTION_ENVS",
+    "SKILL_FEATURES",
+    "ReferenceReturns",
+    "make_locomotion_env",
+    "shipped_expert",
+]
 
 #: Gymnasium's episode length for these envs (its ``TimeLimit``), kept by the ``StepCounter``.
 EPISODE_STEPS = 1000
+#: The torso's height and forward velocity in each env's flat observation (Gymnasium v5, which
+#: leaves the torso's x (and Ant's y) position out): DOI's skill features for q(z|s) and SF ℓ2.
+SKILL_FEATURES: dict[str, list[int]] = {
+    "Hopper-v5": [0, 5],  # qpos[1:] (rootz first), then qvel (rootx's first)
+    "Walker2d-v5": [0, 8],
+    "HalfCheetah-v5": [0, 8],
+    "Ant-v5": [0, 13],  # qpos[2:] (torso z first), then qvel
+}
+#: The experts trained by recipes/train_expert.py that ship with the package (<env>.pt).
+EXPERTS_DIR = Path(__file__).parent / "experts"
 
 
 @dataclass(frozen=True)
@@ -62,3 +80,16 @@ def make_locomotion_env(
     )
     env.set_seed(seed)
     return env
+
+
+def shipped_expert(env_id: str) -> Path:
+    """The expert of ``env_id`` that ships with the package; a missing one is refused with the
+    command that trains it."""
+    path = EXPERTS_DIR / f"{env_id}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no expert for {env_id!r} ships in {EXPERTS_DIR}: train one with `python "
+            f"recipes/train_expert.py env={env_id}` and pass task.expert_policy=<its out_dir>/"
+            "expert.pt"
+        )
+    return path

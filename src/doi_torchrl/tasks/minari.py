@@ -14,6 +14,8 @@ and ``videos/skill_<z>.mp4`` where the env renders.
 from __future__ import annotations
 
 import hashlib
+import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +27,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from doi_torchrl.config import DataConfig, PresetConfig, TaskConfig
 from doi_torchrl.data import DatasetError, OfflineDataset, from_minari
 from doi_torchrl.data.layout import ACTION, EPISODE, OBSERVATION, REWARD
-from doi_torchrl.data.minari import _flat_names, _leaf, minari_dataset_path
+from doi_torchrl.data.minari import _flat_names, _is_local, _leaf, minari_dataset_path
 from doi_torchrl.data.stamp import dataset_files
 from doi_torchrl.data.task_data import TaskData, feature_spec
-from doi_torchrl.io import atomic_write
+from doi_torchrl.io import DirLock, atomic_write, remove_stale_staging_tree
 from doi_torchrl.metrics import successor_feature_distance, successor_features
 from doi_torchrl.models import FeatureProjection, SkillConditionedPolicy
 from doi_torchrl.plotting import pyplot, save_figure
@@ -138,6 +140,9 @@ class _GymBatch:
 
 
 def _features(td: TensorDict, spec, stats) -> torch.Tensor:
+    """The standardised skill projection of ``td``; ``[N, 0]`` without one (a single policy)."""
+    if not spec:
+        return torch.zeros(td.shape[0], 0)
     raw = FeatureProjection(spec, "_").project(td)
     return raw if stats is None else (raw - stats[0]) / stats[1]
 
@@ -301,6 +306,43 @@ def _env_factory(offline_id: str, env_id: str | None, evaluate: bool):
                 path=f"minari:{offline_id}",
             ) from err
     return make_one
+
+
+#: The Minari store datasets a task collects go to when ``MINARI_DATASETS_PATH`` is unset.
+TASK_STORE = Path("outputs") / "minari"
+
+
+def task_store() -> Path:
+    """``$MINARI_DATASETS_PATH``, else :data:`TASK_STORE` (then set as ``MINARI_DATASETS_PATH``)."""
+    root = os.environ.get("MINARI_DATASETS_PATH")
+    if root:
+        return Path(root)
+    root = TASK_STORE.resolve()
+    os.environ["MINARI_DATASETS_PATH"] = os.fspath(root)
+    return root
+
+
+def ensure_collected(
+    ids: tuple[str, str], collect: Callable[[], Any], what: str
+) -> tuple[str, str]:
+    """The datasets ``ids`` (D_E, D_O) of a task's own collection in the local Minari store
+    (:func:`task_store`). When both are complete the store is only read (it may be read-only);
+    else ``collect()`` writes them under the namespace folder's lock (a second job waits), after
+    removing what a killed collection left there."""
+    root = task_store()
+    if all(_is_local(i) for i in ids):
+        return ids
+    namespace = minari_dataset_path(ids[0]).parent
+    lock = DirLock(namespace, what="data cache")
+    lock.acquire(wait=True)
+    try:
+        if not all(_is_local(i) for i in ids):
+            print(f"collecting the {what} into {root}")
+            remove_stale_staging_tree(namespace)
+            collect()
+    finally:
+        lock.release()
+    return ids
 
 
 @register

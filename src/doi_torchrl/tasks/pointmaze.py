@@ -9,7 +9,6 @@ D_E and D_O of :func:`doi_torchrl.collect.pointmaze.collect_pointmaze` for
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +19,6 @@ from doi_torchrl.collect.pointmaze import (
     dataset_ids,
 )
 from doi_torchrl.config import DataConfig, PresetConfig, TaskConfig
-from doi_torchrl.data.minari import _is_local, minari_dataset_path
 from doi_torchrl.data.task_data import TaskData
 from doi_torchrl.envs.pointmaze import route_maze
 from doi_torchrl.envs.pointmaze_eval import (
@@ -29,48 +27,23 @@ from doi_torchrl.envs.pointmaze_eval import (
     plot_trajectories,
     write_pointmaze_videos,
 )
-from doi_torchrl.io import DirLock, remove_stale_staging_tree
 from doi_torchrl.tasks.base import Evaluation, TaskEvaluation, multipliers, register
-from doi_torchrl.tasks.minari import MinariTask
+from doi_torchrl.tasks.minari import MinariTask, ensure_collected
 
 __all__ = ["PointMazeTask"]
 
-#: The Minari store the PointMaze datasets go to when ``MINARI_DATASETS_PATH`` is unset.
-_STORE = Path("outputs") / "minari"
 #: The env's observation entries in the order of the flat ``"observation"`` of the data.
 ENV_OBSERVATION_KEYS = ("achieved_goal", "desired_goal", "observation")
 
 
-def _store() -> Path:
-    """``$MINARI_DATASETS_PATH``, else :data:`_STORE` (then set as ``MINARI_DATASETS_PATH``)."""
-    root = os.environ.get("MINARI_DATASETS_PATH")
-    if root:
-        return Path(root)
-    root = _STORE.resolve()
-    os.environ["MINARI_DATASETS_PATH"] = os.fspath(root)
-    return root
-
-
 def ensure_pointmaze_datasets(preset: str, seed: int) -> tuple[str, str]:
     """``(expert_id, offline_id)`` of the PointMaze datasets for ``(preset, seed)`` in the local
-    Minari store. When both are complete the store is only read (it may be read-only); else they
-    are collected under the namespace folder's lock (a second job waits), after removing what a
-    killed collection left there."""
-    root = _store()
-    expert_id, offline_id = dataset_ids(preset, seed)
-    if _is_local(expert_id) and _is_local(offline_id):
-        return expert_id, offline_id
-    namespace = minari_dataset_path(expert_id).parent
-    lock = DirLock(namespace, what="data cache")
-    lock.acquire(wait=True)
-    try:
-        if not (_is_local(expert_id) and _is_local(offline_id)):
-            print(f"collecting the PointMaze datasets ({preset}, seed {seed}) into {root}")
-            remove_stale_staging_tree(namespace)
-            collect_pointmaze(preset, seed, overwrite=True)
-    finally:
-        lock.release()
-    return expert_id, offline_id
+    Minari store, collected there first if absent (:func:`.minari.ensure_collected`)."""
+    return ensure_collected(
+        dataset_ids(preset, seed),
+        lambda: collect_pointmaze(preset, seed, overwrite=True),
+        f"PointMaze datasets ({preset}, seed {seed})",
+    )
 
 
 def _policy_indices(task: MinariTask) -> list[int]:

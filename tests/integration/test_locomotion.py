@@ -1,0 +1,134 @@
+"""MuJoCo locomotion from observation: the datasets a trained expert collects (Minari round trip)
+and ``recipes/doi.py task=locomotion`` on them, with a tiny expert of ``recipes/train_expert.py``
+trained here (600 env steps of Hopper-v5: its numbers mean nothing)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from doi_torchrl.collect.locomotion import collect_locomotion, dataset_ids
+from doi_torchrl.config import ConfigError
+from doi_torchrl.data import from_minari
+from doi_torchrl.envs.locomotion import LOCOMOTION_ENVS, shipped_expert
+from support.recipes import CONFIG_DIR, REPO, load_recipe
+
+pytest.importorskip("minari")
+pytest.importorskip("gymnasium.envs.mujoco")
+
+ENV = "Hopper-v5"
+
+
+@pytest.fixture(scope="module")
+def expert(tmp_path_factory):
+    """A tiny SAC expert's file (recipes/train_expert.py preset=tiny)."""
+    out_dir = tmp_path_factory.mktemp("expert") / "hopper"
+    overrides = ["preset=tiny", f"out_dir={out_dir}", "logger=none", "progress=false"]
+    with initialize_config_dir(
+        config_dir=str(REPO / "recipes" / "config" / "train_expert"), version_base="1.3"
+    ):
+        cfg = compose(config_name="train_expert", overrides=overrides)
+    load_recipe(REPO / "recipes" / "train_expert.py").run(cfg)
+    return out_dir / "expert.pt"
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        root = tmp_path_factory.mktemp("minari")
+        mp.setenv("MINARI_DATASETS_PATH", str(root))
+        yield root
+
+
+def test_the_collected_datasets_follow_the_protocol_and_round_trip_through_minari(expert, store):
+    collection = collect_locomotion(ENV, expert, "tiny", seed=0)
+    assert (collection.expert_id, collection.offline_id) == dataset_ids(ENV, "tiny", 0)
+    d_e, d_o = collection.datasets
+    assert d_e.card.kind == "expert" and "action" not in d_e.td.keys()
+    assert d_e.td["episode"].unique().tolist() == [0]  # one expert episode
+    # D_O: the random transitions, then whole expert episodes, told apart by source
+    assert [s.name for s in d_o.card.sources] == ["random", "expert"]
+    source = d_o.td["source"]
+    assert int((source == 0).sum()) == 2_000 and int((source == 1).sum()) > 0
+    assert d_o.td["action"].abs().max() <= 1.0
+    # the reference returns are the mean episode returns of each source's episodes
+    td = d_o.td
+    for index, name in enumerate(["random", "expert"]):
+        rows = td["source"] == index
+        episodes = td["episode"][rows]
+        sums = [float(td["next", "reward"][rows][episodes == e].sum()) for e in episodes.unique()]
+        if name == "random":
+            assert collection.returns[name] == pytest.approx(sum(sums) / len(sums), rel=1e-5)
+    # what from_minari reads back is what was written, key by key
+    for written, dataset_id, expert_only in (
+        (d_e, collection.expert_id, True),
+        (d_o, collection.offline_id, False),
+    ):
+        read = from_minari(dataset_id, expert=expert_only).td
+        keys = ["observation", ("next", "observation"), ("next", "reward"), "episode"]
+        keys += [("next", "terminated"), ("next", "truncated")]
+        keys += [] if expert_only else ["action", "source"]
+        for key in keys:
+            torch.testing.assert_close(read[key], written.td[key], rtol=0, atol=0, msg=str(key))
+    # the same seed collects the same data
+    again = collect_locomotion(ENV, expert, "tiny", seed=0, overwrite=True).datasets[1]
+    torch.testing.assert_close(again.td["observation"], d_o.td["observation"], rtol=0, atol=0)
+
+
+def test_an_expert_of_another_env_is_refused(expert, store):
+    with pytest.raises(ValueError, match="trained on 'Hopper-v5', not 'Walker2d-v5'"):
+        collect_locomotion("Walker2d-v5", expert, "tiny", seed=0)
+
+
+def doi_cfg(*overrides: str):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(
+            config_name="doi",
+            overrides=[
+                "task=locomotion",
+                "preset=tiny",
+                "logger=none",
+                "progress=false",
+                *overrides,
+            ],
+        )
+
+
+def test_doi_and_smodice_run_on_the_collected_data(expert, store, tmp_path, monkeypatch, capsys):
+    """The run collects the tiny datasets into the store if absent, trains and evaluates every
+    skill in Hopper-v5: D4RL-normalised scores, the torso's height and forward velocity per
+    skill, SF ℓ2 on those two features; SMODICE runs on the same data."""
+    monkeypatch.chdir(tmp_path)
+    recipe = load_recipe()
+    common = [f"task.expert_policy={expert}", "num_skills=2"]
+    metrics = recipe.run(doi_cfg(*common, f"out_dir={tmp_path / 'doi'}"))
+    reference = LOCOMOTION_ENVS[ENV]
+    assert metrics["features"]["skill_discriminator"] == [["observation", [0, 5]]]
+    assert metrics["features"]["expert_classifier"] == [["observation", None]]
+    assert len(metrics["per_skill"]) == 2 and metrics["sf_l2_distance"] >= 0.0
+    for skill in metrics["per_skill"]:
+        assert skill["normalised_score"] == pytest.approx(reference.normalised(skill["return"]))
+        assert 0.0 < skill["torso_height"] < 2.0  # metres: the hopper's torso stands ~1.25 m
+    scores = [s["normalised_score"] for s in metrics["per_skill"]]
+    assert metrics["normalised_score"] == pytest.approx(sum(scores) / 2)
+    assert "D4RL-normalised score" in capsys.readouterr().out
+    assert (
+        json.loads((tmp_path / "doi" / "metrics.json").read_text())["normalised_score"]
+        == (metrics["normalised_score"])
+    )
+    smodice = recipe.run(doi_cfg(*common[:1], "method=smodice", f"out_dir={tmp_path / 'smodice'}"))
+    assert len(smodice["per_skill"]) == 1 and "normalised_score" in smodice["per_skill"][0]
+
+
+def test_an_unknown_env_and_a_missing_shipped_expert_are_refused_by_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError, match="task.env must be one of"):
+        load_recipe().run(doi_cfg("task.env=CartPole-v1", f"out_dir={tmp_path / 'a'}"))
+    import doi_torchrl.envs.locomotion as locomotion
+
+    monkeypatch.setattr(locomotion, "EXPERTS_DIR", tmp_path / "none")
+    with pytest.raises(FileNotFoundError, match="recipes/train_expert.py env=Hopper-v5"):
+        shipped_expert("Hopper-v5")
