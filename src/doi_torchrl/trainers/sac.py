@@ -43,7 +43,16 @@ def make_sac_loss(
 ) -> tuple[SACLoss, SoftUpdate]:
     """SAC's loss (two critics with target copies, a learnt temperature aiming at the entropy
     −|A|) and the Polyak update of the target critics."""
-    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", delay_qvalue=True)
+    # deactivate_vmap: the two critics one after the other (mm) rather than vmapped (bmm): 0.9x
+    # the update's time at 256-256, batch 256 on this CPU (17.3/19.1 vs 19.3/20.8 ms, one thread)
+    loss = SACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        delay_qvalue=True,
+        deactivate_vmap=True,
+    )
     loss.make_value_estimator(gamma=cfg.gamma)
     return loss, SoftUpdate(loss, eps=cfg.target_update)
 
