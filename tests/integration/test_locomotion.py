@@ -1,6 +1,6 @@
-"""MuJoCo locomotion from observation: the datasets a trained expert collects (Minari round trip)
-and ``recipes/doi.py task=locomotion`` on them, with a tiny expert of ``recipes/train_expert.py``
-trained here (600 env steps of Hopper-v5: its numbers mean nothing)."""
+"""MuJoCo locomotion from observation: the datasets an expert file collects (Minari round trip)
+and ``recipes/doi.py task=locomotion`` on them (tiny sizes, an untrained expert of Hopper-v5's
+shapes: the numbers mean nothing)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from doi_torchrl.collect.locomotion import collect_locomotion, dataset_ids
 from doi_torchrl.config import ConfigError
 from doi_torchrl.data import from_minari
 from doi_torchrl.envs.locomotion import LOCOMOTION_ENVS, shipped_expert
-from support.recipes import CONFIG_DIR, REPO, load_recipe
+from doi_torchrl.models import make_expert_actor, save_expert
+from support.recipes import CONFIG_DIR, load_recipe
 
 pytest.importorskip("minari")
 pytest.importorskip("gymnasium.envs.mujoco")
@@ -24,15 +25,13 @@ ENV = "Hopper-v5"
 
 @pytest.fixture(scope="module")
 def expert(tmp_path_factory):
-    """A tiny SAC expert's file (recipes/train_expert.py preset=tiny)."""
-    out_dir = tmp_path_factory.mktemp("expert") / "hopper"
-    overrides = ["preset=tiny", f"out_dir={out_dir}", "logger=none", "progress=false"]
-    with initialize_config_dir(
-        config_dir=str(REPO / "recipes" / "config" / "train_expert"), version_base="1.3"
-    ):
-        cfg = compose(config_name="train_expert", overrides=overrides)
-    load_recipe(REPO / "recipes" / "train_expert.py").run(cfg)
-    return out_dir / "expert.pt"
+    """An expert file of Hopper-v5's shapes, as recipes/train_expert.py writes it, with an
+    untrained actor (training one is tests/integration/test_train_expert.py's)."""
+    torch.manual_seed(0)
+    low, high = -torch.ones(3), torch.ones(3)
+    actor = make_expert_actor(11, low, high, hidden=[32, 32])
+    path = tmp_path_factory.mktemp("expert") / "expert.pt"
+    return save_expert(actor, path, {"env": ENV, "frames": 0, "eval_return": 0.0})
 
 
 @pytest.fixture(scope="module")
