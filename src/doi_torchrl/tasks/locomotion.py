@@ -74,7 +74,10 @@ class LocomotionTask(MinariTask):
         self.env_id = env
         self.reference = LOCOMOTION_ENVS[env]
         self.env_options = {"locomotion": {"env": env, "offline": ids[1], "expert": ids[0]}}
-        self.export_info = {"action": f"{env}'s action in [-1, 1]", "observation": f"{env}'s"}
+        self.export_info = {
+            "action": f"{env}'s action in [-1, 1]",
+            "observation": f"{env}'s observation (Gymnasium v5), float32",
+        }
 
     def evaluate(self, data: TaskData, actor, num_skills: int, device: Any) -> TaskEvaluation:
         result = super().evaluate(data, actor, num_skills, device)
