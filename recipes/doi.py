@@ -82,6 +82,7 @@ from doi_torchrl.pipeline.runs import (
     check_datasets,
     close_logger,
     finished_metrics,
+    flush_denormals,
     log_files,
     make_logger,
     open_run_dir,
@@ -173,6 +174,7 @@ def run(dict_cfg: DictConfig) -> dict:
     cfg: DOIRecipeConfig = validate_config(dict_cfg)  # ranges checked before anything is written
     task_class(task_name(cfg))  # a registered task
     device = resolve_device(cfg.device)
+    flush_denormals()  # subnormal weights and moments would slow the CPU's arithmetic many times
     # CPU threads: the given count, else the cores free for this run (÷ a parallel launcher's jobs)
     threads = apply_thread_policy(cfg.num_threads)
     print(f"torch CPU threads: {threads}")

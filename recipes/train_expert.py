@@ -38,7 +38,13 @@ from doi_torchrl.config import NON_RESULT_KEYS, ConfigError, ExpertRecipeConfig,
 from doi_torchrl.envs.locomotion import LOCOMOTION_ENVS, make_locomotion_env
 from doi_torchrl.io import atomic_write_json, read_json
 from doi_torchrl.models import load_expert, save_expert
-from doi_torchrl.pipeline.runs import close_logger, make_logger, open_run_dir, resolve_device
+from doi_torchrl.pipeline.runs import (
+    close_logger,
+    flush_denormals,
+    make_logger,
+    open_run_dir,
+    resolve_device,
+)
 from doi_torchrl.plotting import pyplot, save_figure
 from doi_torchrl.progress import progress_bar, setup_console
 from doi_torchrl.threads import apply_thread_policy
@@ -62,6 +68,7 @@ def run(dict_cfg: DictConfig) -> dict:
     if cfg.env not in LOCOMOTION_ENVS:
         raise ConfigError(f"invalid configuration:\n  env must be one of {sorted(LOCOMOTION_ENVS)}")
     device = resolve_device(cfg.device)
+    flush_denormals()  # subnormal weights and moments would slow the CPU's arithmetic many times
     print(f"torch CPU threads: {apply_thread_policy(cfg.num_threads)}")
     resolved = OmegaConf.to_container(dict_cfg, resolve=True)
     signature = {k: v for k, v in resolved.items() if k not in NON_RESULT_KEYS}

@@ -68,15 +68,39 @@ def test_the_numerics_signature_names_threads_cpu_kernels_and_torch():
     instruction sets or torch versions (each changes floating-point sums)."""
     import torch
 
+    from doi_torchrl import device
     from doi_torchrl.device import numerics_signature
 
     threads = torch.get_num_threads()
     one = numerics_signature("cpu")
+    ftz = ":ftz" if device._flushed else ""  # flush_denormals, below
     assert one == (
-        f"cpu:{threads}:{torch.backends.cpu.get_cpu_capability()}:torch{torch.__version__}"
+        f"cpu:{threads}:{torch.backends.cpu.get_cpu_capability()}:torch{torch.__version__}{ftz}"
     )
     torch.set_num_threads(threads + 1)
     try:
         assert numerics_signature("cpu") != one
     finally:
         torch.set_num_threads(threads)
+
+
+def test_flush_denormals_makes_subnormal_arithmetic_zero_and_keys_caches_apart():
+    """After :func:`flush_denormals` (every recipe calls it first) a product in the subnormal
+    range is 0 instead of a slow subnormal, and cached results carry it in their key."""
+    import torch
+
+    from doi_torchrl import device
+
+    tiny = torch.tensor([1e-30])
+    before = device._flushed  # (a recipe run in this process earlier turned it on)
+    torch.set_flush_denormal(False)
+    device._flushed = False
+    try:
+        assert (tiny * 1e-10).item() > 0.0  # 1e-40: subnormal, kept
+        plain = device.numerics_signature("cpu")
+        assert device.flush_denormals() is True  # x86 with SSE3: this machine's CPUs
+        assert (tiny * 1e-10).item() == 0.0
+        assert device.numerics_signature("cpu") == plain + ":ftz"
+    finally:
+        torch.set_flush_denormal(before)
+        device._flushed = before

@@ -22,7 +22,7 @@ from torchrl.record.loggers import CSVLogger, WandbLogger
 from doi_torchrl.config import RunConfig
 from doi_torchrl.data import DatasetError
 from doi_torchrl.data.stamp import dataset_root, dataset_stamp, stamp_changes
-from doi_torchrl.device import resolve_device  # noqa: F401  (re-exported for the recipes)
+from doi_torchrl.device import flush_denormals, resolve_device  # noqa: F401  (for the recipes)
 from doi_torchrl.io import (
     DirLock,
     ReadBackError,
