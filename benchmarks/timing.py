@@ -9,6 +9,8 @@ from collections.abc import Callable
 
 import torch
 
+from doi_torchrl.device import flush_denormals
+
 
 def median_ms(step: Callable[[], object], reps: int, warmup: int, device: torch.device) -> float:
     """Median milliseconds of ``step()`` over ``reps`` calls after ``warmup`` untimed ones."""
@@ -30,8 +32,8 @@ def parse_benchmark_args(
     description: str, extra: Callable[[argparse.ArgumentParser], None] | None = None
 ) -> tuple[argparse.Namespace, torch.device]:
     """The benchmarks' common options: ``--quick`` (fewer repetitions), ``--device`` (CUDA when
-    present) and ``--threads`` (torch threads, 0: the default), applied before returning;
-    ``extra(parser)`` adds a benchmark's own."""
+    present) and ``--threads`` (torch threads, 0: the default), applied before returning with
+    the recipes' arithmetic (subnormals flushed); ``extra(parser)`` adds a benchmark's own."""
     parser = argparse.ArgumentParser(description=description)
     if extra is not None:
         extra(parser)
@@ -41,4 +43,5 @@ def parse_benchmark_args(
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    flush_denormals()  # as every recipe does
     return args, torch.device(args.device)
