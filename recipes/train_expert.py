@@ -149,7 +149,7 @@ def train(cfg: ExpertRecipeConfig, out_dir: Path, resumed: bool, device, logger)
                     logger.log_scalar("eval/return", mean, step=frames)
                     if out is not None:
                         for key in ("loss_actor", "loss_qvalue", "alpha", "entropy"):
-                            logger.log_scalar(f"train/{key}", float(out[key]), step=frames)
+                            logger.log_scalar(f"train/{key}", float(out[key].detach()), step=frames)
             if frames // S.checkpoint_every > before // S.checkpoint_every:
                 checkpoint.history = history
                 checkpoint.save(frames)
