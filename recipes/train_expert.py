@@ -11,12 +11,14 @@ steps, each collected batch is followed by ``utd_ratio`` updates per step (the c
 ``update`` below); every ``eval_every`` steps the actor's mode plays ``eval_episodes`` episodes.
 
 Writes into out_dir (default ``outputs/experts/<env>/<preset>-s<seed>``): ``expert.pt`` (the
-actor, :func:`doi_torchrl.models.load_expert`), ``medium.pt`` (the actor evaluated nearest half
-the final return, for D4RL-style "medium" data), ``metrics.json`` (the final evaluation,
-its D4RL-normalised score, the time), ``history.json`` and ``plots/training.png`` (the learning
-curve), ``checkpoints/sac.pt``. One run works in an out_dir at a time; the same config again
-resumes from the last checkpoint (networks, optimiser, temperature, replay buffer, RNGs; the
-episode that was running starts afresh), a finished run is kept as it is.
+evaluated actor of the highest evaluation return, :func:`doi_torchrl.models.load_expert`),
+``medium.pt`` (the actor evaluated nearest half the expert's return, for D4RL-style "medium"
+data), ``metrics.json`` (the expert's evaluation and D4RL-normalised score, the last
+evaluation, the time), ``checkpoints/actors/<env steps>.pt`` (every evaluated actor),
+``history.json`` and ``plots/training.png`` (the learning curve), ``checkpoints/sac.pt``. One
+run works in an out_dir at a time; the same config again resumes from the last checkpoint
+(networks, optimiser, temperature, replay buffer, RNGs; the episode that was running starts
+afresh), a finished run is kept as it is.
 """
 
 from __future__ import annotations
@@ -160,7 +162,7 @@ def train(cfg: ExpertRecipeConfig, out_dir: Path, resumed: bool, device, logger)
         collector.shutdown()
     checkpoint.history = history
     checkpoint.save(frames)
-    return write_outputs(cfg, out_dir, actor, history, time.perf_counter() - t0, logger)
+    return write_outputs(cfg, out_dir, history, time.perf_counter() - t0, logger)
 
 
 def snapshot(out_dir: Path, frames: int) -> Path:
@@ -168,15 +170,19 @@ def snapshot(out_dir: Path, frames: int) -> Path:
     return out_dir / "checkpoints" / "actors" / f"{frames}.pt"
 
 
-def write_outputs(cfg, out_dir: Path, actor, history: dict, seconds: float, logger) -> dict:
+def write_outputs(cfg, out_dir: Path, history: dict, seconds: float, logger) -> dict:
     reference = LOCOMOTION_ENVS[cfg.env]
     final = history["eval_return"][-1]
-    info = {"env": cfg.env, "frames": cfg.sac.total_frames, "eval_return": final}
-    save_expert(actor, out_dir / "expert.pt", info)
+    # the expert: the evaluated actor of the highest evaluation return, the first of equals
+    # (SAC's evaluations on these envs swing by half the return from one to the next, so the
+    # last actor is often not the best one the run found)
+    evals = list(zip(history["eval_frames"], history["eval_return"], strict=True))
+    expert_frames, expert_return = max(evals, key=lambda e: e[1])
+    expert, expert_info = load_expert(snapshot(out_dir, expert_frames))
+    save_expert(expert, out_dir / "expert.pt", expert_info)
     # the medium policy (D4RL's "medium" data): the evaluated actor whose return is nearest
     # MEDIUM_SHARE of the expert's
-    evals = list(zip(history["eval_frames"], history["eval_return"], strict=True))
-    frames, medium_return = min(evals, key=lambda e: abs(e[1] - MEDIUM_SHARE * final))
+    frames, medium_return = min(evals, key=lambda e: abs(e[1] - MEDIUM_SHARE * expert_return))
     medium, medium_info = load_expert(snapshot(out_dir, frames))
     save_expert(medium, out_dir / "medium.pt", medium_info)
     atomic_write_json(history, out_dir / "history.json")
@@ -184,6 +190,7 @@ def write_outputs(cfg, out_dir: Path, actor, history: dict, seconds: float, logg
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot(history["frames"], history["train_return"], ".", ms=2, alpha=0.4, label="training")
     ax.plot(history["eval_frames"], history["eval_return"], "-o", ms=3, label="evaluation (mode)")
+    ax.plot([expert_frames], [expert_return], "*", ms=12, color="C3", label="expert.pt")
     for value, name in ((reference.expert, "D4RL expert"), (reference.random, "D4RL random")):
         ax.axhline(value, color="k", lw=0.8, ls="--" if name.endswith("expert") else ":")
     ax.set_xlabel("env steps")
@@ -196,20 +203,23 @@ def write_outputs(cfg, out_dir: Path, actor, history: dict, seconds: float, logg
         "seed": cfg.seed,
         "preset": cfg.sac.name,
         "frames": cfg.sac.total_frames,
-        "eval_return": final,
+        "expert_frames": expert_frames,  # expert.pt is the actor after these env steps
+        "eval_return": expert_return,  # expert.pt's evaluation return
         "eval_episodes": cfg.sac.eval_episodes,
-        "normalised_score": reference.normalised(final),
+        "normalised_score": reference.normalised(expert_return),
         "reference_returns": {"random": reference.random, "expert": reference.expert},
-        "best_eval_return": max(history["eval_return"]),
+        "final_eval_return": final,  # the last actor's
         "medium": {"frames": frames, "eval_return": medium_return},
         "time_s": round(seconds, 1),
     }
     atomic_write_json(metrics, out_dir / "metrics.json")
     close_logger(logger)
     print(
-        f"\nSAC on {cfg.env}: return {final:.1f} ({metrics['normalised_score']:.1f} normalised, "
-        f"D4RL's random {reference.random:.0f} / expert {reference.expert:.0f})  ->  {out_dir}\n"
-        f"  {cfg.sac.total_frames} env steps in {seconds / 60:.1f} min"
+        f"\nSAC on {cfg.env}: expert.pt (after {expert_frames} env steps) returns "
+        f"{expert_return:.1f} ({metrics['normalised_score']:.1f} normalised, D4RL's random "
+        f"{reference.random:.0f} / expert {reference.expert:.0f})  ->  {out_dir}\n"
+        f"  the last evaluation {final:.1f}; {cfg.sac.total_frames} env steps in "
+        f"{seconds / 60:.1f} min"
     )
     return metrics
 

@@ -58,22 +58,28 @@ def test_a_tiny_run_writes_the_expert_its_curve_and_its_score(trained):
     )
     history = json.loads((out_dir / "history.json").read_text())
     assert history["eval_frames"] == [300, 600]  # every eval_every steps and at the end
-    assert history["eval_return"][-1] == metrics["eval_return"]
+    # expert.pt: the evaluated actor of the highest return
+    assert metrics["eval_return"] == max(history["eval_return"])
+    assert metrics["final_eval_return"] == history["eval_return"][-1]
+    index = history["eval_frames"].index(metrics["expert_frames"])
+    assert history["eval_return"][index] == metrics["eval_return"]
     assert history["frames"] == sorted(history["frames"]) and len(history["train_return"]) > 0
     assert (out_dir / "plots" / "training.png").read_bytes()[:4] == b"\x89PNG"
-    # the expert file holds the actor: it acts within the env's bounds and, in its mode, plays
-    # the last evaluation's episode again (the evaluation env's second, from its seed)
+    # the expert file holds that actor: it acts within the env's bounds and, in its mode, plays
+    # its evaluation's episode again (one episode an evaluation: the evaluation env's
+    # (index + 1)-th from its seed)
     actor, info = load_expert(out_dir / "expert.pt")
     assert info == {
         "env": "Hopper-v5",
-        "frames": TINY_FRAMES,
+        "frames": metrics["expert_frames"],
         "eval_return": metrics["eval_return"],
     }
     td = actor(TensorDict({"observation": torch.randn(5, 11)}, [5]))
     assert td["action"].shape == (5, 3) and td["action"].abs().max() <= 1.0
     env = make_locomotion_env("Hopper-v5", seed=10_000)  # recipes/train_expert.py's eval seed
-    assert evaluate_returns(env, actor, 2)[1] == pytest.approx(metrics["eval_return"], rel=1e-5)
-    # medium.pt: the evaluated actor nearest half the final return
+    replayed = evaluate_returns(env, actor, index + 1)[index]
+    assert replayed == pytest.approx(metrics["eval_return"], rel=1e-5)
+    # medium.pt: the evaluated actor nearest half the expert's return
     half = [abs(r - metrics["eval_return"] / 2) for r in history["eval_return"]]
     nearest = history["eval_frames"][half.index(min(half))]
     assert metrics["medium"]["frames"] == nearest
