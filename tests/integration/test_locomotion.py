@@ -131,3 +131,18 @@ def test_an_unknown_env_and_a_missing_shipped_expert_are_refused_by_name(tmp_pat
     monkeypatch.setattr(locomotion, "EXPERTS_DIR", tmp_path / "none")
     with pytest.raises(FileNotFoundError, match="recipes/train_expert.py env=Hopper-v5"):
         shipped_expert("Hopper-v5")
+
+
+def test_the_shipped_hopper_expert_walks_at_its_recorded_return():
+    """The expert that ships for Hopper-v5 (trained by recipes/train_expert.py, its evaluation
+    recorded in the file) plays a whole deterministic episode at an expert's return: ≥ 80 on
+    D4RL's normalised scale, and within 10% of the return stored beside its weights."""
+    from doi_torchrl.envs.locomotion import make_locomotion_env
+    from doi_torchrl.models import load_expert
+    from doi_torchrl.trainers.sac import evaluate_returns
+
+    actor, info = load_expert(shipped_expert(ENV))
+    assert info["env"] == ENV
+    (episode_return,) = evaluate_returns(make_locomotion_env(ENV, seed=0), actor, 1)
+    assert LOCOMOTION_ENVS[ENV].normalised(episode_return) >= 80.0, episode_return
+    assert episode_return == pytest.approx(info["eval_return"], rel=0.1)
