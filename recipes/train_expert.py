@@ -178,13 +178,12 @@ def write_outputs(cfg, out_dir: Path, history: dict, seconds: float, logger) -> 
     # last actor is often not the best one the run found)
     evals = list(zip(history["eval_frames"], history["eval_return"], strict=True))
     expert_frames, expert_return = max(evals, key=lambda e: e[1])
-    expert, expert_info = load_expert(snapshot(out_dir, expert_frames))
-    save_expert(expert, out_dir / "expert.pt", expert_info)
     # the medium policy (D4RL's "medium" data): the evaluated actor whose return is nearest
     # MEDIUM_SHARE of the expert's
     frames, medium_return = min(evals, key=lambda e: abs(e[1] - MEDIUM_SHARE * expert_return))
-    medium, medium_info = load_expert(snapshot(out_dir, frames))
-    save_expert(medium, out_dir / "medium.pt", medium_info)
+    for name, at in (("expert.pt", expert_frames), ("medium.pt", frames)):
+        chosen, info = load_expert(snapshot(out_dir, at))
+        save_expert(chosen, out_dir / name, info)
     atomic_write_json(history, out_dir / "history.json")
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.5))
